@@ -1,0 +1,66 @@
+# d3nav — set-up and main targets.  `make help` lists them.
+SHELL := /bin/bash
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.install-stamp
+CONFIG ?= pipelines/configs/default.yaml
+ARGS ?=
+BENCH ?=
+TORCH_PINS := torch==2.14.1 torchvision==0.29.1
+
+.PHONY: help install system-deps test test-slow dataset bench bench-quick lint format clean distclean
+
+help:
+	@echo "make install      create $(VENV) from scratch (quick when nothing changed)"
+	@echo "make dataset      build the dataset (CONFIG=$(CONFIG), extra flags in ARGS=...)"
+	@echo "make test         run the tests"
+	@echo "make test-slow    run the slower tests too"
+	@echo "make bench        run the benchmarks (BENCH=name for a subset) -> tests/bench/RESULTS.md"
+	@echo "make bench-quick  the benchmarks with reduced budgets"
+	@echo "make lint         ruff"
+	@echo "make clean        remove build outputs (keeps $(VENV)); distclean removes it too"
+
+install: system-deps $(STAMP)
+
+# open3d needs Debian's libusb-1.0-0; installed only when the loader cannot find it.
+system-deps:
+	@if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then \
+	  echo "installing Debian package libusb-1.0-0 (needed by open3d)"; \
+	  SUDO=""; [ "$$(id -u)" = 0 ] || SUDO=sudo; \
+	  $$SUDO apt-get install -y libusb-1.0-0 || { $$SUDO apt-get update && $$SUDO apt-get install -y libusb-1.0-0; }; \
+	fi
+
+$(STAMP): pyproject.toml
+	@test -x $(PY) || python3 -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet $(TORCH_PINS)
+	$(PY) -m pip install --quiet -e '.[dev]'
+	@touch $@
+
+test: install
+	$(PY) -m pytest -q
+
+test-slow: install
+	$(PY) -m pytest -q -m "slow or not slow"
+
+dataset: install
+	$(VENV)/bin/d3nav build --config $(CONFIG) $(ARGS)
+
+bench: install
+	$(PY) -m tests.bench.run $(if $(BENCH),--only $(BENCH))
+
+bench-quick: install
+	$(PY) -m tests.bench.run --quick --out tests/bench/_scratch $(if $(BENCH),--only $(BENCH))
+
+lint: install
+	$(VENV)/bin/ruff check autolabel models pipelines tests
+
+format: install
+	$(VENV)/bin/ruff format autolabel models pipelines tests
+
+clean:
+	rm -rf work build tests/bench/_scratch .pytest_cache .ruff_cache
+	find . -name __pycache__ -type d -prune -not -path './$(VENV)/*' -exec rm -rf {} +
+
+distclean: clean
+	rm -rf $(VENV) *.egg-info

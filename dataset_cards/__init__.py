@@ -1,0 +1,1 @@
+"""Dataset card templates rendered from a build's manifest."""
