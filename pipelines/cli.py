@@ -1,0 +1,221 @@
+"""The ``d3nav`` command line.
+
+Examples::
+
+    d3nav build                                   # the default synthetic build
+    d3nav build --config my_drives.yaml --workers 2
+    d3nav build --set ingest.fps=5 --only ingest
+    d3nav plan                                    # what would run, what is cached
+    d3nav show-config --set build.workers=1
+    d3nav synth --out /tmp/world --seed 3 --frames 300 --preview
+
+Heavy modules are imported inside the commands so ``--help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+from importlib import resources
+from pathlib import Path
+
+import typer
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    help="d3nav: build the Bengaluru embeddings and trajectory dataset from driving video.",
+    rich_markup_mode=None,
+)
+log = logging.getLogger("d3nav")
+
+CONFIG_HELP = "Build config YAML (default: the packaged synthetic build, pipelines/configs/default.yaml)."
+SET_HELP = "Dotted override KEY=VALUE, repeatable, e.g. --set build.workers=1 --set ingest.fps=5."
+
+
+def default_config_path() -> Path:
+    return Path(str(resources.files("pipelines") / "configs" / "default.yaml"))
+
+
+def _setup_logging(verbose: bool) -> None:
+    logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO,
+                        format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+
+
+def _load(config: Path | None, overrides: list[str], recordings: list[str]):
+    from pipelines.config import load_config
+    from pipelines.stages import default_pipeline
+
+    pipeline = default_pipeline()
+    cfg = load_config(config or default_config_path(), overrides, pipeline.config_classes())
+    if recordings:
+        import dataclasses
+
+        from pipelines.config import RecordingEntry
+
+        cfg = dataclasses.replace(cfg, recordings=tuple(RecordingEntry(spec=s) for s in recordings))
+    return pipeline, cfg
+
+
+def _fail(e: Exception) -> None:
+    typer.echo(f"error: {e}", err=True)
+    raise typer.Exit(code=2)
+
+
+@app.command()
+def build(
+    config: Path | None = typer.Option(None, "--config", "-c", help=CONFIG_HELP),
+    set_: list[str] = typer.Option([], "--set", help=SET_HELP),
+    recording: list[str] = typer.Option([], "--recording", "-r", help="Recording spec (replaces the config's list), repeatable."),
+    only: list[str] = typer.Option([], "--only", help="Run only this stage (its inputs must be built)."),
+    from_: list[str] = typer.Option([], "--from", help="Run this stage and everything downstream."),
+    force: list[str] = typer.Option([], "--force", help="Re-run this stage and everything downstream even if cached."),
+    workers: int | None = typer.Option(None, "--workers", "-j", help="Processes for per-recording stages."),
+    executor: str | None = typer.Option(None, "--executor", help="local (default) or ray."),
+    keep_going: bool = typer.Option(False, "--keep-going", "-k", help="Continue with the other recordings when one fails."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars."),
+    verbose: bool = typer.Option(False, "--verbose", "-v"),
+):
+    """Run the stage DAG; cached stages are skipped.
+
+    Example: d3nav build --config my_drives.yaml --workers 2 --keep-going
+    """
+    _setup_logging(verbose)
+    from pipelines.errors import D3navError
+    from pipelines.runner import build as run_build
+
+    try:
+        pipeline, cfg = _load(config, set_, recording)
+        report = run_build(pipeline, cfg, only=only, from_=from_, force=force, keep_going=keep_going,
+                           progress=not quiet, workers=workers, executor=executor,
+                           command=" ".join(["d3nav", *sys.argv[1:]]))
+    except D3navError as e:
+        _fail(e)
+        return
+    _summary(report)
+    if not report.ok:
+        raise typer.Exit(code=1)
+
+
+def _summary(report) -> None:
+    rows = {}
+    for o in report.outcomes:
+        r = rows.setdefault(o.task.stage, {"ran": 0, "cached": 0, "failed": 0, "skipped": 0, "s": 0.0})
+        r[o.status] += 1
+        r["s"] += o.duration_s
+    typer.echo(f"{'stage':<22}{'ran':>6}{'cached':>8}{'failed':>8}{'skipped':>9}{'time s':>10}")
+    for name, r in rows.items():
+        typer.echo(f"{name:<22}{r['ran']:>6}{r['cached']:>8}{r['failed']:>8}{r['skipped']:>9}{r['s']:>10.1f}")
+    typer.echo(f"total {report.duration_s:.1f} s; splits {report.registry.counts()}")
+    for rid, err in report.failed_recordings.items():
+        typer.echo(f"FAILED {rid}: {err}", err=True)
+    if report.manifest_path:
+        typer.echo(f"manifest: {report.manifest_path}")
+    out = Path(report.config.build.output)
+    if out.exists():
+        typer.echo(f"dataset: {out.resolve()}")
+
+
+@app.command()
+def plan(
+    config: Path | None = typer.Option(None, "--config", "-c", help=CONFIG_HELP),
+    set_: list[str] = typer.Option([], "--set", help=SET_HELP),
+    recording: list[str] = typer.Option([], "--recording", "-r"),
+    only: list[str] = typer.Option([], "--only"),
+    from_: list[str] = typer.Option([], "--from"),
+    force: list[str] = typer.Option([], "--force"),
+):
+    """Print the stages a build would run and which are cached.
+
+    Example: d3nav plan --set ingest.fps=5
+    """
+    _setup_logging(False)
+    from pipelines.errors import D3navError
+    from pipelines.runner import plan as make_plan
+
+    try:
+        pipeline, cfg = _load(config, set_, recording)
+        rows = make_plan(pipeline, cfg, only=only, from_=from_, force=force)
+    except D3navError as e:
+        _fail(e)
+        return
+    typer.echo(f"{'stage':<22}{'recording':<24}{'key':<26}status")
+    for task, status in rows:
+        typer.echo(f"{task.stage:<22}{task.recording or '-':<24}{task.key:<26}{status}")
+    n_run = sum(1 for _, s in rows if s == "run")
+    typer.echo(f"{n_run} to run, {len(rows) - n_run} cached")
+
+
+@app.command("show-config")
+def show_config(
+    config: Path | None = typer.Option(None, "--config", "-c", help=CONFIG_HELP),
+    set_: list[str] = typer.Option([], "--set", help=SET_HELP),
+):
+    """Print the resolved config (defaults + file + overrides) as YAML.
+
+    Example: d3nav show-config --set build.workers=1
+    """
+    from pipelines.config import dump_yaml
+    from pipelines.errors import D3navError
+
+    try:
+        _pipeline, cfg = _load(config, set_, [])
+    except D3navError as e:
+        _fail(e)
+        return
+    typer.echo(dump_yaml(cfg), nl=False)
+
+
+@app.command()
+def sources():
+    """List the recording sources and their spec syntax."""
+    from pipelines.sources.spec import SOURCES
+
+    for kind, desc in SOURCES.items():
+        typer.echo(f"{kind:<12}{desc}")
+
+
+@app.command()
+def synth(
+    out: Path = typer.Option(..., "--out", "-o", help="Folder to write the recording into."),
+    seed: int = typer.Option(0, "--seed"),
+    frames: int = typer.Option(300, "--frames"),
+    set_: list[str] = typer.Option([], "--set", help="World parameter KEY=VALUE, e.g. --set width=640 --set height=480."),
+    rec_id: str | None = typer.Option(None, "--id", help="Recording id (default synth-sNNNN)."),
+    preview: bool = typer.Option(False, "--preview", help="Also write a contact sheet preview.png."),
+):
+    """Render a synthetic recording (bdd layout + gt/ ground truth).
+
+    Example: d3nav synth --out /tmp/world --seed 3 --frames 300 --preview
+    """
+    _setup_logging(False)
+    import yaml
+
+    from pipelines.errors import D3navError
+    from pipelines.sources.synthetic import SyntheticRecording, WorldConfig, generate
+
+    try:
+        params: dict = {"seed": seed, "frames": frames}
+        for item in set_:
+            if "=" not in item:
+                raise D3navError(f"--set {item!r}: expected KEY=VALUE")
+            k, v = item.split("=", 1)
+            params[k.strip()] = yaml.safe_load(v)
+        cfg = WorldConfig.from_params(params)
+        path = generate(cfg, out, rec_id=rec_id, progress=True)
+        typer.echo(f"recording: {path}")
+        if preview:
+            from pipelines.sources.synthetic.preview import contact_sheet
+
+            png = contact_sheet(SyntheticRecording(path), path / "preview.png")
+            typer.echo(f"preview: {png}")
+    except D3navError as e:
+        _fail(e)
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

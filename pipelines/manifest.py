@@ -1,0 +1,115 @@
+"""The build manifest: one JSON file per build run.
+
+Written to ``<workdir>/manifests/<UTC time>-<name>.json`` and copied to
+``<workdir>/manifest.json`` (the latest). It holds the resolved config (secrets
+redacted), the registry (ids, specs, splits, fingerprints), every task's stage, key,
+status, duration, counts, metrics, models (name → sha256), label provenance and error,
+the code version (package version and git commit) and the versions of the tools used.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import platform
+import subprocess
+import sys
+import time
+from importlib import metadata
+from pathlib import Path
+
+from pipelines import __version__
+from pipelines.config import redact_secrets
+
+log = logging.getLogger(__name__)
+
+TOOL_PACKAGES = (
+    "numpy", "opencv-python-headless", "torch", "torchvision", "gtsam", "kiss-icp", "open3d",
+    "pyarrow", "datasets", "huggingface_hub", "scikit-learn", "scipy", "osqp", "ray",
+)
+
+
+def tool_versions() -> dict[str, str | None]:
+    out = {"python": platform.python_version()}
+    for name in TOOL_PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def code_version() -> dict:
+    repo = Path(__file__).resolve().parents[1]
+    info = {"d3nav": __version__, "git_commit": None, "git_dirty": None}
+    try:
+        commit = subprocess.run(["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True,
+                                text=True, timeout=5)
+        if commit.returncode == 0:
+            info["git_commit"] = commit.stdout.strip()
+            dirty = subprocess.run(["git", "-C", str(repo), "status", "--porcelain", "--untracked-files=no"],
+                                   capture_output=True, text=True, timeout=5)
+            info["git_dirty"] = bool(dirty.stdout.strip())
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return info
+
+
+def manifest_dict(report, pipeline, command: str) -> dict:
+    stages = []
+    for s in pipeline.order:
+        runs = [o for o in report.outcomes if o.task.stage == s.name]
+        if not runs:
+            continue
+        stages.append({
+            "name": s.name,
+            "version": s.version,
+            "scope": s.scope,
+            "runs": [
+                {
+                    "recording": o.task.recording,
+                    "key": o.task.key,
+                    "status": o.status,
+                    "duration_s": round(o.duration_s, 4),
+                    **o.result.to_dict(),
+                    "error": o.error,
+                }
+                for o in runs
+            ],
+        })
+    counts = {st: len(report.by_status(st)) for st in ("ran", "cached", "failed", "skipped")}
+    return redact_secrets({
+        "format": "d3nav-manifest/1",
+        "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "command": command,
+        "code": code_version(),
+        "tools": tool_versions(),
+        "platform": {"system": platform.system(), "machine": platform.machine(),
+                     "python": sys.version.split()[0]},
+        "config": report.config.to_dict(redact=True),
+        "registry": report.registry.to_list(),
+        "splits": report.registry.counts(),
+        "stages": stages,
+        "summary": {**counts, "duration_s": round(report.duration_s, 3),
+                    "failed_recordings": dict(sorted(report.failed_recordings.items()))},
+    })
+
+
+def write_manifest(workdir: Path, report, pipeline, command: str = "") -> Path:
+    d = manifest_dict(report, pipeline, command)
+    out_dir = workdir / "manifests"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    path = out_dir / f"{stamp}-{report.config.build.name}.json"
+    k = 1
+    while path.exists():
+        path = out_dir / f"{stamp}-{report.config.build.name}-{k}.json"
+        k += 1
+    text = json.dumps(d, indent=1, sort_keys=False, default=str)
+    path.write_text(text)
+    latest = workdir / "manifest.json"
+    tmp = latest.with_suffix(".json.tmp")
+    tmp.write_text(text)
+    tmp.replace(latest)
+    log.info("manifest: %s", path)
+    return path

@@ -1,0 +1,20 @@
+"""The stages of the default build, one module per stage.
+
+``default_pipeline()`` is the DAG ``d3nav build`` runs. Later stages (tracks, vo,
+depth, pose_graph, trajectories, segmentation, importance, tokenizer, image_tokens,
+trajectory_quantizer, trajectory_tokens, shards) register here as they land.
+"""
+
+from __future__ import annotations
+
+from pipelines.engine import Pipeline
+
+
+def default_stages() -> list:
+    from pipelines.stages.ingest import Ingest
+
+    return [Ingest()]
+
+
+def default_pipeline() -> Pipeline:
+    return Pipeline(default_stages())

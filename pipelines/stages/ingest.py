@@ -1,0 +1,153 @@
+"""Stage ``ingest`` (per recording): the raw recording → the dataset's frame grid.
+
+Input: the raw recording (``RAW``). Outputs:
+
+``frames/``
+    ``frames.npy``  uint8 (N, 128, 256, 3) RGB tokenizer frames (autolabel.frames rule)
+    ``index.parquet``  frame_index int32, timestamp_ns int64, source_index int32,
+                        time_error_ns int64 (chosen source frame − grid time)
+    ``camera.json``  intrinsics of the source frames and of the 128x256 frames, the crop
+                     plan, camera height (m) and pitch (rad) when known
+``streams/``
+    ``recording.json``  the source's description (capabilities, read report)
+    ``gps.parquet`` / ``imu.parquet`` / ``speed.parquet`` (t_ns + values, SI units),
+    each present only when the recording has that stream
+
+Resampling to ``fps`` by timestamp: grid times ``t0 + k / fps`` up to the last frame;
+each takes the nearest source frame if it lies within ``tolerance * period`` of it;
+grid times without one are gaps (counted; windows never span them). Sizes: 300 frames
+→ 29 MB of frames.npy.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+import numpy as np
+
+from autolabel.frames import apply_crop, crop_plan
+from pipelines.engine import RAW, Stage, StageResult
+from pipelines.errors import SourceError
+
+
+@dataclass(frozen=True)
+class IngestConfig:
+    # Dataset frame rate, Hz (meta/info.json fps).
+    fps: float = 10.0
+    # Fraction of a period a source frame may be off its grid time.
+    tolerance: float = 0.5
+    # Horizon position in the 128x256 crop, fraction of the height from the top.
+    horizon_frac: float = 0.45
+    # Keep at most this many frames (None = all).
+    max_frames: int | None = None
+
+
+def resample_indices(t_ns: np.ndarray, fps: float, tolerance: float = 0.5):
+    """Grid ``t0 + k/fps``; returns (grid times ns, source indices, gaps).
+
+    ``t_ns`` must be strictly increasing int64 ns. Each grid time takes its nearest
+    source frame when within ``tolerance / fps`` s; a source frame is used once.
+    """
+    t = np.asarray(t_ns, dtype=np.int64)
+    period = int(round(1e9 / fps))
+    n_grid = int((t[-1] - t[0]) // period) + 1
+    grid = t[0] + period * np.arange(n_grid, dtype=np.int64)
+    pos = np.searchsorted(t, grid)
+    lo = np.clip(pos - 1, 0, len(t) - 1)
+    hi = np.clip(pos, 0, len(t) - 1)
+    nearest = np.where(np.abs(t[hi] - grid) < np.abs(grid - t[lo]), hi, lo)
+    ok = np.abs(t[nearest] - grid) <= tolerance * period
+    # a source frame serves one grid time only (the first)
+    _, first = np.unique(nearest, return_index=True)
+    once = np.zeros_like(ok)
+    once[first] = True
+    ok &= once
+    return grid[ok], nearest[ok], int((~ok).sum())
+
+
+class Ingest(Stage):
+    name = "ingest"
+    version = "1"
+    scope = "recording"
+    inputs = (RAW,)
+    outputs = ("frames", "streams")
+    Config = IngestConfig
+    description = "read the recording, resample to the dataset rate, make 128x256 frames"
+
+    def run(self, ctx) -> StageResult:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        cfg: IngestConfig = ctx.config
+        rec = ctx.open_recording()
+        n_src = len(rec)
+        if n_src == 0:
+            raise SourceError(None, f"recording '{ctx.recording_id}' has no frames")
+        grid, src_idx, gaps = resample_indices(rec.timestamps_ns, cfg.fps, cfg.tolerance)
+        if cfg.max_frames is not None:
+            grid, src_idx = grid[: cfg.max_frames], src_idx[: cfg.max_frames]
+        cam = rec.camera
+        plan = crop_plan(cam.width, cam.height, cam.fy, cam.cy, rec.camera_pitch_rad,
+                         horizon_frac=cfg.horizon_frac)
+        cam_out = cam.scaled(plan.sx, plan.sy, plan.resized_w, plan.resized_h).cropped(
+            plan.x0, plan.y0, plan.out_w, plan.out_h)
+
+        frames_dir = ctx.output("frames")
+        arr = np.lib.format.open_memmap(frames_dir / "frames.npy", mode="w+", dtype=np.uint8,
+                                        shape=(len(src_idx), plan.out_h, plan.out_w, 3))
+        for k, (_i, img) in enumerate(ctx.bar(rec.frames([int(i) for i in src_idx]),
+                                             total=len(src_idx), desc="ingest")):
+            if img.shape[:2] != (cam.height, cam.width):
+                from pipelines.errors import FrameSizeError
+
+                raise FrameSizeError(None, f"frame {int(src_idx[k])} of '{ctx.recording_id}' is "
+                                           f"{img.shape[1]}x{img.shape[0]}, expected {cam.width}x{cam.height}")
+            arr[k] = apply_crop(img, plan)
+        arr.flush()
+        del arr
+        ts = rec.timestamps_ns
+        table = pa.table({
+            "frame_index": pa.array(np.arange(len(src_idx), dtype=np.int32)),
+            "timestamp_ns": pa.array(grid.astype(np.int64)),
+            "source_index": pa.array(src_idx.astype(np.int32)),
+            "time_error_ns": pa.array((ts[src_idx] - grid).astype(np.int64)),
+        })
+        pq.write_table(table, frames_dir / "index.parquet")
+        (frames_dir / "camera.json").write_text(json.dumps({
+            "source_camera": cam.to_dict(),
+            "camera_128x256": cam_out.to_dict(),
+            "crop_plan": plan.to_dict(),
+            "camera_height_m": rec.camera_height_m,
+            "camera_pitch_rad": rec.camera_pitch_rad,
+            "fps": cfg.fps,
+        }, indent=1, sort_keys=True))
+
+        streams = ctx.output("streams")
+        (streams / "recording.json").write_text(json.dumps(rec.describe(), indent=1, sort_keys=True, default=str))
+        counts = {"frames": int(len(src_idx)), "source_frames": int(n_src), "gaps": gaps}
+        gps = rec.gps()
+        if gps is not None and len(gps):
+            pq.write_table(pa.table({"t_ns": gps.t_ns, "lat": gps.lat, "lon": gps.lon,
+                                     "alt": gps.alt, "accuracy": gps.accuracy}), streams / "gps.parquet")
+            counts["gps"] = len(gps)
+        imu = rec.imu()
+        if imu is not None and len(imu):
+            cols = {"t_ns": imu.t_ns}
+            for j, ax in enumerate("xyz"):
+                cols[f"gyro_{ax}"] = imu.gyro[:, j]
+            for j, ax in enumerate("xyz"):
+                cols[f"accel_{ax}"] = imu.accel[:, j]
+            pq.write_table(pa.table(cols), streams / "imu.parquet")
+            counts["imu"] = len(imu)
+        sp = rec.speed()
+        if sp is not None and len(sp):
+            pq.write_table(pa.table({"t_ns": sp.t_ns, "speed": sp.speed}), streams / "speed.parquet")
+            counts["speed"] = len(sp)
+        rep = rec.report.to_dict()
+        counts["dropped_duplicate_timestamps"] = rep["dropped_duplicate_timestamps"]
+        warnings = list(rep["notes"])
+        if gaps:
+            warnings.append(f"{gaps} grid times at {cfg.fps} Hz had no source frame within tolerance")
+        return StageResult(counts=counts, warnings=warnings,
+                           metrics={"max_abs_time_error_ms": float(np.abs(ts[src_idx] - grid).max() / 1e6)})
