@@ -213,6 +213,67 @@ def synth(
         _fail(e)
 
 
+@app.command()
+def odometry(
+    recording: str = typer.Argument(..., help="Recording spec, e.g. kitti:../shared/data/kitti06"),
+    out: Path = typer.Option(..., "--out", "-o", help="Output folder."),
+    set_: list[str] = typer.Option([], "--set", help="tracks.KEY=VALUE or vo.KEY=VALUE, e.g. --set vo.window=8."),
+):
+    """Visual odometry on every frame of a recording: poses.txt, vo.parquet, plots, metrics.
+
+    Example: d3nav odometry kitti:../shared/data/kitti06 --out /tmp/vo06
+    """
+    _setup_logging(False)
+    from autolabel.tracking import TrackerConfig
+    from autolabel.vo import VOConfig
+    from pipelines.config import apply_overrides, from_dict
+    from pipelines.errors import D3navError
+    from pipelines.odometry import run_odometry
+    from pipelines.sources.spec import open_recording
+
+    try:
+        data = apply_overrides({}, set_)
+        for k in data:
+            if k not in ("tracks", "vo"):
+                raise D3navError(f"--set {k}...: only tracks.* and vo.* keys apply here")
+        tcfg = from_dict(TrackerConfig, data.get("tracks"), "tracks")
+        vcfg = from_dict(VOConfig, data.get("vo"), "vo")
+        rec = open_recording(recording, cache_dir=Path("work") / "sources")
+        summary = run_odometry(rec, out, tcfg, vcfg, progress=True)
+    except D3navError as e:
+        _fail(e)
+        return
+    n = summary["frames"]
+    typer.echo(f"{n} frames: tracking {n / max(summary['tracking_s'], 1e-9):.1f} frames/s, "
+               f"vo {n / max(summary['vo_s'], 1e-9):.1f} frames/s")
+    if "metrics" in summary:
+        m = summary["metrics"]
+        typer.echo(f"ATE Sim(3) {m['ate_sim3_m']:.4f} m, ATE SE(3) {m['ate_se3_m']:.4f} m over {m['path_length_m']:.1f} m; "
+                   f"RPE {m['rpe_trans_pct']:.2f} % / {m['rpe_rot_deg']:.3f} deg per frame")
+    typer.echo(f"written to {out}")
+
+
+@app.command("eval-odometry")
+def eval_odometry_cmd(
+    est: Path = typer.Argument(..., help="Estimated poses, KITTI format."),
+    gt: Path = typer.Argument(..., help="Ground-truth poses, KITTI format, same frames."),
+    fps: float | None = typer.Option(None, "--fps", help="Frame rate for RPE per second."),
+):
+    """ATE (after SE(3) and after Sim(3) alignment), RPE per frame / per second, scale drift.
+
+    Example: d3nav eval-odometry /tmp/vo06/poses.txt ../shared/data/kitti06/poses.txt --fps 10
+    """
+    import json
+
+    from pipelines.errors import D3navError
+    from pipelines.odometry import eval_odometry
+
+    try:
+        typer.echo(json.dumps(eval_odometry(est, gt, fps), indent=1))
+    except D3navError as e:
+        _fail(e)
+
+
 def main() -> None:
     app()
 

@@ -107,13 +107,13 @@ class StageContext:
         if self.entry is None:
             raise PipelineError(f"global stage '{self.stage.name}' has no recording")
         if self._recording is None:
+            import dataclasses
+
             from pipelines.sources.spec import open_recording, parse_spec
 
-            spec = parse_spec(self.entry.spec)
-            self._recording = open_recording(
-                spec, base_dir=self.base_dir, cache_dir=Path(self.build.workdir) / "sources",
-                rec_id=self.entry.id,
-            )
+            spec = dataclasses.replace(parse_spec(self.entry.spec), id=self.entry.id)
+            self._recording = open_recording(spec, base_dir=self.base_dir,
+                                             cache_dir=Path(self.build.workdir) / "sources")
         return self._recording
 
     def bar(self, iterable, total: int | None = None, desc: str = "", unit: str = "frames"):
@@ -258,9 +258,21 @@ def _missing_inputs(pipeline: Pipeline, planner: Planner, cache: Cache, stage: S
     return missing
 
 
+def absolute_workdir(config: Config, base_dir: Path) -> Config:
+    """The config with ``build.workdir`` made absolute (workers may run elsewhere)."""
+    import dataclasses
+
+    wd = Path(config.build.workdir)
+    if not wd.is_absolute():
+        wd = (base_dir / wd).resolve()
+    return dataclasses.replace(config, build=dataclasses.replace(config.build, workdir=str(wd)))
+
+
 def plan(pipeline: Pipeline, config: Config, registry: Registry | None = None,
          base_dir: Path | None = None, only=(), from_=(), force=()) -> list[tuple[Task, str]]:
     """``(task, "cached" | "run")`` for every task a build would consider."""
+    base_dir = Path(base_dir or Path.cwd())
+    config = absolute_workdir(config, base_dir)
     registry = registry or build_registry(config, base_dir)
     planner = Planner(pipeline, config, registry)
     cache = Cache(Path(config.build.workdir) / "cache")
@@ -281,9 +293,8 @@ def build(pipeline: Pipeline, config: Config, *, base_dir: Path | None = None,
     from pipelines.manifest import write_manifest
 
     base_dir = Path(base_dir or Path.cwd())
+    config = absolute_workdir(config, base_dir)
     workdir = Path(config.build.workdir)
-    if not workdir.is_absolute():
-        workdir = base_dir / workdir
     workers = int(workers or config.build.workers)
     executor = executor or config.build.executor
     if workers < 1:

@@ -59,8 +59,10 @@ class _OpenCvLoader(yaml.SafeLoader):
 
 
 def _construct_opencv_matrix(loader: yaml.SafeLoader, suffix: str, node: yaml.Node) -> Any:
-    if not isinstance(node, yaml.MappingNode):
-        return loader.construct_object(node)  # unusual but harmless: keep the plain value
+    if isinstance(node, yaml.ScalarNode):  # unusual but harmless: keep the plain value
+        return loader.construct_scalar(node)
+    if isinstance(node, yaml.SequenceNode):
+        return loader.construct_sequence(node, deep=True)
     m = loader.construct_mapping(node, deep=True)
     data = m.get("data")
     if data is None:
@@ -92,12 +94,13 @@ def parse_calibration_text(text: str, path: Path | str) -> dict[str, Any]:
     text = text.lstrip("\ufeff")
     try:
         doc = yaml.load(_strip_directive(text), Loader=_OpenCvLoader)
-    except yaml.YAMLError as e:
+    except (yaml.YAMLError, ValueError, TypeError) as e:  # the latter two: bad matrix data
         raise CalibrationError(path, f"not a valid calibration YAML: {e}") from e
     if not isinstance(doc, dict):
         raise CalibrationError(
-            path, "expected a YAML mapping of keys such as 'Camera.fx: 517.3', found "
-            f"{type(doc).__name__}"
+            path,
+            "expected a YAML mapping of keys such as 'Camera.fx: 517.3', found "
+            f"{type(doc).__name__}",
         )
     return doc
 
@@ -118,7 +121,7 @@ def _get(doc: dict[str, Any], key: str) -> Any:
     """Like :func:`_lookup`, also trying ORB-SLAM3's ``Camera1.`` spelling of ``Camera.`` keys."""
     v = _lookup(doc, key)
     if v is None and key.startswith("Camera."):
-        v = _lookup(doc, "Camera1." + key[len("Camera."):])
+        v = _lookup(doc, "Camera1." + key[len("Camera.") :])
     return v
 
 
@@ -137,7 +140,9 @@ def _number(path: Path | str, key: str, value: Any) -> float:
 def _size(path: Path | str, key: str, value: Any) -> int:
     x = _number(path, key, value)
     if x <= 0 or x != int(x):
-        raise CalibrationError(path, f"key '{key}' must be a positive whole number of pixels, found {value!r}")
+        raise CalibrationError(
+            path, f"key '{key}' must be a positive whole number of pixels, found {value!r}"
+        )
     return int(x)
 
 
@@ -165,8 +170,11 @@ def load_calibration(
     """
     path = Path(path)
     if not path.is_file():
-        raise MissingFileError(path, "calibration YAML not found (expected an ORB-SLAM-style file "
-                               "with Camera.fx, Camera.fy, Camera.cx, Camera.cy, ...)")
+        raise MissingFileError(
+            path,
+            "calibration YAML not found (expected an ORB-SLAM-style file "
+            "with Camera.fx, Camera.fy, Camera.cx, Camera.cy, ...)",
+        )
     try:
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as e:
@@ -176,19 +184,24 @@ def load_calibration(
     cam_type = _lookup(doc, "Camera.type")
     if cam_type is not None and str(cam_type).strip().lower() not in ("pinhole", "pin_hole"):
         raise CalibrationError(
-            path, f"Camera.type '{cam_type}' is not supported; expected 'PinHole' "
-            "(pinhole + radial/tangential distortion)"
+            path,
+            f"Camera.type '{cam_type}' is not supported; expected 'PinHole' "
+            "(pinhole + radial/tangential distortion)",
         )
 
     vals: dict[str, float] = {}
     for key in REQUIRED_KEYS:
         v = _get(doc, key)
         if v is None:
-            raise CalibrationError(path, f"missing required key '{key}' (required: {', '.join(REQUIRED_KEYS)})")
+            raise CalibrationError(
+                path, f"missing required key '{key}' (required: {', '.join(REQUIRED_KEYS)})"
+            )
         vals[key] = _number(path, key, v)
     for key in ("Camera.fx", "Camera.fy"):
         if vals[key] <= 0:
-            raise CalibrationError(path, f"key '{key}' must be a positive focal length in pixels, found {vals[key]}")
+            raise CalibrationError(
+                path, f"key '{key}' must be a positive focal length in pixels, found {vals[key]}"
+            )
     k3_raw = _get(doc, "Camera.k3")
     k3 = 0.0 if k3_raw is None else _number(path, "Camera.k3", k3_raw)
 
@@ -197,7 +210,9 @@ def load_calibration(
         v = _get(doc, key)
         if v is None:
             if fallback_size is None:
-                raise CalibrationError(path, f"missing key '{key}' and no frame size to fall back on")
+                raise CalibrationError(
+                    path, f"missing key '{key}' and no frame size to fall back on"
+                )
             size.append(int(fallback_size[i]))
         else:
             size.append(_size(path, key, v))
@@ -217,12 +232,16 @@ def load_calibration(
     if h is not None:
         extras["mount_height"] = _number(path, "Camera.mount_height", h)
         if extras["mount_height"] <= 0:
-            raise CalibrationError(path, f"Camera.mount_height must be positive metres, found {h!r}")
+            raise CalibrationError(
+                path, f"Camera.mount_height must be positive metres, found {h!r}"
+            )
     p = _get(doc, "Camera.mount_pitch")
     if p is not None:
         extras["mount_pitch"] = _number(path, "Camera.mount_pitch", p)
         if abs(extras["mount_pitch"]) >= math.pi / 2:
-            raise CalibrationError(path, f"Camera.mount_pitch must be radians in (-pi/2, pi/2), found {p!r}")
+            raise CalibrationError(
+                path, f"Camera.mount_pitch must be radians in (-pi/2, pi/2), found {p!r}"
+            )
     fps = _get(doc, "Camera.fps")
     if fps is not None:
         extras["fps"] = _number(path, "Camera.fps", fps)

@@ -83,7 +83,9 @@ def png_size(path: Path) -> tuple[int, int]:
     except OSError as e:
         raise CorruptFileError(path, f"cannot read: {e}") from e
     if len(head) < 24 or head[:8] != _PNG_SIG or head[12:16] != b"IHDR":
-        raise CorruptFileError(path, "not a PNG file (bad signature or header); expected a PNG image")
+        raise CorruptFileError(
+            path, "not a PNG file (bad signature or header); expected a PNG image"
+        )
     w, h = int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
     if w == 0 or h == 0:
         raise CorruptFileError(path, f"PNG header says {w}x{h}; expected a non-empty image")
@@ -145,24 +147,34 @@ def parse_kitti_calib(path: Path) -> dict[str, np.ndarray]:
         try:
             nums = [float(x) for x in body.split()]
         except ValueError:
-            raise CalibrationError(path, f"line {lineno}: expected 12 numbers (a 3x4 matrix), "
-                                   f"found {body[:60]!r}") from None
+            raise CalibrationError(
+                path, f"line {lineno}: expected 12 numbers (a 3x4 matrix), found {body[:60]!r}"
+            ) from None
         if len(nums) != 12:
-            raise CalibrationError(path, f"line {lineno}: expected 12 numbers (a 3x4 matrix), found {len(nums)}")
+            raise CalibrationError(
+                path, f"line {lineno}: expected 12 numbers (a 3x4 matrix), found {len(nums)}"
+            )
         mat = np.asarray(nums, dtype=np.float64).reshape(3, 4)
         if label is None:
             unlabelled.append(mat)
         else:
             labelled[label] = mat
     if labelled and unlabelled:
-        raise CalibrationError(path, "mixes labelled ('P0: ...') and unlabelled rows; expected one style")
+        raise CalibrationError(
+            path, "mixes labelled ('P0: ...') and unlabelled rows; expected one style"
+        )
     if unlabelled:
         if len(unlabelled) > len(_UNLABELLED_ROWS):
-            raise CalibrationError(path, f"{len(unlabelled)} unlabelled rows; expected at most "
-                                   f"{len(_UNLABELLED_ROWS)} ({', '.join(_UNLABELLED_ROWS)})")
+            raise CalibrationError(
+                path,
+                f"{len(unlabelled)} unlabelled rows; expected at most "
+                f"{len(_UNLABELLED_ROWS)} ({', '.join(_UNLABELLED_ROWS)})",
+            )
         return dict(zip(_UNLABELLED_ROWS, unlabelled, strict=False))
     if not labelled:
-        raise CalibrationError(path, "no projection rows; expected 'P0: fx 0 cx 0 0 fy cy 0 0 0 1 0' rows")
+        raise CalibrationError(
+            path, "no projection rows; expected 'P0: fx 0 cx 0 0 fy cy 0 0 0 1 0' rows"
+        )
     return labelled
 
 
@@ -179,9 +191,13 @@ def _read_numbers(path: Path, per_line: int, what: str) -> np.ndarray:
         try:
             nums = [float(x) for x in line.split()]
         except ValueError:
-            raise CorruptFileError(path, f"line {lineno}: expected {what}, found {line.strip()[:60]!r}") from None
+            raise CorruptFileError(
+                path, f"line {lineno}: expected {what}, found {line.strip()[:60]!r}"
+            ) from None
         if len(nums) != per_line:
-            raise CorruptFileError(path, f"line {lineno}: expected {what} ({per_line} numbers), found {len(nums)}")
+            raise CorruptFileError(
+                path, f"line {lineno}: expected {what} ({per_line} numbers), found {len(nums)}"
+            )
         rows.append(nums)
     return np.asarray(rows, dtype=np.float64).reshape(-1, per_line)
 
@@ -202,8 +218,11 @@ class KittiRecording(Recording):
         super().__init__()
         root = Path(root)
         if not root.is_dir():
-            raise MissingFileError(root, "KITTI sequence folder not found (expected image_0/ or "
-                                   "image_l/, calib.txt and optionally times.txt, poses.txt)")
+            raise MissingFileError(
+                root,
+                "KITTI sequence folder not found (expected image_0/ or "
+                "image_l/, calib.txt and optionally times.txt, poses.txt)",
+            )
         self.root = root
         self.id = rec_id or root.resolve().name
         left_name = self._pick_camera(camera)
@@ -213,7 +232,9 @@ class KittiRecording(Recording):
         left_dir = root / left_name
         self._left = sorted(list_inside(left_dir, root, (".png",), what="image"), key=_frame_key)
         if not self._left:
-            raise MissingFileError(left_dir, "folder is empty: expected 000000.png, 000001.png, ...")
+            raise MissingFileError(
+                left_dir, "folder is empty: expected 000000.png, 000001.png, ..."
+            )
         self._width, self._height = png_size(self._left[0])
         for p in self._left:
             self._check_size(p, png_size(p))
@@ -221,25 +242,42 @@ class KittiRecording(Recording):
         # calibration
         calib_path = root / "calib.txt"
         if not calib_path.is_file():
-            raise MissingFileError(calib_path, "KITTI calib.txt not found (expected rows P0, P1, ...)")
+            raise MissingFileError(
+                calib_path, "KITTI calib.txt not found (expected rows P0, P1, ...)"
+            )
         resolve_inside(calib_path, root, what="calib.txt")
         self._calib_path = calib_path
         rows = parse_kitti_calib(calib_path)
         if p_left not in rows:
-            raise CalibrationError(calib_path, f"no {p_left} row for camera {left_name}; rows found: {sorted(rows)}")
+            raise CalibrationError(
+                calib_path, f"no {p_left} row for camera {left_name}; rows found: {sorted(rows)}"
+            )
         P = rows[p_left]
         if not (P[0, 0] > 0 and P[1, 1] > 0):
-            raise CalibrationError(calib_path, f"{p_left} has fx={P[0, 0]}, fy={P[1, 1]}; expected positive focal lengths")
+            raise CalibrationError(
+                calib_path,
+                f"{p_left} has fx={P[0, 0]}, fy={P[1, 1]}; expected positive focal lengths",
+            )
         bf = None
         if p_right in rows:
             bf = float(P[0, 3] - rows[p_right][0, 3])
             if bf <= 0:
-                log.warning("%s: %s/%s give a non-positive baseline (bf=%g); stereo baseline unknown",
-                            calib_path, p_left, p_right, bf)
+                log.warning(
+                    "%s: %s/%s give a non-positive baseline (bf=%g); stereo baseline unknown",
+                    calib_path,
+                    p_left,
+                    p_right,
+                    bf,
+                )
                 bf = None
         self._camera = CameraModel(
-            fx=float(P[0, 0]), fy=float(P[1, 1]), cx=float(P[0, 2]), cy=float(P[1, 2]),
-            width=self._width, height=self._height, bf=bf,
+            fx=float(P[0, 0]),
+            fy=float(P[1, 1]),
+            cx=float(P[0, 2]),
+            cy=float(P[1, 2]),
+            width=self._width,
+            height=self._height,
+            bf=bf,
         )
         # Offset of this camera from camera 0 in metres (camera-0 coordinates), from P.
         self._cam_offset = np.linalg.solve(self._camera.K, P[:, 3])
@@ -252,11 +290,14 @@ class KittiRecording(Recording):
             if right:
                 if [p.name for p in right] != [p.name for p in self._left]:
                     raise CorruptFileError(
-                        right_dir, f"{len(right)} images whose names do not match the {len(self._left)} "
-                        f"images of {left_dir}; expected one right image per left image"
+                        right_dir,
+                        f"{len(right)} images whose names do not match the {len(self._left)} "
+                        f"images of {left_dir}; expected one right image per left image",
                     )
                 if p_right not in rows:
-                    log.warning("%s: no %s row; right camera %s ignored", calib_path, p_right, right_dir)
+                    log.warning(
+                        "%s: no %s row; right camera %s ignored", calib_path, p_right, right_dir
+                    )
                 else:
                     for p in right:
                         self._check_size(p, png_size(p))
@@ -271,8 +312,11 @@ class KittiRecording(Recording):
             self._times_path = times_path
             t_s = _read_numbers(times_path, 1, "one timestamp in seconds")[:, 0]
             if t_s.size != n:
-                raise TimestampError(times_path, f"{t_s.size} timestamps but {n} images in {left_dir}; "
-                                     "expected one timestamp per image")
+                raise TimestampError(
+                    times_path,
+                    f"{t_s.size} timestamps but {n} images in {left_dir}; "
+                    "expected one timestamp per image",
+                )
             t_ns = np.round(t_s * 1e9).astype(np.int64)
         else:
             msg = f"no times.txt in {root}; assuming {KITTI_FPS:g} Hz"
@@ -289,8 +333,11 @@ class KittiRecording(Recording):
             self._poses_path = poses_path
             poses = _read_numbers(poses_path, 12, "a 3x4 pose").reshape(-1, 3, 4)
             if poses.shape[0] != n:
-                raise CorruptFileError(poses_path, f"{poses.shape[0]} poses but {n} images in {left_dir}; "
-                                       "expected one pose per image")
+                raise CorruptFileError(
+                    poses_path,
+                    f"{poses.shape[0]} poses but {n} images in {left_dir}; "
+                    "expected one pose per image",
+                )
             if np.any(self._cam_offset != 0):
                 # T_w_cam = T_w_cam0 @ [I | -offset]  (rectified cameras share rotation)
                 poses = poses.copy()
@@ -305,13 +352,24 @@ class KittiRecording(Recording):
             if self._poses is not None:
                 self._poses = self._poses[keep]
         self._t_ns = t_ns[keep]
-        log.info("kitti %s: %d frames %dx%d from %s%s%s", self.id, len(self._left), self._width,
-                 self._height, left_name, ", stereo" if self._right else "", ", poses" if self._poses is not None else "")
+        log.info(
+            "kitti %s: %d frames %dx%d from %s%s%s",
+            self.id,
+            len(self._left),
+            self._width,
+            self._height,
+            left_name,
+            ", stereo" if self._right else "",
+            ", poses" if self._poses is not None else "",
+        )
 
     def _pick_camera(self, camera: str) -> str:
         if camera != "auto":
             if camera not in CAMERAS:
-                raise SourceError(self.root, f"camera '{camera}' unknown; expected auto or one of {', '.join(CAMERAS)}")
+                raise SourceError(
+                    self.root,
+                    f"camera '{camera}' unknown; expected auto or one of {', '.join(CAMERAS)}",
+                )
             if not (self.root / camera).is_dir():
                 raise MissingFileError(self.root / camera, "camera folder not found")
             return camera
@@ -319,13 +377,19 @@ class KittiRecording(Recording):
             d = self.root / name
             if d.is_dir() and any(p.suffix == ".png" for p in d.iterdir()):
                 return name
-        raise MissingFileError(self.root, f"no camera folder with PNG images; expected one of "
-                               f"{', '.join(n + '/' for n in CAMERAS)}")
+        raise MissingFileError(
+            self.root,
+            f"no camera folder with PNG images; expected one of "
+            f"{', '.join(n + '/' for n in CAMERAS)}",
+        )
 
     def _check_size(self, path: Path, size: tuple[int, int]) -> None:
         if size != (self._width, self._height):
-            raise FrameSizeError(path, f"frame is {size[0]}x{size[1]}; expected {self._width}x{self._height} "
-                                 f"like {self._left[0].name}")
+            raise FrameSizeError(
+                path,
+                f"frame is {size[0]}x{size[1]}; expected {self._width}x{self._height} "
+                f"like {self._left[0].name}",
+            )
 
     # --- Recording interface ------------------------------------------------------------
     def __len__(self) -> int:

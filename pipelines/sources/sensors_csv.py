@@ -86,6 +86,7 @@ class SensorTable:
     imu: ImuStream | None
     speed: SpeedStream | None
     rows: int  # data rows kept (after dropping duplicates and unreadable rows)
+    t0_ns: int  # timestamp of the first kept row, ns (CSV clock)
     columns: dict[str, str]  # logical name -> CSV header actually found
     report: ReadReport = field(default_factory=ReadReport)
 
@@ -97,12 +98,19 @@ class SensorTable:
 
         return SensorTable(
             path=self.path,
-            gps=None if self.gps is None else GpsStream(
+            gps=None
+            if self.gps is None
+            else GpsStream(
                 sh(self.gps.t_ns), self.gps.lat, self.gps.lon, self.gps.alt, self.gps.accuracy
             ),
-            imu=None if self.imu is None else ImuStream(sh(self.imu.t_ns), self.imu.gyro, self.imu.accel),
-            speed=None if self.speed is None else SpeedStream(sh(self.speed.t_ns), self.speed.speed),
+            imu=None
+            if self.imu is None
+            else ImuStream(sh(self.imu.t_ns), self.imu.gyro, self.imu.accel),
+            speed=None
+            if self.speed is None
+            else SpeedStream(sh(self.speed.t_ns), self.speed.speed),
             rows=self.rows,
+            t0_ns=self.t0_ns + int(offset_ns),
             columns=dict(self.columns),
             report=self.report,
         )
@@ -110,7 +118,9 @@ class SensorTable:
     @property
     def first_timestamp_ns(self) -> int | None:
         """Earliest timestamp of any stream (ns, CSV clock), None when all are absent."""
-        firsts = [int(s.t_ns[0]) for s in (self.gps, self.imu, self.speed) if s is not None and len(s)]
+        firsts = [
+            int(s.t_ns[0]) for s in (self.gps, self.imu, self.speed) if s is not None and len(s)
+        ]
         return min(firsts) if firsts else None
 
 
@@ -176,12 +186,15 @@ def read_sensor_csv(
     if not path.is_file():
         raise MissingFileError(path, "sensor CSV not found")
     if time_unit not in TIME_UNITS:
-        raise SourceError(path, f"time_unit '{time_unit}' unknown; expected one of {sorted(TIME_UNITS)}")
+        raise SourceError(
+            path, f"time_unit '{time_unit}' unknown; expected one of {sorted(TIME_UNITS)}"
+        )
     mapping = dict(DEFAULT_COLUMNS)
     for k, v in (columns or {}).items():
         if k not in DEFAULT_COLUMNS:
             raise SourceError(
-                path, f"unknown logical column '{k}' in the column mapping; known: {', '.join(DEFAULT_COLUMNS)}"
+                path,
+                f"unknown logical column '{k}' in the column mapping; known: {', '.join(DEFAULT_COLUMNS)}",
             )
         mapping[k] = str(v)
 
@@ -190,16 +203,20 @@ def read_sensor_csv(
         with path.open("r", encoding="utf-8-sig", newline="") as f:
             header_line = f.readline()
             if not header_line.strip():
-                raise CorruptFileError(path, "empty sensor CSV: expected a header line with a "
-                                       f"'{mapping['timestamp']}' column")
+                raise CorruptFileError(
+                    path,
+                    "empty sensor CSV: expected a header line with a "
+                    f"'{mapping['timestamp']}' column",
+                )
             delim = _sniff_delimiter(header_line)
             header = [h.strip() for h in next(csv.reader([header_line], delimiter=delim))]
             index = {name: i for i, name in enumerate(header)}
             ts_col = mapping["timestamp"]
             if ts_col not in index:
                 raise CorruptFileError(
-                    path, f"no timestamp column '{ts_col}' (columns found: {', '.join(header)}); "
-                    "map yours with columns={'timestamp': 'YourName'}"
+                    path,
+                    f"no timestamp column '{ts_col}' (columns found: {', '.join(header)}); "
+                    "map yours with columns={'timestamp': 'YourName'}",
                 )
             found = {k: v for k, v in mapping.items() if v in index}
             wanted = [k for k in DEFAULT_COLUMNS if k in found and k != "timestamp"]
@@ -209,7 +226,11 @@ def read_sensor_csv(
             for lineno, row in enumerate(csv.reader(f, delimiter=delim), start=2):
                 if not row or all(not c.strip() for c in row):
                     continue
-                t = _timestamp_ns(row[index[ts_col]], TIME_UNITS[time_unit]) if index[ts_col] < len(row) else None
+                t = (
+                    _timestamp_ns(row[index[ts_col]], TIME_UNITS[time_unit])
+                    if index[ts_col] < len(row)
+                    else None
+                )
                 if t is None:
                     unreadable += 1
                     log.debug("%s: line %d: unreadable timestamp, row dropped", path, lineno)
@@ -238,11 +259,23 @@ def read_sensor_csv(
         ok = np.isfinite(arr["speed"])
         speed = SpeedStream(t_ns=t[ok], speed=arr["speed"][ok]) if ok.any() else None
     log.info(
-        "%s: %d rows; gps %s, imu %s, speed %s", path, t.size,
-        "absent" if gps is None else len(gps), "absent" if imu is None else len(imu),
+        "%s: %d rows; gps %s, imu %s, speed %s",
+        path,
+        t.size,
+        "absent" if gps is None else len(gps),
+        "absent" if imu is None else len(imu),
         "absent" if speed is None else len(speed),
     )
-    return SensorTable(path=path, gps=gps, imu=imu, speed=speed, rows=int(t.size), columns=found, report=report)
+    return SensorTable(
+        path=path,
+        gps=gps,
+        imu=imu,
+        speed=speed,
+        rows=int(t.size),
+        t0_ns=int(t[0]),
+        columns=found,
+        report=report,
+    )
 
 
 def _all_finite(arr: dict[str, np.ndarray], keys: Iterable[str], n: int) -> np.ndarray:
@@ -271,14 +304,18 @@ def _gps(path: Path, t: np.ndarray, arr: dict[str, np.ndarray]) -> GpsStream | N
     )
 
 
-def _imu(path: Path, t: np.ndarray, arr: dict[str, np.ndarray], report: ReadReport) -> ImuStream | None:
+def _imu(
+    path: Path, t: np.ndarray, arr: dict[str, np.ndarray], report: ReadReport
+) -> ImuStream | None:
     has_g = all(k in arr for k in _GYRO)
     has_a = all(k in arr for k in _ACCEL)
     partial = [k for k in _GYRO + _ACCEL if k in arr]
     if not has_g and not has_a:
         if partial:
             report.notes.append(f"{path.name}: incomplete IMU columns {partial}; IMU stream absent")
-            log.warning("%s: incomplete IMU columns %s (need x, y and z); IMU stream absent", path, partial)
+            log.warning(
+                "%s: incomplete IMU columns %s (need x, y and z); IMU stream absent", path, partial
+            )
         return None
     present = (_GYRO if has_g else ()) + (_ACCEL if has_a else ())
     ok = _all_finite(arr, present, t.size)

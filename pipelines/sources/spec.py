@@ -31,7 +31,6 @@ import re
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 from urllib.parse import unquote
 
 from pipelines.errors import SourceError, SpecError
@@ -81,7 +80,8 @@ _COLUMN_KINDS = ("bdd", "video")
 
 _KIND_RE = re.compile(r"^([A-Za-z][A-Za-z0-9_]*):(.*)$", re.S)
 _KEY_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_.]*$")
-_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
+# Ids become file and folder names: no path separators or control characters, not "." / "..".
+_ID_BAD = re.compile(r"[/\\\x00-\x1f\x7f]")
 _TRUE = ("1", "true", "yes", "on")
 _FALSE = ("0", "false", "no", "off")
 
@@ -140,19 +140,27 @@ def _check_value(text: str, kind: str, key: str, value: str) -> None:
     schema = _PARAMS[kind]
     if key.startswith("col."):
         if kind not in _COLUMN_KINDS:
-            raise _fail(text, f"'{key}': column mappings (col.NAME=HEADER) apply to "
-                        f"{' and '.join(_COLUMN_KINDS)} only")
+            raise _fail(
+                text,
+                f"'{key}': column mappings (col.NAME=HEADER) apply to "
+                f"{' and '.join(_COLUMN_KINDS)} only",
+            )
         from pipelines.sources.sensors_csv import DEFAULT_COLUMNS
 
         logical = key[4:]
         if logical not in DEFAULT_COLUMNS:
-            raise _fail(text, f"'{key}': unknown logical column '{logical}' "
-                        f"(known: {', '.join(DEFAULT_COLUMNS)})")
+            raise _fail(
+                text,
+                f"'{key}': unknown logical column '{logical}' "
+                f"(known: {', '.join(DEFAULT_COLUMNS)})",
+            )
         return
     if schema is None:
         return
     if key not in schema:
-        accepted = ", ".join(sorted(schema) + ["id"] + (["col.NAME"] if kind in _COLUMN_KINDS else []))
+        accepted = ", ".join(
+            sorted(schema) + ["id"] + (["col.NAME"] if kind in _COLUMN_KINDS else [])
+        )
         raise _fail(text, f"unknown parameter '{key}' for {kind} (accepted: {accepted})")
     typ = schema[key]
     if typ in ("positive", "float"):
@@ -176,8 +184,10 @@ def parse_spec(text: str) -> RecordingSpec:
         raise _fail(text, "expected 'kind:' in front")
     kind, rest = m.group(1).lower(), m.group(2)
     if kind not in SOURCES:
-        raise SpecError(f"unknown recording kind '{kind}' in {text!r}; known kinds: "
-                        f"{', '.join(sorted(SOURCES))}; {_FORMS_TEXT}")
+        raise SpecError(
+            f"unknown recording kind '{kind}' in {text!r}; known kinds: "
+            f"{', '.join(sorted(SOURCES))}; {_FORMS_TEXT}"
+        )
     if kind == "synthetic":
         if rest.startswith("?"):
             query, seps = rest[1:], "&"
@@ -208,8 +218,12 @@ def parse_spec(text: str) -> RecordingSpec:
         if k in params or (k == "id" and rec_id is not None):
             raise _fail(text, f"parameter '{k}' given twice")
         if k == "id":
-            if not _ID_RE.match(v):
-                raise _fail(text, f"id '{v}' must be letters, digits, '.', '_' or '-'")
+            if _ID_BAD.search(v) or v in (".", "..") or len(v) > 200:
+                raise _fail(
+                    text,
+                    f"id '{v}' must be a file name: no '/', '\\' or control "
+                    "characters, not '.' or '..', at most 200 characters",
+                )
             rec_id = v
             continue
         _check_value(text, kind, k, v)
@@ -236,12 +250,17 @@ def resolve_inside(path: Path | str, root: Path | str, what: str = "file") -> Pa
     path, root = Path(path), Path(root)
     real, root_real = path.resolve(), root.resolve()
     if not _is_inside(real, root_real):
-        raise SourceError(path, f"{what} resolves to {real}, outside the recording folder "
-                          f"{root_real}; copy it into the folder instead of linking to it")
+        raise SourceError(
+            path,
+            f"{what} resolves to {real}, outside the recording folder "
+            f"{root_real}; copy it into the folder instead of linking to it",
+        )
     return real
 
 
-def list_inside(folder: Path, root: Path, suffixes: tuple[str, ...], what: str = "file") -> list[Path]:
+def list_inside(
+    folder: Path, root: Path, suffixes: tuple[str, ...], what: str = "file"
+) -> list[Path]:
     """Files in ``folder`` whose name ends with one of ``suffixes``, sorted by name.
 
     ``folder`` itself and every symlinked entry must resolve inside ``root``
@@ -268,7 +287,9 @@ def _param_path(spec: RecordingSpec, key: str, folder: Path) -> Path | None:
         return None
     p = Path(value).expanduser()
     if p.is_absolute():
-        log.info("spec %s: parameter %s=%s is an absolute path, used as given", spec.kind, key, value)
+        log.info(
+            "spec %s: parameter %s=%s is an absolute path, used as given", spec.kind, key, value
+        )
         return p
     real, root_real = (folder / p).resolve(), folder.resolve()
     if not _is_inside(real, root_real):
@@ -280,26 +301,16 @@ def _param_path(spec: RecordingSpec, key: str, folder: Path) -> Path | None:
     return real
 
 
-def _synthetic_value(v: str) -> Any:
-    """Spec values for the synthetic world: ints, floats and booleans parsed, else the string."""
-    low = v.lower()
-    if low in ("true", "false"):
-        return low == "true"
-    for conv in (int, float):
-        try:
-            return conv(v)
-        except ValueError:
-            pass
-    return v
-
-
 def _columns(spec: RecordingSpec) -> dict[str, str] | None:
     cols = {k[4:]: v for k, v in spec.params if k.startswith("col.")}
     return cols or None
 
 
 def open_recording(
-    spec: RecordingSpec | str, *, base_dir: Path | str | None = None, cache_dir: Path | str | None = None
+    spec: RecordingSpec | str,
+    *,
+    base_dir: Path | str | None = None,
+    cache_dir: Path | str | None = None,
 ):
     """Open the recording a spec names.
 
@@ -323,8 +334,10 @@ def open_recording(
         # The same validation as for text; a spec that does not survive it (a path on a
         # synthetic spec, a bad id) is refused rather than silently changed.
         if parse_spec(spec.to_text()) != spec:
-            raise SpecError(f"inconsistent RecordingSpec {spec!r}: it reads back as "
-                            f"{parse_spec(spec.to_text())!r}; {_FORMS_TEXT}")
+            raise SpecError(
+                f"inconsistent RecordingSpec {spec!r}: it reads back as "
+                f"{parse_spec(spec.to_text())!r}; {_FORMS_TEXT}"
+            )
     else:
         raise SpecError(f"expected a RecordingSpec or spec text, got {type(spec).__name__}")
     base = Path(base_dir) if base_dir is not None else Path.cwd()
@@ -360,17 +373,25 @@ def open_recording(
         from pipelines.sources.cityscapes import CityscapesRecording
 
         return CityscapesRecording(
-            path, split=spec.get("split"), city=spec.get("city"), rec_id=spec.id,
+            path,
+            split=spec.get("split"),
+            city=spec.get("city"),
+            rec_id=spec.id,
             label_set=spec.get("labels", "auto"),
         )
     if spec.kind == "bdd":
         from pipelines.sources.bdd import BddRecording
 
-        return BddRecording(path, calib=_param_path(spec, "calib", path), columns=_columns(spec), rec_id=spec.id)
+        return BddRecording(
+            path, calib=_param_path(spec, "calib", path), columns=_columns(spec), rec_id=spec.id
+        )
     if spec.kind == "synthetic":
         from pipelines.sources.synthetic import open_synthetic
 
         cache = Path(cache_dir) if cache_dir is not None else base / ".d3nav_cache"
-        params = {k: _synthetic_value(v) for k, v in spec.params}
-        return open_synthetic(params, cache, rec_id=spec.id)
-    raise SpecError(f"unknown recording kind '{spec.kind}'; known kinds: {', '.join(sorted(SOURCES))}")
+        # Values stay strings: WorldConfig.from_params coerces and validates them (the
+        # registry builds its identity from the same dict).
+        return open_synthetic(dict(spec.params), cache, rec_id=spec.id)
+    raise SpecError(
+        f"unknown recording kind '{spec.kind}'; known kinds: {', '.join(sorted(SOURCES))}"
+    )

@@ -1,0 +1,500 @@
+"""Monocular visual odometry on KLT tracks, with a gtsam sliding-window bundle adjustment.
+
+Pipeline per frame (``MonoVO.process``), on undistorted track points:
+
+1. **Initialise** from the first frame pair with enough parallax: 5-point essential
+   matrix with RANSAC (OpenCV, seeded by the caller through ``cv2.setRNGSeed``),
+   ``recoverPose``, triangulation of the inlier tracks.
+2. **Track**: PnP with RANSAC on the 2-D positions of tracked landmarks, starting from
+   a constant-velocity guess, refined by Levenberg-Marquardt on the inliers.
+3. **Keyframes** when the median track displacement since the last keyframe exceeds
+   ``kf_parallax_px`` (or too few landmarks remain): new landmarks are triangulated
+   between the oldest window keyframe that saw the track and the new one (minimum
+   triangulation angle), then the last ``window`` keyframes and their landmarks are
+   optimised jointly in gtsam (``GenericProjectionFactorCal3_S2`` with a Huber
+   robust model; the two oldest window poses are held by tight priors, which fixes the
+   gauge and the scale), so poses are not chained frame to frame.
+4. **Stationary** frames (median flow below ``stationary_px``) keep the previous pose;
+   frames with too few features or a failed PnP are flagged and the map is
+   re-initialised, its scale carried over from the recent step length.
+
+Outputs (``VOResult``): per frame the final (windowed) camera-to-world pose, the
+**causal** pose (what was known at that frame, data up to it only), a quality flag, the
+number of tracked and inlier points; the landmarks in world coordinates. Poses are up
+to one global scale (the first initialisation baseline is 1).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from autolabel.geometry import inv
+
+log = logging.getLogger(__name__)
+
+# Per-frame quality flags.
+OK = 0
+INIT = 1  # before the first initialisation: pose provisional (held)
+STATIONARY = 2  # no parallax: previous pose kept
+REINIT = 3  # first frame of a re-initialised map
+LOST = 4  # no pose could be estimated: previous pose held
+NO_FEATURES = 5  # (almost) no trackable texture
+FLAG_NAMES = {OK: "ok", INIT: "init", STATIONARY: "stationary", REINIT: "reinit", LOST: "lost",
+              NO_FEATURES: "no_features"}
+VALID_FLAGS = (OK, STATIONARY, REINIT)
+
+
+@dataclass(frozen=True)
+class VOConfig:
+    # RANSAC threshold (pixels) and confidence of the essential matrix and PnP.
+    ransac_px: float = 1.0
+    ransac_confidence: float = 0.999
+    pnp_px: float = 2.0
+    # Median track displacement (pixels, at 1000 px focal length) that makes a keyframe.
+    kf_parallax_px: float = 12.0
+    # Median displacement needed to initialise a map (a longer first baseline).
+    init_parallax_px: float = 40.0
+    # Also a keyframe when fewer than this fraction of the landmarks remain tracked.
+    kf_min_tracked: float = 0.5
+    # Median flow below this (pixels at 1000 px focal length) = the camera did not move.
+    stationary_px: float = 0.25
+    # Minimum features to do anything, inliers to accept an initialisation / a PnP pose.
+    min_features: int = 30
+    min_init_inliers: int = 60
+    min_pnp_inliers: int = 25
+    # Minimum triangulation angle (degrees) and max reprojection error (pixels) of landmarks.
+    min_tri_angle_deg: float = 0.6
+    max_reproj_px: float = 2.0
+    # Sliding window: keyframes optimised jointly; landmarks per optimisation.
+    window: int = 6
+    max_ba_landmarks: int = 200
+    ba_iterations: int = 4
+    pixel_sigma: float = 1.0
+    huber_k: float = 1.345
+    # Final smoothing: one batch bundle adjustment over all keyframes of each map
+    # (the causal estimate never sees it).
+    final_ba: bool = True
+    final_ba_iterations: int = 10
+    final_max_landmarks: int = 4000
+
+
+@dataclass
+class VOResult:
+    poses: np.ndarray  # (N, 4, 4) final windowed camera-to-world, up to scale
+    causal: np.ndarray  # (N, 4, 4) causal estimate
+    flags: np.ndarray  # (N,) int8 quality flags
+    n_tracked: np.ndarray  # (N,) int32 tracked landmarks
+    n_inliers: np.ndarray  # (N,) int32 PnP / BA inliers
+    keyframe: np.ndarray  # (N,) bool
+    landmark_ids: np.ndarray  # (M,) int64 (= track ids)
+    landmarks: np.ndarray  # (M, 3) float64 world coordinates
+    counts: dict = field(default_factory=dict)
+
+    @property
+    def valid(self) -> np.ndarray:
+        return np.isin(self.flags, VALID_FLAGS)
+
+
+class MonoVO:
+    """Stateful monocular VO: call :meth:`process` for frames 0..N-1, then :meth:`finish`."""
+
+    def __init__(self, K: np.ndarray, dist: np.ndarray | None = None, cfg: VOConfig = VOConfig()):
+        self.K = np.asarray(K, np.float64)
+        self.dist = None if dist is None or not np.any(np.asarray(dist)) else np.asarray(dist, np.float64)
+        self.cfg = cfg
+        self.f = float(self.K[0, 0])
+        self.px_scale = self.f / 1000.0  # thresholds are given at 1000 px focal length
+        self.frames: list[dict] = []  # per frame: flag, causal, n_tracked, n_inliers
+        self.obs: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # frame -> (ids, pts)
+        self.poses: dict[int, np.ndarray] = {}  # current best c2w of keyframes / init frames
+        self.rel: dict[int, tuple[int, np.ndarray]] = {}  # non-keyframe -> (kf, T_kf^-1 T_f)
+        self.kfs: list[int] = []  # all keyframes, in order
+        self.kf_obs: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # keyframe -> (ids, pts)
+        self.segments: list[list[int]] = []  # keyframes of each map (split at re-initialisations)
+        self.landmarks: dict[int, np.ndarray] = {}
+        self.all_landmarks: dict[int, np.ndarray] = {}  # every landmark ever made (for the final BA)
+        self.initialised = False
+        self.ref: int | None = None  # reference frame while initialising
+        self.ref_pose = np.eye(4)
+        self.reinit_pending = False
+        self.last_pose = np.eye(4)
+        self.velocity = np.eye(4)  # T_{k-1}^-1 T_k of the last step
+        self.steps: list[float] = []  # recent step lengths (map units)
+        self.counts = {"initialisations": 0, "lost": 0, "keyframes": 0, "ba_runs": 0}
+
+    # ------------------------------------------------------------------ helpers
+    def _undistort(self, pts: np.ndarray) -> np.ndarray:
+        if self.dist is None or len(pts) == 0:
+            return pts.astype(np.float64)
+        return cv2.undistortPoints(pts.reshape(-1, 1, 2).astype(np.float64), self.K, self.dist,
+                                   P=self.K).reshape(-1, 2)
+
+    def _project(self, T_c2w: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        Tcw = inv(T_c2w)
+        Xc = X @ Tcw[:3, :3].T + Tcw[:3, 3]
+        z = Xc[:, 2]
+        uv = (Xc[:, :2] / np.maximum(z, 1e-9)[:, None]) * [self.K[0, 0], self.K[1, 1]] + [self.K[0, 2], self.K[1, 2]]
+        return uv, z
+
+    @staticmethod
+    def _common(a_ids, a_pts, b_ids, b_pts):
+        _, ia, ib = np.intersect1d(a_ids, b_ids, assume_unique=True, return_indices=True)
+        return a_ids[ia], a_pts[ia], b_pts[ib]
+
+    def _median_flow(self, k0: int, ids: np.ndarray, pts: np.ndarray) -> tuple[float, int]:
+        if k0 not in self.obs:
+            return 0.0, 0
+        i0, p0 = self.obs[k0]
+        _, a, b = self._common(i0, p0, ids, pts)
+        if len(a) == 0:
+            return 0.0, 0
+        return float(np.median(np.linalg.norm(a - b, axis=1))) / self.px_scale, len(a)
+
+    def _record(self, k: int, flag: int, pose: np.ndarray, n_tracked: int = 0, n_inliers: int = 0):
+        self.frames.append({"flag": flag, "causal": pose.copy(), "n_tracked": n_tracked, "n_inliers": n_inliers})
+        if len(self.frames) >= 2 and flag in VALID_FLAGS:
+            step = float(np.linalg.norm(pose[:3, 3] - self.last_pose[:3, 3]))
+            if flag != STATIONARY:
+                self.steps = (self.steps + [step])[-20:]
+            self.velocity = inv(self.last_pose) @ pose
+        self.last_pose = pose.copy()
+
+    def _triangulate(self, T1: np.ndarray, T2: np.ndarray, p1: np.ndarray, p2: np.ndarray):
+        """Triangulate pixel correspondences seen from c2w poses T1, T2; returns (X (M,3), ok (M,))."""
+        P1 = self.K @ inv(T1)[:3]
+        P2 = self.K @ inv(T2)[:3]
+        Xh = cv2.triangulatePoints(P1, P2, p1.T.astype(np.float64), p2.T.astype(np.float64))
+        X = (Xh[:3] / np.where(np.abs(Xh[3]) < 1e-12, 1e-12, Xh[3])).T
+        uv1, z1 = self._project(T1, X)
+        uv2, z2 = self._project(T2, X)
+        e = np.maximum(np.linalg.norm(uv1 - p1, axis=1), np.linalg.norm(uv2 - p2, axis=1))
+        r1 = X - T1[:3, 3]
+        r2 = X - T2[:3, 3]
+        cosang = np.sum(r1 * r2, 1) / np.maximum(np.linalg.norm(r1, axis=1) * np.linalg.norm(r2, axis=1), 1e-12)
+        ang = np.degrees(np.arccos(np.clip(cosang, -1, 1)))
+        ok = (z1 > 0) & (z2 > 0) & (e < self.cfg.max_reproj_px) & (ang > self.cfg.min_tri_angle_deg)
+        ok &= np.isfinite(X).all(1)
+        return X, ok
+
+    # ------------------------------------------------------------------ main entry
+    def process(self, k: int, ids: np.ndarray, pts: np.ndarray) -> int:
+        """Frame ``k`` (consecutive from 0) with track ``ids`` (M,) and pixel ``pts`` (M, 2); returns its flag."""
+        if k != len(self.frames):
+            raise ValueError(f"frames must be processed in order: got {k}, expected {len(self.frames)}")
+        pts = self._undistort(np.asarray(pts))
+        ids = np.asarray(ids, np.int64)
+        self.obs[k] = (ids, pts)
+        cfg = self.cfg
+        if len(ids) < cfg.min_features:
+            self._record(k, NO_FEATURES, self.last_pose, len(ids))
+            if self.initialised:
+                self._reset(k)
+            else:
+                self.ref = None
+            self._prune(k)
+            return NO_FEATURES
+        if not self.initialised:
+            flag = self._try_init(k, ids, pts)
+        else:
+            flag = self._track(k, ids, pts)
+        self._prune(k)
+        return flag
+
+    def _reset(self, k: int) -> None:
+        """Tracking lost: start a new map from the next good frame, keeping the pose and scale."""
+        self.all_landmarks.update(self.landmarks)
+        self.initialised = False
+        self.reinit_pending = True
+        self.ref = None
+        self.ref_pose = self.last_pose.copy()
+        self.landmarks = {}
+        self.counts["lost"] += 1
+
+    def _try_init(self, k: int, ids, pts) -> int:
+        cfg = self.cfg
+        held = self.ref_pose if self.reinit_pending else self.last_pose
+        if self.ref is None:
+            self.ref = k
+            self.ref_pose = held.copy()
+            self.poses[k] = self.ref_pose.copy()
+            self._record(k, INIT if not self.reinit_pending else LOST, self.ref_pose, len(ids))
+            return self.frames[-1]["flag"]
+        flow, n_common = self._median_flow(self.ref, ids, pts)
+        if n_common < cfg.min_init_inliers:
+            # the reference is too old: start over from this frame
+            self.ref = k
+            self.ref_pose = held.copy()
+            self.poses[k] = self.ref_pose.copy()
+            self._record(k, INIT if not self.reinit_pending else LOST, self.ref_pose, len(ids))
+            return self.frames[-1]["flag"]
+        if flow < cfg.init_parallax_px:
+            flag = STATIONARY if flow < cfg.stationary_px and self.reinit_pending is False and self.counts["initialisations"] else (
+                INIT if not self.reinit_pending else LOST)
+            self._record(k, flag, self.ref_pose, n_common)
+            return flag
+        i0, p0 = self.obs[self.ref]
+        cid, a, b = self._common(i0, p0, ids, pts)
+        E, mask = cv2.findEssentialMat(a, b, self.K, method=cv2.RANSAC, prob=cfg.ransac_confidence,
+                                       threshold=cfg.ransac_px)
+        if E is None or E.shape != (3, 3):
+            self._record(k, INIT if not self.reinit_pending else LOST, self.ref_pose, n_common)
+            return self.frames[-1]["flag"]
+        n_in, R, t, mask2 = cv2.recoverPose(E, a, b, self.K, mask=mask)
+        inl = mask2.ravel() > 0
+        if n_in < cfg.min_init_inliers:
+            self._record(k, INIT if not self.reinit_pending else LOST, self.ref_pose, n_common)
+            return self.frames[-1]["flag"]
+        scale = 1.0
+        if self.reinit_pending and self.steps:
+            scale = float(np.median(self.steps)) * (k - self.ref)
+        T_k_ref = np.eye(4)
+        T_k_ref[:3, :3] = R
+        T_k_ref[:3, 3] = t.ravel() * scale
+        T_ref = self.ref_pose
+        T_k = T_ref @ inv(T_k_ref)
+        X, ok = self._triangulate(T_ref, T_k, a[inl], b[inl])
+        if ok.sum() < cfg.min_init_inliers // 2:
+            self._record(k, INIT if not self.reinit_pending else LOST, self.ref_pose, n_common)
+            return self.frames[-1]["flag"]
+        for lid, x in zip(cid[inl][ok], X[ok], strict=True):
+            self.landmarks[int(lid)] = x
+        ref = self.ref
+        self.poses[ref] = T_ref
+        self.poses[k] = T_k
+        new_kfs = [ref, k] if (not self.kfs or self.kfs[-1] != ref) else [k]
+        self.kfs += new_kfs
+        self.segments.append([ref, k])
+        for f in (ref, k):
+            self.kf_obs[f] = self.obs[f]
+        # frames between the reference and k: pose by PnP on the new map (final only;
+        # their causal pose stays what was known then)
+        for f in range(ref + 1, k):
+            Tf = self._pnp(f, *self.obs[f], guess=T_ref)[0] if f in self.obs else None
+            self.rel[f] = (ref, inv(T_ref) @ (Tf if Tf is not None else T_ref))
+        self.initialised = True
+        self.counts["initialisations"] += 1
+        flag = REINIT if self.reinit_pending else OK
+        self.reinit_pending = False
+        self.ref = None
+        self._record(k, flag, T_k, len(cid), int(ok.sum()))
+        self.counts["keyframes"] = len(self.kfs)
+        return flag
+
+    def _pnp(self, k: int, ids, pts, guess: np.ndarray):
+        """PnP of frame k on the map; returns (c2w pose or None, inlier ids, n tracked)."""
+        cfg = self.cfg
+        have = np.array([int(i) in self.landmarks for i in ids], bool)
+        if have.sum() < cfg.min_pnp_inliers:
+            return None, np.zeros(0, np.int64), int(have.sum())
+        obj = np.array([self.landmarks[int(i)] for i in ids[have]], np.float64)
+        img = pts[have].astype(np.float64)
+        Tcw = inv(guess)
+        rvec0, _ = cv2.Rodrigues(Tcw[:3, :3])
+        tvec0 = Tcw[:3, 3].reshape(3, 1).copy()
+        ok, rvec, tvec, inliers = cv2.solvePnPRansac(
+            obj, img, self.K, None, rvec0.copy(), tvec0, useExtrinsicGuess=True, iterationsCount=100,
+            reprojectionError=cfg.pnp_px, confidence=cfg.ransac_confidence, flags=cv2.SOLVEPNP_ITERATIVE)
+        if not ok or inliers is None or len(inliers) < cfg.min_pnp_inliers:
+            return None, np.zeros(0, np.int64), int(have.sum())
+        inl = inliers.ravel()
+        rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], self.K, None, rvec, tvec)
+        R, _ = cv2.Rodrigues(rvec)
+        T = np.eye(4)
+        T[:3, :3] = R
+        T[:3, 3] = tvec.ravel()
+        return inv(T), ids[have][inl], int(have.sum())
+
+    def _track(self, k: int, ids, pts) -> int:
+        cfg = self.cfg
+        last_kf = self.kfs[-1]
+        prev_flow, _ = self._median_flow(k - 1, ids, pts)
+        kf_flow, _ = self._median_flow(last_kf, ids, pts)
+        if prev_flow < cfg.stationary_px and kf_flow < cfg.kf_parallax_px:
+            self.rel[k] = (last_kf, inv(self.poses[last_kf]) @ self.last_pose)
+            self._record(k, STATIONARY, self.last_pose, len(ids))
+            return STATIONARY
+        guess = self.last_pose @ self.velocity
+        T, inl_ids, n_tracked = self._pnp(k, ids, pts, guess)
+        if T is None:
+            log.debug("frame %d: PnP failed with %d tracked landmarks; re-initialising", k, n_tracked)
+            self._record(k, LOST, self.last_pose, n_tracked)
+            self._reset(k)
+            return LOST
+        n_kf_tracked = sum(1 for i in self.obs[last_kf][0] if int(i) in self.landmarks)
+        make_kf = kf_flow >= cfg.kf_parallax_px or n_tracked < cfg.kf_min_tracked * max(n_kf_tracked, 1)
+        if make_kf:
+            self.poses[k] = T
+            self.kfs.append(k)
+            self.segments[-1].append(k)
+            self.kf_obs[k] = self.obs[k]
+            self._add_landmarks(k)
+            self._bundle_adjust()
+            T = self.poses[k]
+            self.counts["keyframes"] = len(self.kfs)
+        else:
+            self.rel[k] = (last_kf, inv(self.poses[last_kf]) @ T)
+        self._record(k, OK, T, n_tracked, len(inl_ids))
+        return OK
+
+    def _window(self) -> list[int]:
+        return self.segments[-1][-self.cfg.window:] if self.segments else []
+
+    def _add_landmarks(self, k: int) -> None:
+        ids, pts = self.obs[k]
+        new = np.array([int(i) not in self.landmarks for i in ids], bool)
+        if not new.any():
+            return
+        todo_ids, todo_pts = ids[new], pts[new]
+        done = np.zeros(len(todo_ids), bool)
+        for kf in self._window()[:-1]:  # oldest first: the widest baseline
+            if kf not in self.obs:
+                continue
+            i0, p0 = self.obs[kf]
+            _, ia, ib = np.intersect1d(i0, todo_ids, assume_unique=True, return_indices=True)
+            sel = ~done[ib]
+            ia, ib = ia[sel], ib[sel]
+            if len(ia) == 0:
+                continue
+            X, ok = self._triangulate(self.poses[kf], self.poses[k], p0[ia], todo_pts[ib])
+            for lid, x in zip(todo_ids[ib][ok], X[ok], strict=True):
+                self.landmarks[int(lid)] = x
+            done[ib[ok]] = True
+
+    def _bundle_adjust(self) -> None:
+        win = self._window()
+        if len(win) >= 3 and self._optimise(win, self.landmarks, self.cfg.max_ba_landmarks, self.cfg.ba_iterations):
+            self.counts["ba_runs"] += 1
+
+    def _optimise(self, kfs: list[int], landmarks: dict[int, np.ndarray], max_landmarks: int,
+                  iterations: int) -> bool:
+        """Bundle-adjust keyframes ``kfs`` (the first two held) and their landmarks, in place."""
+        import gtsam
+
+        cfg = self.cfg
+        seen: dict[int, list[tuple[int, np.ndarray]]] = {}
+        for kf in kfs:
+            ids, pts = self.kf_obs[kf]
+            for lid, p in zip(ids.tolist(), pts, strict=True):
+                if lid in landmarks:
+                    seen.setdefault(lid, []).append((kf, p))
+        cand = [lid for lid, o in seen.items() if len(o) >= 2]
+        if len(cand) < cfg.min_pnp_inliers:
+            return False
+        cand.sort(key=lambda lid: (-len(seen[lid]), lid))
+        cand = cand[:max_landmarks]
+        K = gtsam.Cal3_S2(self.K[0, 0], self.K[1, 1], 0.0, self.K[0, 2], self.K[1, 2])
+        noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(cfg.huber_k),
+                                               gtsam.noiseModel.Isotropic.Sigma(2, cfg.pixel_sigma))
+        g = gtsam.NonlinearFactorGraph()
+        v = gtsam.Values()
+        X = lambda i: gtsam.symbol("x", i)  # noqa: E731
+        L = lambda i: gtsam.symbol("l", i)  # noqa: E731
+        tight = gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)
+        for j, kf in enumerate(kfs):
+            v.insert(X(kf), gtsam.Pose3(self.poses[kf]))
+            if j < 2:
+                g.add(gtsam.PriorFactorPose3(X(kf), gtsam.Pose3(self.poses[kf]), tight))
+        for lid in cand:
+            v.insert(L(lid), landmarks[lid])
+            for kf, p in seen[lid]:
+                g.add(gtsam.GenericProjectionFactorCal3_S2(np.asarray(p, np.float64), noise, X(kf), L(lid), K))
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(iterations)
+        try:
+            res = gtsam.LevenbergMarquardtOptimizer(g, v, params).optimize()
+        except RuntimeError as e:  # indeterminant system: keep the current estimate
+            log.debug("bundle adjustment failed: %s", e)
+            return False
+        for kf in kfs:
+            self.poses[kf] = res.atPose3(X(kf)).matrix()
+        for lid in cand:
+            landmarks[lid] = np.asarray(res.atPoint3(L(lid)))
+        # drop landmarks that no longer fit (all observations checked at once)
+        obs_l = np.array([lid for lid in cand for _ in seen[lid]], np.int64)
+        obs_k = [kf for lid in cand for kf, _ in seen[lid]]
+        obs_p = np.array([p for lid in cand for _, p in seen[lid]], np.float64)
+        bad = np.zeros(len(obs_l), bool)
+        for kf in kfs:
+            sel = np.array([k == kf for k in obs_k], bool)
+            if sel.any():
+                Xs = np.array([landmarks[int(lid)] for lid in obs_l[sel]])
+                uv, z = self._project(self.poses[kf], Xs)
+                bad[sel] = (z <= 0) | (np.linalg.norm(uv - obs_p[sel], axis=1) > 2 * cfg.max_reproj_px)
+        for lid in set(obs_l[bad].tolist()):
+            del landmarks[lid]
+        return True
+
+    def _prune(self, k: int) -> None:
+        keep = set(self._window()) | {k, k - 1}
+        if self.ref is not None:
+            keep |= set(range(self.ref, k + 1))
+        for f in [f for f in self.obs if f not in keep]:
+            del self.obs[f]
+
+    # ------------------------------------------------------------------ results
+    def finish(self) -> VOResult:
+        self.all_landmarks.update(self.landmarks)
+        if self.cfg.final_ba:
+            for seg in self.segments:
+                if len(seg) >= 3 and self._optimise(seg, self.all_landmarks, self.cfg.final_max_landmarks,
+                                                    self.cfg.final_ba_iterations):
+                    self.counts["final_ba_runs"] = self.counts.get("final_ba_runs", 0) + 1
+        self.landmarks = self.all_landmarks
+        n = len(self.frames)
+        poses = np.zeros((n, 4, 4))
+        for k in range(n):
+            if k in self.poses and (k in self.kfs or k not in self.rel):
+                poses[k] = self.poses[k]
+            elif k in self.rel:
+                kf, rel = self.rel[k]
+                poses[k] = self.poses[kf] @ rel
+            else:
+                poses[k] = self.frames[k]["causal"]
+        lids = np.array(sorted(self.landmarks), np.int64)
+        lm = np.array([self.landmarks[i] for i in lids], np.float64).reshape(-1, 3)
+        flags = np.array([f["flag"] for f in self.frames], np.int8)
+        counts = dict(self.counts)
+        for code, name in FLAG_NAMES.items():
+            counts[f"frames_{name}"] = int((flags == code).sum())
+        return VOResult(
+            poses=poses,
+            causal=np.stack([f["causal"] for f in self.frames]) if n else np.zeros((0, 4, 4)),
+            flags=flags,
+            n_tracked=np.array([f["n_tracked"] for f in self.frames], np.int32),
+            n_inliers=np.array([f["n_inliers"] for f in self.frames], np.int32),
+            keyframe=np.isin(np.arange(n), self.kfs),
+            landmark_ids=lids, landmarks=lm, counts=counts,
+        )
+
+
+def run_vo(frames_tracks, K: np.ndarray, dist: np.ndarray | None = None, cfg: VOConfig = VOConfig()) -> VOResult:
+    """Run VO over an iterable of ``(ids (M,), pts (M, 2))`` per frame."""
+    vo = MonoVO(K, dist, cfg)
+    for k, (ids, pts) in enumerate(frames_tracks):
+        vo.process(k, ids, pts)
+    return vo.finish()
+
+
+def textbook_vo(frames_tracks, K: np.ndarray, ransac_px: float = 1.0) -> np.ndarray:
+    """The baseline of ../shared/data/README.md: frame-to-frame essential matrix, unit steps.
+
+    Returns (N, 4, 4) camera-to-world poses (each step length 1, no bundle adjustment).
+    """
+    poses = [np.eye(4)]
+    prev = None
+    for ids, pts in frames_tracks:
+        if prev is not None:
+            _, a, b = MonoVO._common(prev[0], prev[1], np.asarray(ids), np.asarray(pts, np.float64))
+            T = np.eye(4)
+            if len(a) >= 8:
+                E, mask = cv2.findEssentialMat(a, b, K, method=cv2.RANSAC, prob=0.999, threshold=ransac_px)
+                if E is not None and E.shape == (3, 3):
+                    _, R, t, _ = cv2.recoverPose(E, a, b, K, mask=mask)
+                    T[:3, :3], T[:3, 3] = R, t.ravel()
+            poses.append(poses[-1] @ inv(T))
+        prev = (np.asarray(ids), np.asarray(pts, np.float64))
+    return np.stack(poses)

@@ -1,0 +1,90 @@
+"""``d3nav odometry`` and ``d3nav eval-odometry``: visual odometry on any recording.
+
+``run_odometry`` tracks every source frame of a recording (no resampling: one output
+line per input frame), runs the VO and writes into ``out``:
+
+- ``poses.txt`` (KITTI format, final windowed poses), ``causal_poses.txt``,
+- ``vo.parquet`` (per-frame outputs, see pipelines/stages/vo.py), ``landmarks.parquet``,
+- ``tracks.png`` (tracks drawn on a frame),
+- when the recording has ground-truth poses: ``birdseye.png`` (estimate Sim(3)-aligned
+  to the ground truth) and ``metrics.json`` (ATE SE(3) and Sim(3), RPE, scale drift).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+
+from autolabel.geometry import align, evaluate, read_kitti_poses, to44
+from autolabel.tracking import TrackerConfig, draw_tracks
+from autolabel.vo import VOConfig
+
+log = logging.getLogger(__name__)
+
+
+def ground_truth_poses(rec) -> np.ndarray | None:
+    """Camera-to-world ground truth of a recording: the synthetic world's, else the source's."""
+    gt = getattr(rec, "ground_truth", None)
+    if gt is not None:
+        return to44(gt.poses())
+    p = rec.poses()
+    return None if p is None else to44(p)
+
+
+def run_odometry(rec, out: Path, tracker: TrackerConfig = TrackerConfig(), vo: VOConfig = VOConfig(),
+                 progress: bool = False) -> dict:
+    from pipelines.stages.tracks import track_recording
+    from pipelines.stages.vo import vo_from_tracks, write_vo
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    n = len(rec)
+    bar = (lambda it, **kw: it)
+    if progress:
+        from tqdm import tqdm
+
+        bar = (lambda it, **kw: tqdm(it, unit="frames", **kw))
+    t0 = time.perf_counter()
+    table = track_recording(rec, np.arange(n), tracker, bar=bar)
+    t1 = time.perf_counter()
+    res = vo_from_tracks(table, n, rec.camera, vo, bar=bar)
+    t2 = time.perf_counter()
+    write_vo(out, res, rec.timestamps_ns)
+    summary = {"frames": n, "tracking_s": t1 - t0, "vo_s": t2 - t1, "counts": res.counts}
+    import cv2
+
+    mid = n // 2
+    img = draw_tracks(rec.frame(mid), table, mid)
+    cv2.imwrite(str(out / "tracks.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    gt = ground_truth_poses(rec)
+    if gt is not None and len(gt) == n:
+        m = evaluate(res.poses, gt, fps=_fps(rec.timestamps_ns))
+        summary["metrics"] = {**m.to_dict(), "alignment_note": "ate_se3_m: SE(3) alignment; ate_sim3_m: Sim(3)"}
+        from autolabel.plots import birdseye
+
+        est_al, _ = align(res.poses, gt, "sim3")
+        birdseye(out / "birdseye.png", {"ground truth": gt, "estimate (Sim(3)-aligned)": est_al},
+                 title=f"{rec.id}: ATE Sim(3) {m.ate_sim3_m:.3f} m over {m.path_length_m:.1f} m",
+                 flags=res.flags)
+        (out / "metrics.json").write_text(json.dumps(summary["metrics"], indent=1))
+    return summary
+
+
+def _fps(t_ns: np.ndarray) -> float | None:
+    if len(t_ns) < 2:
+        return None
+    return float(1e9 / np.median(np.diff(t_ns)))
+
+
+def eval_odometry(est_path: Path, gt_path: Path, fps: float | None = None) -> dict:
+    est = read_kitti_poses(est_path)
+    gt = read_kitti_poses(gt_path)
+    if len(est) != len(gt):
+        from pipelines.errors import D3navError
+
+        raise D3navError(f"{est_path} has {len(est)} poses but {gt_path} has {len(gt)}; expected one per frame")
+    return evaluate(est, gt, fps=fps).to_dict()
