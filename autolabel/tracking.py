@@ -125,7 +125,7 @@ class KLTTracker:
         else:
             self.pts = np.zeros((0, 2), np.float32)
             self.ids = np.zeros((0,), np.int64)
-        if len(self.pts) < self.cfg.redetect_fraction * self.cfg.max_corners:
+        if len(self.pts) == 0 or len(self.pts) < self.cfg.redetect_fraction * self.cfg.max_corners:
             new = self._detect(gray, self.cfg.max_corners - len(self.pts))
             if len(new):
                 new_ids = np.arange(self.next_id, self.next_id + len(new), dtype=np.int64)

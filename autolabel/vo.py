@@ -43,9 +43,10 @@ STATIONARY = 2  # no parallax: previous pose kept
 REINIT = 3  # first frame of a re-initialised map
 LOST = 4  # no pose could be estimated: previous pose held
 NO_FEATURES = 5  # (almost) no trackable texture
+DYNAMIC = 6  # pose estimated, but a large part of the tracks moves independently
 FLAG_NAMES = {OK: "ok", INIT: "init", STATIONARY: "stationary", REINIT: "reinit", LOST: "lost",
-              NO_FEATURES: "no_features"}
-VALID_FLAGS = (OK, STATIONARY, REINIT)
+              NO_FEATURES: "no_features", DYNAMIC: "dynamic"}
+VALID_FLAGS = (OK, STATIONARY, REINIT, DYNAMIC)
 
 
 @dataclass(frozen=True)
@@ -80,6 +81,12 @@ class VOConfig:
     final_ba: bool = True
     final_ba_iterations: int = 10
     final_max_landmarks: int = 4000
+    # Initialisation when one motion does not explain most tracks (a big moving object):
+    # fit a second essential matrix to the outliers and keep the more forward motion.
+    forward_prior: bool = True
+    # A frame whose tracks disagree with its pose (Sampson error > 2 px) beyond this
+    # fraction is flagged DYNAMIC.
+    dynamic_fraction: float = 0.3
 
 
 @dataclass
@@ -238,13 +245,11 @@ class MonoVO:
             return flag
         i0, p0 = self.obs[self.ref]
         cid, a, b = self._common(i0, p0, ids, pts)
-        E, mask = cv2.findEssentialMat(a, b, self.K, method=cv2.RANSAC, prob=cfg.ransac_confidence,
-                                       threshold=cfg.ransac_px)
-        if E is None or E.shape != (3, 3):
+        hyp = self._relative_motion(a, b)
+        if hyp is None:
             self._record(k, INIT if not self.reinit_pending else LOST, self.ref_pose, n_common)
             return self.frames[-1]["flag"]
-        n_in, R, t, mask2 = cv2.recoverPose(E, a, b, self.K, mask=mask)
-        inl = mask2.ravel() > 0
+        n_in, R, t, inl = hyp
         if n_in < cfg.min_init_inliers:
             self._record(k, INIT if not self.reinit_pending else LOST, self.ref_pose, n_common)
             return self.frames[-1]["flag"]
@@ -283,6 +288,67 @@ class MonoVO:
         self._record(k, flag, T_k, len(cid), int(ok.sum()))
         self.counts["keyframes"] = len(self.kfs)
         return flag
+
+    def _relative_motion(self, a: np.ndarray, b: np.ndarray):
+        """5-point RANSAC motion between pixel sets a → b: (n_inliers, R, t, inlier mask) or None.
+
+        With ``forward_prior``, when the first consensus leaves a large second one (an
+        independently moving object), the hypothesis whose translation is more along the
+        optical axis (a vehicle drives forward) is kept, and the choice is logged.
+        """
+        cfg = self.cfg
+        hyps = []
+        remaining = np.ones(len(a), bool)
+        for _ in range(2 if cfg.forward_prior else 1):
+            idx = np.flatnonzero(remaining)
+            if len(idx) < cfg.min_init_inliers:
+                break
+            E, mask = cv2.findEssentialMat(a[idx], b[idx], self.K, method=cv2.RANSAC,
+                                           prob=cfg.ransac_confidence, threshold=cfg.ransac_px)
+            if E is None or E.shape != (3, 3):
+                break
+            n_in, R, t, mask2 = cv2.recoverPose(E, a[idx], b[idx], self.K, mask=mask)
+            inl = np.zeros(len(a), bool)
+            inl[idx[mask2.ravel() > 0]] = True
+            hyps.append((int(n_in), R, t, inl))
+            remaining &= ~np.isin(np.arange(len(a)), idx[mask.ravel() > 0])
+            if n_in >= 0.75 * len(a):
+                break
+        hyps = [h for h in hyps if h[0] >= cfg.min_init_inliers]
+        if not hyps:
+            return None
+        if len(hyps) > 1:
+            best = max(hyps, key=lambda h: abs(float(h[2].ravel()[2])))
+            if best is not hyps[0]:
+                log.info("initialisation: two motions in view (%d and %d tracks); kept the forward one",
+                         hyps[0][0], hyps[1][0])
+                self.counts["two_motion_inits"] = self.counts.get("two_motion_inits", 0) + 1
+            return best
+        return hyps[0]
+
+    def _dynamic_fraction(self, kf: int, T: np.ndarray, ids: np.ndarray, pts: np.ndarray) -> float:
+        """Fraction of tracks common with keyframe ``kf`` whose Sampson error under pose ``T`` > 2 px."""
+        i0, p0 = self.obs.get(kf, self.kf_obs.get(kf, (None, None)))
+        if i0 is None:
+            return 0.0
+        _, a, b = self._common(i0, p0, ids, pts)
+        if len(a) < 20:
+            return 0.0
+        rel = inv(T) @ self.poses[kf]  # kf camera -> k camera
+        R, t = rel[:3, :3], rel[:3, 3]
+        if np.linalg.norm(t) < 1e-9:
+            return 0.0
+        tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+        Kinv = np.linalg.inv(self.K)
+        F = Kinv.T @ (tx @ R) @ Kinv
+        x0 = np.c_[a, np.ones(len(a))]
+        x1 = np.c_[b, np.ones(len(b))]
+        Fx0 = x0 @ F.T
+        Ftx1 = x1 @ F
+        num = np.sum(x1 * Fx0, 1) ** 2
+        den = Fx0[:, 0] ** 2 + Fx0[:, 1] ** 2 + Ftx1[:, 0] ** 2 + Ftx1[:, 1] ** 2
+        sampson = np.sqrt(num / np.maximum(den, 1e-12))
+        return float(np.mean(sampson > 2.0))
 
     def _pnp(self, k: int, ids, pts, guess: np.ndarray):
         """PnP of frame k on the map; returns (c2w pose or None, inlier ids, n tracked)."""
@@ -337,8 +403,10 @@ class MonoVO:
             self.counts["keyframes"] = len(self.kfs)
         else:
             self.rel[k] = (last_kf, inv(self.poses[last_kf]) @ T)
-        self._record(k, OK, T, n_tracked, len(inl_ids))
-        return OK
+        ref_kf = self.kfs[-2] if make_kf and len(self.kfs) >= 2 else last_kf
+        flag = DYNAMIC if self._dynamic_fraction(ref_kf, T, ids, pts) > cfg.dynamic_fraction else OK
+        self._record(k, flag, T, n_tracked, len(inl_ids))
+        return flag
 
     def _window(self) -> list[int]:
         return self.segments[-1][-self.cfg.window:] if self.segments else []
