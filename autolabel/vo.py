@@ -100,6 +100,9 @@ class VOResult:
     landmark_ids: np.ndarray  # (M,) int64 (= track ids)
     landmarks: np.ndarray  # (M, 3) float64 world coordinates
     counts: dict = field(default_factory=dict)
+    # (N,) camera height over the road plane fitted to the map at that frame, map units,
+    # causal (map as known then); NaN where unknown. Fixes the metric scale downstream.
+    road_height_causal: np.ndarray | None = None
 
     @property
     def valid(self) -> np.ndarray:
@@ -109,7 +112,8 @@ class VOResult:
 class MonoVO:
     """Stateful monocular VO: call :meth:`process` for frames 0..N-1, then :meth:`finish`."""
 
-    def __init__(self, K: np.ndarray, dist: np.ndarray | None = None, cfg: VOConfig = VOConfig()):
+    def __init__(self, K: np.ndarray, dist: np.ndarray | None = None, cfg: VOConfig = VOConfig(),
+                 pitch_rad: float | None = None):
         self.K = np.asarray(K, np.float64)
         self.dist = None if dist is None or not np.any(np.asarray(dist)) else np.asarray(dist, np.float64)
         self.cfg = cfg
@@ -132,6 +136,9 @@ class MonoVO:
         self.velocity = np.eye(4)  # T_{k-1}^-1 T_k of the last step
         self.steps: list[float] = []  # recent step lengths (map units)
         self.counts = {"initialisations": 0, "lost": 0, "keyframes": 0, "ba_runs": 0}
+        self.pitch = pitch_rad
+        self.road_heights: list[float] = []
+        self._rng = np.random.default_rng(0)
 
     # ------------------------------------------------------------------ helpers
     def _undistort(self, pts: np.ndarray) -> np.ndarray:
@@ -161,8 +168,23 @@ class MonoVO:
             return 0.0, 0
         return float(np.median(np.linalg.norm(a - b, axis=1))) / self.px_scale, len(a)
 
+    def _road_height(self, k: int, pose: np.ndarray) -> float:
+        from autolabel.scale import road_height
+
+        ids, _ = self.obs[k]
+        X = np.array([self.landmarks[int(i)] for i in ids if int(i) in self.landmarks], np.float64).reshape(-1, 3)
+        if len(X) < 15:
+            return float("nan")
+        Tcw = inv(pose)
+        Xc = X @ Tcw[:3, :3].T + Tcw[:3, 3]
+        return road_height(Xc, self.pitch, self._rng)[0]
+
     def _record(self, k: int, flag: int, pose: np.ndarray, n_tracked: int = 0, n_inliers: int = 0):
         self.frames.append({"flag": flag, "causal": pose.copy(), "n_tracked": n_tracked, "n_inliers": n_inliers})
+        h = float("nan")
+        if self.pitch is not None and self.initialised and flag in VALID_FLAGS and k in self.obs:
+            h = self._road_height(k, pose)
+        self.road_heights.append(h)
         if len(self.frames) >= 2 and flag in VALID_FLAGS:
             step = float(np.linalg.norm(pose[:3, 3] - self.last_pose[:3, 3]))
             if flag != STATIONARY:
@@ -536,6 +558,7 @@ class MonoVO:
             n_inliers=np.array([f["n_inliers"] for f in self.frames], np.int32),
             keyframe=np.isin(np.arange(n), self.kfs),
             landmark_ids=lids, landmarks=lm, counts=counts,
+            road_height_causal=np.array(self.road_heights, np.float64),
         )
 
 

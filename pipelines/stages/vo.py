@@ -12,6 +12,9 @@ Inputs: ``tracks`` (KLT tracks in source pixels) and ``frames`` (timestamps). Ou
 ``causal_poses.txt``
 ``landmarks.parquet``  ``id`` int64 (= track id), ``x``, ``y``, ``z`` float64 world units
 
+``vo.parquet`` also has ``road_height_causal`` (float64, map units): the camera height
+over the road plane fitted to the map known at that frame (NaN if none).
+
 Scale is arbitrary (first baseline = 1); the pose graph makes it metric.
 """
 
@@ -28,8 +31,9 @@ from pipelines.sources.base import CameraModel
 from pipelines.stages.tracks import per_frame
 
 
-def vo_from_tracks(table: dict, n_frames: int, camera: CameraModel, cfg: VOConfig, bar=lambda it, **kw: it) -> VOResult:
-    vo = MonoVO(camera.K, np.asarray(camera.dist), cfg)
+def vo_from_tracks(table: dict, n_frames: int, camera: CameraModel, cfg: VOConfig, bar=lambda it, **kw: it,
+                   pitch_rad: float | None = None) -> VOResult:
+    vo = MonoVO(camera.K, np.asarray(camera.dist), cfg, pitch_rad=pitch_rad)
     for k, (ids, pts) in enumerate(bar(per_frame(table, n_frames), total=n_frames, desc="vo")):
         vo.process(k, ids, pts)
     return vo.finish()
@@ -51,6 +55,8 @@ def write_vo(out, res: VOResult, timestamps_ns: np.ndarray) -> None:
         "keyframe": pa.array(res.keyframe),
         "n_tracked": pa.array(res.n_tracked.astype(np.int32)),
         "n_inliers": pa.array(res.n_inliers.astype(np.int32)),
+        "road_height_causal": pa.array(res.road_height_causal if res.road_height_causal is not None
+                                       else np.full(n, np.nan)),
     }), out / "vo.parquet")
     write_kitti_poses(out / "poses.txt", res.poses)
     write_kitti_poses(out / "causal_poses.txt", res.causal)
@@ -73,7 +79,10 @@ class VisualOdometry(Stage):
         table = {c: t.column(c).to_numpy() for c in ("track_id", "frame", "u", "v")}
         camera = CameraModel.from_dict(json.loads((ctx.input("tracks") / "camera.json").read_text()))
         ts = pq.read_table(ctx.input("frames") / "index.parquet").column("timestamp_ns").to_numpy()
-        res = vo_from_tracks(table, len(ts), camera, ctx.config, bar=ctx.bar)
+        cam_info = json.loads((ctx.input("frames") / "camera.json").read_text())
+        pitch = cam_info.get("camera_pitch_rad")
+        res = vo_from_tracks(table, len(ts), camera, ctx.config, bar=ctx.bar,
+                             pitch_rad=0.0 if pitch is None else float(pitch))
         write_vo(ctx.output("vo"), res, ts)
         warnings = []
         bad = int((~res.valid).sum())

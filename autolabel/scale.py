@@ -1,0 +1,101 @@
+"""Metric scale for monocular odometry from the camera height over the road.
+
+Frames: OpenCV camera (x right, y down, z forward) and the vehicle body / ego frame
+(x forward, y left, z up, origin on the road below the camera). A camera mounted at
+height ``h`` (m) and pitched down by ``pitch`` (rad) has ``T_body_cam`` =
+:func:`body_from_camera`.
+
+:func:`road_height` fits the road plane to 3-D points seen below the horizon (RANSAC
+on 3-point samples, normal within ``max_tilt_deg`` of the expected up direction) and
+returns the camera's height above it in the points' units; the metric scale of a
+monocular map is then ``h_true / h_est``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def body_from_camera(height_m: float, pitch_rad: float) -> np.ndarray:
+    """4x4 ``T_body_cam``: camera coordinates → body coordinates (metres)."""
+    c, s = np.cos(pitch_rad), np.sin(pitch_rad)
+    R = np.array([
+        [0.0, -s, c],
+        [-1.0, 0.0, 0.0],
+        [0.0, -c, -s],
+    ])
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = [0.0, 0.0, height_m]
+    return T
+
+
+def up_in_camera(pitch_rad: float) -> np.ndarray:
+    """Unit 'up' (body +z) expressed in camera coordinates."""
+    return np.array([0.0, -np.cos(pitch_rad), -np.sin(pitch_rad)])
+
+
+def road_height(points_cam: np.ndarray, pitch_rad: float, rng: np.random.Generator,
+                iterations: int = 100, max_tilt_deg: float = 10.0, rel_threshold: float = 0.03,
+                min_inliers: int = 15) -> tuple[float, int]:
+    """Camera height above the dominant road plane of ``points_cam`` (M, 3), camera coordinates.
+
+    Only points below the camera (up·X < 0) are considered. Returns ``(height, inliers)``
+    in the points' units, or ``(nan, 0)`` when no plane with ``min_inliers`` is found.
+    """
+    up = up_in_camera(pitch_rad)
+    P = np.asarray(points_cam, np.float64)
+    P = P[np.isfinite(P).all(1)]
+    below = P @ up < 0
+    P = P[below & (P[:, 2] > 0)]
+    if len(P) < min_inliers:
+        return float("nan"), 0
+    h0 = float(np.median(-(P @ up)))
+    thr = rel_threshold * max(h0, 1e-9)
+    cos_tilt = np.cos(np.radians(max_tilt_deg))
+    best_n, best_h, best_in = None, np.nan, 0
+    for _ in range(iterations):
+        a, b, c = P[rng.choice(len(P), 3, replace=False)]
+        n = np.cross(b - a, c - a)
+        norm = np.linalg.norm(n)
+        if norm < 1e-12:
+            continue
+        n /= norm
+        if n @ up < 0:
+            n = -n
+        if n @ up < cos_tilt:
+            continue
+        d = -(n @ a)  # plane n·X + d = 0; camera height = d for points below
+        if d <= 0:
+            continue
+        inl = np.abs(P @ n + d) < thr
+        k = int(inl.sum())
+        if k > best_in:
+            best_in, best_n, best_h = k, n, d
+    if best_n is None or best_in < min_inliers:
+        return float("nan"), 0
+    # refine by least squares on the inliers
+    inl = np.abs(P @ best_n + best_h) < thr
+    Q = P[inl]
+    centre = Q.mean(0)
+    _, _, Vt = np.linalg.svd(Q - centre)
+    n = Vt[2] if Vt[2] @ up > 0 else -Vt[2]
+    h = float(-(n @ centre))
+    return (h if h > 0 else float("nan")), int(inl.sum())
+
+
+def robust_smooth(values: np.ndarray, half_window: int, causal: bool = False) -> np.ndarray:
+    """Median of the finite values in a window around each index (or up to it, if causal).
+
+    NaN where the window holds no finite value. (N,) → (N,).
+    """
+    v = np.asarray(values, np.float64)
+    out = np.full(len(v), np.nan)
+    for i in range(len(v)):
+        lo = max(0, i - (2 * half_window if causal else half_window))
+        hi = i + 1 if causal else min(len(v), i + half_window + 1)
+        w = v[lo:hi]
+        w = w[np.isfinite(w)]
+        if len(w):
+            out[i] = np.median(w)
+    return out

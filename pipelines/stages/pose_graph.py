@@ -1,0 +1,207 @@
+"""Stages ``pose_graph`` and ``trajectories`` (per recording).
+
+``pose_graph`` — inputs ``vo``, ``tracks``, ``frames``, ``streams``; output ``pose_graph/``:
+
+``poses.parquet``  per dataset frame: ``frame_index`` int32, ``timestamp_ns`` int64,
+                   ``pose`` / ``pose_causal`` (12 float64: camera-to-world 3x4, metres,
+                   smoothed / causal), ``body`` / ``body_causal`` (12 float64, body-to-world),
+                   ``speed_mps``, ``yaw_rate`` (rad/s) float64, ``flag`` int8, ``valid`` bool,
+                   ``vo_scale`` (m per VO unit), ``gps_lat`` / ``gps_lon`` (the raw fix nearest
+                   in time within one frame period, NaN where none)
+``poses.txt`` / ``causal_poses.txt``  camera poses, KITTI format
+``graph.json``     factor counts, scale source, GPS origin
+
+``trajectories`` — inputs ``pose_graph``, ``frames``; output ``trajectories/traj.parquet``:
+``frame_index``, ``traj_future``, ``traj_past`` (2N float32, metres, ego frame),
+``traj_future_valid``, ``traj_past_valid`` (see autolabel/trajectory.py).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+import numpy as np
+
+from autolabel.geometry import write_kitti_poses
+from autolabel.pose_graph import PoseGraphConfig, PoseGraphInputs, solve
+from autolabel.scale import road_height
+from pipelines.engine import Stage, StageResult
+
+
+def load_streams(folder):
+    """GPS / IMU / speed streams written by ``ingest`` (None where absent)."""
+    import pyarrow.parquet as pq
+
+    from pipelines.sources.base import GpsStream, ImuStream, SpeedStream
+
+    gps = imu = speed = None
+    if (folder / "gps.parquet").exists():
+        t = pq.read_table(folder / "gps.parquet")
+        gps = GpsStream(*(t.column(c).to_numpy() for c in ("t_ns", "lat", "lon", "alt", "accuracy")))
+    if (folder / "imu.parquet").exists():
+        t = pq.read_table(folder / "imu.parquet")
+        imu = ImuStream(t.column("t_ns").to_numpy(),
+                        np.stack([t.column(f"gyro_{a}").to_numpy() for a in "xyz"], 1),
+                        np.stack([t.column(f"accel_{a}").to_numpy() for a in "xyz"], 1))
+    if (folder / "speed.parquet").exists():
+        t = pq.read_table(folder / "speed.parquet")
+        speed = SpeedStream(t.column("t_ns").to_numpy(), t.column("speed").to_numpy())
+    return gps, imu, speed
+
+
+def final_road_heights(poses: np.ndarray, lm_ids: np.ndarray, lm_xyz: np.ndarray, tracks: dict,
+                       pitch: float, seed: int) -> np.ndarray:
+    """Camera height over the road per frame from the final VO map (map units)."""
+    from autolabel.geometry import inv
+
+    rng = np.random.default_rng(seed)
+    n = len(poses)
+    out = np.full(n, np.nan)
+    f = np.asarray(tracks["frame"])
+    bounds = np.searchsorted(f, np.arange(n + 1))
+    order = np.argsort(lm_ids)
+    sid = lm_ids[order]
+    for k in range(n):
+        ids = np.asarray(tracks["track_id"][bounds[k]:bounds[k + 1]])
+        pos = np.searchsorted(sid, ids)
+        pos = np.clip(pos, 0, max(len(sid) - 1, 0))
+        hit = (len(sid) > 0) & (sid[pos] == ids) if len(sid) else np.zeros(len(ids), bool)
+        X = lm_xyz[order][pos[hit]] if len(sid) else np.zeros((0, 3))
+        if len(X) < 15:
+            continue
+        Tcw = inv(poses[k])
+        out[k] = road_height(X @ Tcw[:3, :3].T + Tcw[:3, 3], pitch, rng)[0]
+    return out
+
+
+def nearest_gps(gps, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    lat = np.full(len(t_ns), np.nan)
+    lon = np.full(len(t_ns), np.nan)
+    if gps is None or len(gps) == 0:
+        return lat, lon
+    ok = np.isfinite(gps.lat) & np.isfinite(gps.lon)
+    if not ok.any():
+        return lat, lon
+    gt, glat, glon = gps.t_ns[ok], gps.lat[ok], gps.lon[ok]
+    period = float(np.median(np.diff(t_ns))) if len(t_ns) > 1 else 1e8
+    j = np.clip(np.searchsorted(gt, t_ns), 0, len(gt) - 1)
+    jm = np.clip(j - 1, 0, len(gt) - 1)
+    best = np.where(np.abs(gt[jm] - t_ns) < np.abs(gt[j] - t_ns), jm, j)
+    close = np.abs(gt[best] - t_ns) <= period
+    lat[close], lon[close] = glat[best[close]], glon[best[close]]
+    return lat, lon
+
+
+class PoseGraph(Stage):
+    name = "pose_graph"
+    version = "1"
+    inputs = ("vo", "tracks", "frames", "streams")
+    outputs = ("pose_graph",)
+    Config = PoseGraphConfig
+    description = "gtsam fusion of VO, GPS, IMU, wheel speed and camera height"
+
+    def run(self, ctx) -> StageResult:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        vo = pq.read_table(ctx.input("vo") / "vo.parquet")
+        n = vo.num_rows
+        t_ns = vo.column("timestamp_ns").to_numpy()
+        P = np.tile(np.eye(4), (n, 1, 1))
+        Pc = P.copy()
+        P[:, :3, :] = np.stack(vo.column("pose").to_numpy(zero_copy_only=False)).reshape(n, 3, 4)
+        Pc[:, :3, :] = np.stack(vo.column("causal_pose").to_numpy(zero_copy_only=False)).reshape(n, 3, 4)
+        valid = vo.column("valid").to_numpy(zero_copy_only=False)
+        cam = json.loads((ctx.input("frames") / "camera.json").read_text())
+        height, pitch = cam.get("camera_height_m"), cam.get("camera_pitch_rad")
+        lm = pq.read_table(ctx.input("vo") / "landmarks.parquet")
+        tr = pq.read_table(ctx.input("tracks") / "tracks.parquet", columns=["track_id", "frame"])
+        tracks = {"track_id": tr.column("track_id").to_numpy(), "frame": tr.column("frame").to_numpy()}
+        lm_xyz = np.stack([lm.column(c).to_numpy() for c in "xyz"], 1) if lm.num_rows else np.zeros((0, 3))
+        heights = final_road_heights(P, lm.column("id").to_numpy(), lm_xyz, tracks,
+                                     0.0 if pitch is None else pitch, ctx.seed)
+        gps, imu, speed = load_streams(ctx.input("streams"))
+        inp = PoseGraphInputs(t_ns=t_ns, vo_poses=P, vo_causal=Pc, vo_valid=valid, road_height=heights,
+                              road_height_causal=vo.column("road_height_causal").to_numpy(),
+                              camera_height_m=height, camera_pitch_rad=pitch, gps=gps, imu=imu, speed=speed)
+        res = solve(inp, ctx.config)
+        lat, lon = nearest_gps(gps, t_ns)
+        out = ctx.output("pose_graph")
+        flat = lambda A: pa.array(list(A[:, :3, :].reshape(n, 12)), type=pa.list_(pa.float64(), 12))  # noqa: E731
+        pq.write_table(pa.table({
+            "frame_index": pa.array(np.arange(n, dtype=np.int32)),
+            "timestamp_ns": pa.array(t_ns.astype(np.int64)),
+            "pose": flat(res.camera), "pose_causal": flat(res.camera_causal),
+            "body": flat(res.body), "body_causal": flat(res.body_causal),
+            "speed_mps": pa.array(res.speed_mps), "yaw_rate": pa.array(res.yaw_rate),
+            "flag": pa.array(res.flags), "valid": pa.array(res.valid),
+            "vo_scale": pa.array(res.scale), "gps_lat": pa.array(lat), "gps_lon": pa.array(lon),
+        }), out / "poses.parquet")
+        write_kitti_poses(out / "poses.txt", res.camera)
+        write_kitti_poses(out / "causal_poses.txt", res.camera_causal)
+        info = {"counts": res.counts, "origin_latlon": res.origin_latlon,
+                "camera_height_m": height, "camera_pitch_rad": pitch}
+        (out / "graph.json").write_text(json.dumps(info, indent=1, sort_keys=True, default=float))
+        counts = {k: v for k, v in res.counts.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
+        warnings = []
+        if res.counts.get("gps_rejected_jumps"):
+            warnings.append(f"{res.counts['gps_rejected_jumps']} GPS fixes rejected as jumps")
+        if res.counts.get("scale_unknown"):
+            warnings.append("no speed, camera height or GPS: the VO scale is unknown (poses not metric)")
+        return StageResult(counts=counts, metrics={"valid_fraction": float(res.valid.mean())},
+                           provenance={"pose": f"pose graph ({res.counts.get('scale_source')} scale)"},
+                           warnings=warnings)
+
+
+@dataclass(frozen=True)
+class TrajectoryConfig:
+    # N waypoints over H seconds (DESIGN.md defaults).
+    waypoints: int = 8
+    horizon_s: float = 4.0
+    # Largest gap between frames a path may bridge, seconds.
+    max_gap_s: float = 0.35
+
+
+def read_poses(folder) -> dict:
+    import pyarrow.parquet as pq
+
+    t = pq.read_table(folder / "poses.parquet")
+    n = t.num_rows
+
+    def m(col):
+        A = np.tile(np.eye(4), (n, 1, 1))
+        A[:, :3, :] = np.stack(t.column(col).to_numpy(zero_copy_only=False)).reshape(n, 3, 4) if n else A[:, :3, :]
+        return A
+
+    return {"t_ns": t.column("timestamp_ns").to_numpy(), "body": m("body"), "body_causal": m("body_causal"),
+            "camera": m("pose"), "valid": t.column("valid").to_numpy(zero_copy_only=False), "table": t}
+
+
+class Trajectories(Stage):
+    name = "trajectories"
+    version = "1"
+    inputs = ("pose_graph",)
+    outputs = ("trajectories",)
+    Config = TrajectoryConfig
+    description = "future (smoothed) and past (causal) ego paths per frame"
+
+    def run(self, ctx) -> StageResult:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        from autolabel.trajectory import trajectories
+
+        c: TrajectoryConfig = ctx.config
+        p = read_poses(ctx.input("pose_graph"))
+        fut, fv, past, pv = trajectories(p["body"], p["body_causal"], p["t_ns"], p["valid"],
+                                         n_waypoints=c.waypoints, horizon_s=c.horizon_s, max_gap_s=c.max_gap_s)
+        n = len(p["t_ns"])
+        w = 2 * c.waypoints
+        pq.write_table(pa.table({
+            "frame_index": pa.array(np.arange(n, dtype=np.int32)),
+            "traj_future": pa.array(list(fut), type=pa.list_(pa.float32(), w)),
+            "traj_past": pa.array(list(past), type=pa.list_(pa.float32(), w)),
+            "traj_future_valid": pa.array(fv), "traj_past_valid": pa.array(pv),
+        }), ctx.output("trajectories") / "traj.parquet")
+        return StageResult(counts={"frames": n, "future_valid": int(fv.sum()), "past_valid": int(pv.sum())})
