@@ -14,7 +14,7 @@ factors and the graph keeps what is left):
   else from the camera height over the road plane fitted to the VO map
   (:mod:`autolabel.scale`), else from GPS displacement; robustly smoothed over time;
 - **GPS**: position factors in ENU (equirectangular around the first fix), with a
-  Cauchy robust kernel and a gate that rejects fixes far from the dead-reckoned path
+  Huber robust kernel and a gate that rejects fixes far from the dead-reckoned path
   (GPS jumps), counted;
 - **IMU**: gyro integrated between frame times → relative rotation factors; the
   accelerometer's gravity direction → roll/pitch priors; NaN samples dropped, samples
@@ -65,11 +65,18 @@ class PoseGraphConfig:
     vo_rot_sigma_deg: float = 0.2
     vo_trans_sigma_rel: float = 0.05
     vo_trans_sigma_min_m: float = 0.02
+    # Along the direction of travel the VO step length is only as good as its scale:
+    # its sigma (fraction of the step) when GPS or wheel speed can measure the length
+    # instead, and when the scale comes from the camera height alone.
+    vo_forward_sigma_rel_aided: float = 0.5
+    vo_forward_sigma_rel_height: float = 0.1
     # GPS: 1-sigma horizontal (m) when the stream has no accuracy; vertical multiplier;
-    # Cauchy kernel width (in sigmas); fixes further than gate_m from the predicted path are dropped.
+    # Huber kernel width (in sigmas: the influence of a bad fix stays bounded without
+    # letting a drifting VO explain GPS away); fixes further than gate_m + 25 m/s * dt
+    # from most of their neighbouring fixes are dropped as jumps.
     gps_sigma_m: float = 2.5
     gps_vertical_factor: float = 5.0
-    gps_cauchy_k: float = 2.0
+    gps_huber_k: float = 2.0
     gps_gate_m: float = 25.0
     # IMU: gyro white noise (rad/s/sqrt(Hz)) and bias (rad/s) for rotation factors; gravity prior (deg).
     gyro_noise: float = 0.003
@@ -381,9 +388,13 @@ class _Builder:
             if rel is not None:
                 step = float(np.linalg.norm(rel[:3, 3]))
                 ts = max(cfg.vo_trans_sigma_min_m, cfg.vo_trans_sigma_rel * step)
+                aided = bool(self.gps_by_frame) or self.v is not None
+                fwd_rel = cfg.vo_forward_sigma_rel_aided if aided else cfg.vo_forward_sigma_rel_height
+                tf = max(cfg.vo_trans_sigma_min_m, fwd_rel * step)
                 rs = np.radians(cfg.vo_rot_sigma_deg)
+                # body x is the direction of travel: loose along it, tight across it
                 fs.append(g.BetweenFactorPose3(self.X(k - 1), self.X(k), g.Pose3(rel),
-                                               g.noiseModel.Diagonal.Sigmas(np.array([rs, rs, rs, ts, ts, ts]))))
+                                               g.noiseModel.Diagonal.Sigmas(np.array([rs, rs, rs, tf, ts, ts]))))
                 motion = True
                 self.counts["vo_factors"] = self.counts.get("vo_factors", 0) + 1
             if self.imu is not None:
@@ -414,7 +425,7 @@ class _Builder:
             z = alt if np.isfinite(alt) else (pred[2, 3] if pred is not None else 0.0)
             vz = cfg.gps_vertical_factor * acc if np.isfinite(alt) else 1e3
             sig = np.array([acc, acc, vz]) + abs(gdt) * 15.0  # time offset at up to 15 m/s
-            noise = g.noiseModel.Robust.Create(g.noiseModel.mEstimator.Cauchy.Create(cfg.gps_cauchy_k),
+            noise = g.noiseModel.Robust.Create(g.noiseModel.mEstimator.Huber.Create(cfg.gps_huber_k),
                                                g.noiseModel.Diagonal.Sigmas(sig))
             fs.append(g.GPSFactor(self.X(k), np.array([en[0], en[1], z]), noise))
             motion = True

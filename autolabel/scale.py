@@ -37,17 +37,19 @@ def up_in_camera(pitch_rad: float) -> np.ndarray:
 
 def road_height(points_cam: np.ndarray, pitch_rad: float, rng: np.random.Generator,
                 iterations: int = 100, max_tilt_deg: float = 10.0, rel_threshold: float = 0.03,
-                min_inliers: int = 15) -> tuple[float, int]:
+                min_inliers: int = 15, max_side_deg: float = 35.0) -> tuple[float, int]:
     """Camera height above the dominant road plane of ``points_cam`` (M, 3), camera coordinates.
 
-    Only points below the camera (up·X < 0) are considered. Returns ``(height, inliers)``
+    Only points below the camera (up·X < 0) and within ``max_side_deg`` of straight
+    ahead (the lane in front, not the footpaths beside it) are considered. Returns ``(height, inliers)``
     in the points' units, or ``(nan, 0)`` when no plane with ``min_inliers`` is found.
     """
     up = up_in_camera(pitch_rad)
     P = np.asarray(points_cam, np.float64)
     P = P[np.isfinite(P).all(1)]
     below = P @ up < 0
-    P = P[below & (P[:, 2] > 0)]
+    ahead = np.abs(P[:, 0]) < np.tan(np.radians(max_side_deg)) * np.maximum(P[:, 2], 0)
+    P = P[below & (P[:, 2] > 0) & ahead]
     if len(P) < min_inliers:
         return float("nan"), 0
     h0 = float(np.median(-(P @ up)))
@@ -85,12 +87,21 @@ def road_height(points_cam: np.ndarray, pitch_rad: float, rng: np.random.Generat
 
 
 def robust_smooth(values: np.ndarray, half_window: int, causal: bool = False) -> np.ndarray:
-    """Median of the finite values in a window around each index (or up to it, if causal).
+    """Median of the finite values in a window around each index.
 
-    NaN where the window holds no finite value. (N,) → (N,).
+    Non-causal: the values within ``half_window`` indices either side. Causal: the last
+    ``2 * half_window`` finite values up to and including the index. NaN where no finite
+    value is available. (N,) → (N,).
     """
     v = np.asarray(values, np.float64)
     out = np.full(len(v), np.nan)
+    if causal:
+        fin = np.flatnonzero(np.isfinite(v))
+        for i in range(len(v)):
+            j = np.searchsorted(fin, i, side="right")
+            if j:
+                out[i] = np.median(v[fin[max(0, j - 2 * half_window):j]])
+        return out
     for i in range(len(v)):
         lo = max(0, i - (2 * half_window if causal else half_window))
         hi = i + 1 if causal else min(len(v), i + half_window + 1)

@@ -81,6 +81,8 @@ class VOConfig:
     final_ba: bool = True
     final_ba_iterations: int = 10
     final_max_landmarks: int = 4000
+    # ... and at least this many per keyframe (long recordings need more to hold the scale).
+    final_landmarks_per_kf: int = 40
     # Initialisation when one motion does not explain most tracks (a big moving object):
     # fit a second essential matrix to the outliers and keep the more forward motion.
     forward_prior: bool = True
@@ -182,7 +184,9 @@ class MonoVO:
     def _record(self, k: int, flag: int, pose: np.ndarray, n_tracked: int = 0, n_inliers: int = 0):
         self.frames.append({"flag": flag, "causal": pose.copy(), "n_tracked": n_tracked, "n_inliers": n_inliers})
         h = float("nan")
-        if self.pitch is not None and self.initialised and flag in VALID_FLAGS and k in self.obs:
+        # the road height is measured at keyframes, right after the map was refined
+        is_kf = bool(self.kfs) and self.kfs[-1] == k
+        if self.pitch is not None and self.initialised and flag in VALID_FLAGS and k in self.obs and is_kf:
             h = self._road_height(k, pose)
         self.road_heights.append(h)
         if len(self.frames) >= 2 and flag in VALID_FLAGS:
@@ -530,8 +534,8 @@ class MonoVO:
         self.all_landmarks.update(self.landmarks)
         if self.cfg.final_ba:
             for seg in self.segments:
-                if len(seg) >= 3 and self._optimise(seg, self.all_landmarks, self.cfg.final_max_landmarks,
-                                                    self.cfg.final_ba_iterations):
+                budget = max(self.cfg.final_max_landmarks, self.cfg.final_landmarks_per_kf * len(seg))
+                if len(seg) >= 3 and self._optimise(seg, self.all_landmarks, budget, self.cfg.final_ba_iterations):
                     self.counts["final_ba_runs"] = self.counts.get("final_ba_runs", 0) + 1
         self.landmarks = self.all_landmarks
         n = len(self.frames)

@@ -55,10 +55,8 @@ def test_global_stage_sees_train_split_only(tmp_path):
     model = json.loads((report.output_dir("fit") / "model" / "model.json").read_text())
     assert model["trained_on"] == ["synth-s0001", "synth-s0002"]
     # adding a test recording changes neither the global stage's key nor its output
-    cfg5 = toy_config(tmp_path / "w", ["splits.test=[synth-s0004, synth-s0005]",
-                                       "recordings=[synthetic:seed=1,frames=5, synthetic:seed=2,frames=5, "
-                                       "synthetic:seed=3,frames=5, synthetic:seed=4,frames=5, "
-                                       "synthetic:seed=5,frames=5]"])
+    recs = json.dumps([f"synthetic:seed={i},frames=5" for i in range(1, 6)])
+    cfg5 = toy_config(tmp_path / "w", ["splits.test=[synth-s0004, synth-s0005]", f"recordings={recs}"])
     st = statuses(build(toy_pipeline(), cfg5))
     assert st["fit"] == "cached"
     assert st["gen[synth-s0005]"] == "ran" and st["apply[synth-s0005]"] == "ran"
