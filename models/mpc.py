@@ -3,14 +3,19 @@
 Each call of :meth:`MPC.step` plans ``H`` steps of ``dt`` seconds (default 30 × 0.1 s
 = 3 s) and applies the first one:
 
-1. Express everything in the vehicle's current frame (origin at the rear axle, x along
-   its heading), which keeps the QP's numbers small wherever the car is in the world.
+1. Delay compensation: with ``input_delay_s > 0`` (an actuator that responds late, e.g.
+   a steering motor's ≈0.1 s) plan from the state predicted that far ahead under the
+   command already sent, with the reference clock advanced as much (as Autoware's MPC
+   follower does). Everything is then expressed in that state's frame (origin at the
+   rear axle, x along its heading), which keeps the QP's numbers small wherever the
+   car is in the world.
 2. Nominal controls = the previous plan shifted by one step (on the first call the path's
-   curvature feed-forward); nominal states = an RK4 rollout of the bicycle from the
-   current state under them.
+   curvature feed-forward); nominal states = an RK4 rollout of the bicycle under them.
 3. Reference points: the path pose at the arc length onto which each nominal state
-   projects (lateral and heading errors are measured there), and the speed and arc
-   length the path's timing asks for at ``t + k·dt`` (speed and along-track errors).
+   projects (lateral and heading errors are measured there), and the speed the path's
+   timing asks for at ``t + k·dt`` and the arc length it advances by from ``t`` (speed
+   and along-track errors; along-track relative to where the car is, so a car that
+   fell behind, e.g. after a stop, is not pushed to catch up).
 4. Linearise the RK4 step around each nominal point (central differences, vectorised
    over the horizon): ``z[k+1] ≈ A_k z[k] + B_k u[k] + c_k``.
 5. Update the OSQP problem in place (the sparsity pattern never changes, so only the
@@ -21,10 +26,12 @@ Each call of :meth:`MPC.step` plans ``H`` steps of ``dt`` seconds (default 30 ×
 
 Decision vector ``X = [z_0 … z_H, u_0 … u_{H-1}]`` with ``z = [x, y, yaw, v]`` (m, m, rad,
 m/s) and ``u = [delta, a]`` (road-wheel rad, m/s²; held over each step). Constraints:
-``z_0`` = the measured state; the linearised dynamics; ``|delta| ≤ steer_max``,
+``z_0`` = the (delay-compensated) measured state; the linearised dynamics; ``|delta| ≤ steer_max``,
 ``a ∈ [accel_min, accel_max]``; ``|Δdelta| ≤ steer_rate·dt`` and ``Δa ∈ [jerk_min,
 jerk_max]·dt`` (the first step relative to the previously applied command); a hard cap
-``v ≤ speed_max``. Cost (per step, the last one ``terminal_factor`` times heavier)::
+``v ≤ speed_max``. The speed has no lower bound (with jerk limits ``v ≥ 0`` can be
+infeasible near a stop; the car's brakes hold it at 0, so a plan may show a slightly
+negative speed there). Cost (per step, the last one ``terminal_factor`` times heavier)::
 
     w_lateral e_lat² + w_heading e_yaw² + w_along e_s² + w_speed (v − v_ref)²
     + w_steer (delta − atan(L κ))² + w_accel (a − a_ref)²
@@ -76,24 +83,26 @@ class MPCConfig:
 
     dt_s: float = 0.1  # step of the plan = control period: 10 Hz, the dataset's frame rate
     horizon_steps: int = 30  # 3 s ahead: enough to brake from 15 m/s at 5 m/s², within a 4 s path
-    w_lateral: float = 30.0  # 1/m²: the quantity the targets are about
-    w_heading: float = 20.0  # 1/rad²: damps the lateral loop (0.1 rad costs like 8 cm)
+    w_lateral: float = 100.0  # 1/m²: the quantity the targets are about
+    w_heading: float = 60.0  # 1/rad²: damps the lateral loop (0.1 rad costs like 8 cm)
     w_along: float = 0.3  # 1/m²: keep the path's timing without fighting the speed term
     w_speed: float = 1.0  # s²/m²
     w_steer: float = 10.0  # 1/rad²: stay near the curvature's feed-forward angle
     w_accel: float = 0.2  # s⁴/m²: stay near the speed profile's acceleration
-    w_steer_rate: float = 10.0  # s²/rad²: smooth steering
+    w_steer_rate: float = 3.0  # s²/rad²: smooth steering without lagging the curvature
     w_jerk: float = 0.1  # s⁶/m²: smooth pedals
     terminal_factor: float = 3.0  # heavier last step: stands in for the cost beyond the horizon
+    input_delay_s: float = 0.1  # actuator latency to compensate, s: an EPS motor's ≈0.1 s; keeps a stiff tune stable
     max_along_error_m: float = 5.0  # clip of the along-track target: catch up gently when late
     speed_max_mps: float = 36.0  # hard cap on the planned speed (130 km/h)
     fallback_decel_mps2: float = -4.0  # braking of the fallback command when the QP fails
-    large_error_m: float = 1.0  # a plan deviating more than this is logged as not trackable
+    large_error_m: float = 1.0  # a plan deviating more than this is logged (debug) as not trackable
     project_window_m: float = 8.0  # half window of the path projection (keeps U-turns on their branch)
     eps_abs: float = 1e-4  # OSQP absolute tolerance
     eps_rel: float = 1e-4  # OSQP relative tolerance
     max_iter: int = 4000  # OSQP iteration cap; hitting it counts as a failure
     time_limit_s: float = 0.0  # OSQP time limit per solve, s (0 = none)
+    warm_start: bool = True  # keep the OSQP object and warm start it; False sets it up afresh each step
 
     def __post_init__(self) -> None:
         if self.dt_s <= 0 or self.horizon_steps < 2:
@@ -144,7 +153,7 @@ class MPC:
         self.prev_delta, self.prev_accel = self.limits.clip_box(delta, accel)
         self._u_plan: np.ndarray | None = None  # (H, 2) last solved controls
         self._s_hint: float | None = None  # arc length of the vehicle on the last reference
-        self._ref_id: int | None = None
+        self._ref: ReferencePath | None = None  # that reference (held, so identity is reliable)
 
     def step(self, state: np.ndarray, ref: ReferencePath, t: float = 0.0) -> ControlCommand:
         """Plan and return the command for the next control period.
@@ -155,21 +164,28 @@ class MPC:
             t: time on ``ref``'s clock, s (0 for a path made now, e.g. the agent's 4 s path).
 
         Returns:
-            The command; its ``predicted`` states are in ``ref``'s frame.
+            The command; its ``predicted`` states are in ``ref``'s frame and, when solved,
+            ``info["controls"]`` holds the planned ``(H, 2)`` [road-wheel rad, m/s²].
 
         Raises:
             ValueError: if ``state`` has NaN / inf entries or the wrong size.
         """
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         z = check_state(state)
         cfg, H = self.config, self.config.horizon_steps
-        if self._ref_id != id(ref):
-            self._s_hint, self._ref_id = None, id(ref)
+        if self._ref is not ref:  # a new path: search it whole once
+            self._s_hint, self._ref = None, ref
         s0 = ref.project(z[:2], self._s_hint, cfg.project_window_m)
         self._s_hint = s0
         e_lat0, e_yaw0 = ref.errors(z, s0)
+        zp, sp0, tp = z, s0, t
+        if cfg.input_delay_s > 0:  # plan from where the car will be when this command acts
+            zp = bicycle_step(z, np.array([self.prev_delta, self.prev_accel]), cfg.input_delay_s,
+                              self.vehicle.wheelbase_m)
+            sp0 = ref.project(zp[:2], s0, cfg.project_window_m)
+            tp = t + cfg.input_delay_s
 
-        data = self._problem_data(z, ref, t, s0)
+        data = self._problem_data(zp, ref, tp, sp0)
         sol, status = self._solve(data)
         if sol is None:
             cmd = self._fallback(z, status)
@@ -181,15 +197,17 @@ class MPC:
             self._u_plan = us
             pred_lat = np.abs(np.einsum("kj,kj->k", data["normal"], zs[1:, :2] - data["ref_xy"]))
             cmd = make_command(delta, accel, z[3], self.vehicle, self.powertrain, self.limits,
-                               self._to_world(zs, z), status="solved",
+                               self._to_world(zs, zp), status="solved",
                                predicted_lateral_max_m=float(pred_lat.max()),
-                               info={"osqp_status": status, "iterations": data.get("iter", 0)})
+                               info={"osqp_status": status, "iterations": data.get("iter", 0),
+                                     "controls": us})
             if cmd.predicted_lateral_max_m > cfg.large_error_m:
                 log.debug("MPC plan deviates %.2f m from the path at t=%.2f s (beyond the steering limit?)",
                           cmd.predicted_lateral_max_m, t)
         self.prev_delta, self.prev_accel = cmd.road_wheel_rad, cmd.accel_mps2
         cmd.lateral_error_m, cmd.heading_error_rad = e_lat0, e_yaw0
         cmd.solve_ms = 1e3 * (time.perf_counter() - t0)
+        cmd.cpu_ms = 1e3 * (time.thread_time() - c0)
         return cmd
 
     # ------------------------------------------------------------------ QP structure
@@ -250,7 +268,6 @@ class MPC:
             for rr, cc in ((0, 0), (0, 1), (1, 1), (2, 2), (3, 3)):
                 prow.append(b + rr)
                 pcol.append(b + cc)
-        self._n_P_state = len(prow)
         for k in range(H):
             for j in range(NU):
                 prow.append(self._iu(k) + j)
@@ -258,8 +275,7 @@ class MPC:
                 if k > 0:
                     prow.append(self._iu(k - 1) + j)
                     pcol.append(self._iu(k) + j)
-        self._P_rows, self._P_cols = np.array(prow), np.array(pcol)
-        self._P_perm, self._P_csc = _csc_pattern(self._P_rows, self._P_cols, (self.n, self.n))
+        self._P_perm, self._P_csc = _csc_pattern(np.array(prow), np.array(pcol), (self.n, self.n))
         # constant input part of P: Hessian of w (u - ff)² + w_rate (Δu/dt)²
         cfg, dt = self.config, self.config.dt_s
         w_in = (cfg.w_steer, cfg.w_accel)
@@ -363,16 +379,18 @@ class MPC:
 
     def _solve(self, d: dict) -> tuple[np.ndarray | None, str]:
         """Update (or set up) OSQP with this step's values and solve; (solution or None, status)."""
-        if not all(np.all(np.isfinite(d[k])) for k in ("Px", "q", "Ax", "x0")) or np.any(np.isnan(d["l"])):
+        if not all(np.all(np.isfinite(d[k])) for k in ("Px", "q", "Ax", "x0")) or np.any(
+            np.isnan(d["l"]) | np.isnan(d["u"])
+        ):
             return None, "non-finite problem data"
         if np.any(d["l"] > d["u"]):
             return None, "inconsistent bounds (l > u)"
         try:
-            if self._solver is None:
+            if self._solver is None or not self.config.warm_start:
                 self._setup(d)
             else:
                 self._solver.update(q=d["q"], l=d["l"], u=d["u"], Px=d["Px"], Ax=d["Ax"])
-            self._solver.warm_start(x=d["x0"])
+                self._solver.warm_start(x=d["x0"])
             res = self._solver.solve(raise_error=False)
         except Exception as exc:  # noqa: BLE001 - any solver failure must end in the safe fallback
             self._solver = None
@@ -389,7 +407,7 @@ class MPC:
         P.data = d["Px"].copy()
         A = self._A_csc.copy()
         A.data = d["Ax"].copy()
-        settings = dict(verbose=False, warm_starting=True, polishing=False, eps_abs=cfg.eps_abs,
+        settings = dict(verbose=False, warm_starting=cfg.warm_start, polishing=False, eps_abs=cfg.eps_abs,
                         eps_rel=cfg.eps_rel, max_iter=cfg.max_iter, check_termination=10)
         if cfg.time_limit_s > 0:
             settings["time_limit"] = cfg.time_limit_s
@@ -398,7 +416,11 @@ class MPC:
         self._solver = solver
 
     def _fallback(self, z: np.ndarray, reason: str) -> ControlCommand:
-        """Hold the steering and brake at ``fallback_decel_mps2`` within the jerk limit."""
+        """Hold the steering; ramp the acceleration down to ``fallback_decel_mps2`` at the jerk limit.
+
+        The command stays within every actuator limit, so from a positive acceleration the
+        first fallback steps release the throttle before the brake engages.
+        """
         cfg = self.config
         log.warning("MPC QP failed (%s) at v=%.2f m/s; applying fallback braking at %.1f m/s²",
                     reason, z[3], cfg.fallback_decel_mps2)
@@ -432,7 +454,6 @@ def _linearise(zn: np.ndarray, un: np.ndarray, dt: float, L: float, eps: float =
     Returns:
         ``A`` ``(H, 4, 4)``, ``B`` ``(H, 4, 2)``, ``f`` ``(H, 4)`` = the step at the nominal.
     """
-    H = len(zn)
     w = np.concatenate([zn, un], axis=1)  # (H, 6)
     pert = np.concatenate([np.eye(NX + NU), -np.eye(NX + NU)]) * eps  # (12, 6)
     wp = w[:, None, :] + pert[None]  # (H, 12, 6)

@@ -44,6 +44,8 @@ from models.vehicle import (
 
 log = logging.getLogger(__name__)
 
+PROJECT_WINDOW_M = 8.0  # half window when tracking the car's arc length along the path, m
+
 
 class Controller(Protocol):
     """What :func:`simulate` needs of a controller."""
@@ -89,6 +91,23 @@ class SimConfig:
     plant: PlantConfig = field(default_factory=PlantConfig)
     noise: NoiseConfig = field(default_factory=NoiseConfig)
     seed: int = 0  # seeds all noise
+    ego_paths: bool = False  # True: each period the controller gets a fresh ego-frame path (see ego_path)
+    ego_waypoints: int = 8  # N of those paths (DESIGN.md's traj_future)
+    ego_horizon_s: float = 4.0  # H of those paths, s
+
+    @classmethod
+    def realistic(cls, seed: int = 0, duration_s: float | None = None) -> SimConfig:
+        """A plant unlike the controller's model, as a real car is, with localisation noise.
+
+        Wheelbase and steering ratio 2 % off the defaults, a steering actuator with a
+        0.1 s and a powertrain with a 0.3 s time constant, observed position σ 2 cm,
+        yaw σ 0.002 rad, speed σ 0.05 m/s (a good GNSS-INS), actuator noise σ 0.002 rad
+        and 0.05 m/s².
+        """
+        plant = PlantConfig(vehicle=VehicleParams(wheelbase_m=2.90, steering_ratio=13.6),
+                            steer_lag_s=0.1, accel_lag_s=0.3)
+        noise = NoiseConfig(state_std=(0.02, 0.02, 0.002, 0.05), steer_std_rad=0.002, accel_std_mps2=0.05)
+        return cls(duration_s=duration_s, plant=plant, noise=noise, seed=seed)
 
 
 class Plant:
@@ -108,10 +127,14 @@ class Plant:
         """Integrate ``dt`` seconds with the pedal and steering-wheel inputs held."""
         cfg = self.cfg
         L = cfg.vehicle.wheelbase_m
-        d_cmd = float(np.clip(steering_wheel_rad / cfg.vehicle.steering_ratio + steer_noise,
-                              -cfg.steer_limit_rad, cfg.steer_limit_rad))
         h = dt / cfg.substeps
-        throttle, brake = float(np.clip(throttle, 0, 1)), float(np.clip(brake, 0, 1))
+        for lag in (cfg.steer_lag_s, cfg.accel_lag_s):
+            if 0 < lag < 0.5 * h:
+                raise ValueError(f"actuator lag {lag} s is below half the integration step {h} s; "
+                                 f"use 0 (ideal) or raise PlantConfig.substeps")
+        d_cmd = steering_wheel_rad / cfg.vehicle.steering_ratio + steer_noise
+        d_cmd = min(max(d_cmd, -cfg.steer_limit_rad), cfg.steer_limit_rad)
+        throttle, brake = min(max(throttle, 0.0), 1.0), min(max(brake, 0.0), 1.0)
 
         def deriv(s):
             x, y, yaw, v, d, a = s
@@ -161,12 +184,14 @@ class SimResult:
     lateral_error: np.ndarray  # (T,) m, left positive
     heading_error: np.ndarray  # (T,) rad
     solve_ms: np.ndarray  # (T,) controller wall time per step, ms
+    cpu_ms: np.ndarray  # (T,) controller CPU time per step, ms
     fallback: np.ndarray  # (T,) bool: the controller used its fallback
     saturated: np.ndarray  # (T,) bool: steering on its angle limit
     in_path: np.ndarray  # (T,) bool
     delta0: float  # applied command before the first step (for the rate checks)
     accel0: float
     dt: float
+    commands: list[ControlCommand] = field(default_factory=list)  # (T,) the controller's outputs
 
     @property
     def lateral_rms(self) -> float:
@@ -217,9 +242,16 @@ def simulate(controller: Controller, ref: ReferencePath, cfg: SimConfig | None =
 
     The plant starts at ``state0`` (default :func:`initial_state`) with its steering on
     the path's curvature there and zero acceleration; the controller is reset to the
-    same command. Each period: observe (true state + noise), command, integrate.
+    same command. Each period: observe (true state + noise), command, integrate. With
+    ``cfg.ego_paths`` the controller does not see ``ref`` itself but, as the driving
+    agent will, a fresh ``N``-waypoint path in its ego frame each period
+    (:func:`ego_path` from the observed pose) and the state ``[0, 0, 0, v]``.
     """
     cfg = cfg or SimConfig()
+    ctrl_dt = getattr(getattr(controller, "config", None), "dt_s", cfg.dt_s)
+    if abs(ctrl_dt - cfg.dt_s) > 1e-12:
+        raise ValueError(f"the controller plans with dt_s={ctrl_dt} s but the simulator steps "
+                         f"{cfg.dt_s} s; its rate limits assume its own period, so make them equal")
     rng = np.random.default_rng(cfg.seed)
     z0 = initial_state(ref) if state0 is None else np.asarray(state0, dtype=float)
     _, _, _, k0 = ref.pose_at(ref.project(z0[:2]))
@@ -230,21 +262,28 @@ def simulate(controller: Controller, ref: ReferencePath, cfg: SimConfig | None =
     duration = ref.end_t if cfg.duration_s is None else cfg.duration_s
     n = int(round(duration / cfg.dt_s))
     std = np.asarray(cfg.noise.state_std, dtype=float)
-    cols = {k: np.zeros(n) for k in ("delta", "accel", "throttle", "brake", "sw", "lat", "head", "ms")}
+    cols = {k: np.zeros(n) for k in ("delta", "accel", "throttle", "brake", "sw", "lat", "head", "ms", "cpu")}
     fallback, saturated = np.zeros(n, bool), np.zeros(n, bool)
     states = np.zeros((n + 1, 4))
     states[0] = plant.state
     s_hint = None
+    commands = []
     for i in range(n):
         t = i * cfg.dt_s
         true = plant.state
-        s_hint = ref.project(true[:2], s_hint, 8.0)
+        s_hint = ref.project(true[:2], s_hint, PROJECT_WINDOW_M)
         cols["lat"][i], cols["head"][i] = ref.errors(true, s_hint)
         obs = true + (rng.normal(0.0, std) if np.any(std > 0) else 0.0)
-        cmd = controller.step(obs, ref, t)
+        if cfg.ego_paths:
+            s_obs = ref.project(obs[:2], s_hint, PROJECT_WINDOW_M)
+            local = ego_path(ref, obs, s_obs, t, cfg.ego_waypoints, cfg.ego_horizon_s)
+            cmd = controller.step(np.array([0.0, 0.0, 0.0, obs[3]]), local, 0.0)
+        else:
+            cmd = controller.step(obs, ref, t)
+        commands.append(cmd)
         cols["delta"][i], cols["accel"][i] = cmd.road_wheel_rad, cmd.accel_mps2
         cols["throttle"][i], cols["brake"][i] = cmd.throttle, cmd.brake
-        cols["sw"][i], cols["ms"][i] = cmd.steering_wheel_deg, cmd.solve_ms
+        cols["sw"][i], cols["ms"][i], cols["cpu"][i] = cmd.steering_wheel_deg, cmd.solve_ms, cmd.cpu_ms
         fallback[i], saturated[i] = not cmd.ok, cmd.saturated
         sn = rng.normal(0.0, cfg.noise.steer_std_rad) if cfg.noise.steer_std_rad > 0 else 0.0
         an = rng.normal(0.0, cfg.noise.accel_std_mps2) if cfg.noise.accel_std_mps2 > 0 else 0.0
@@ -254,9 +293,27 @@ def simulate(controller: Controller, ref: ReferencePath, cfg: SimConfig | None =
     return SimResult(
         t=t, states=states, delta=cols["delta"], accel=cols["accel"], throttle=cols["throttle"],
         brake=cols["brake"], steering_wheel_deg=cols["sw"], lateral_error=cols["lat"],
-        heading_error=cols["head"], solve_ms=cols["ms"], fallback=fallback, saturated=saturated,
-        in_path=t <= ref.end_t, delta0=delta0, accel0=0.0, dt=cfg.dt_s,
+        heading_error=cols["head"], solve_ms=cols["ms"], cpu_ms=cols["cpu"], fallback=fallback, saturated=saturated,
+        in_path=t <= ref.end_t, delta0=delta0, accel0=0.0, dt=cfg.dt_s, commands=commands,
     )
+
+
+def ego_path(ref: ReferencePath, pose: np.ndarray, s: float, t: float, n: int = 8,
+             horizon_s: float = 4.0) -> ReferencePath:
+    """The path a perfect planner hands the controller at time ``t`` (DESIGN.md's ``traj_future``).
+
+    ``n`` waypoints at ``horizon/n … horizon`` seconds: along ``ref`` ahead of arc ``s``
+    (m, the car's projection) by as much as ``ref``'s timing advances from ``t`` (s),
+    expressed in the ego frame of ``pose`` = [x, y, yaw, …] (x forward, y left), then
+    densified by :func:`~models.vehicle.reference_from_waypoints` from the ego origin.
+    """
+    dt = horizon_s / n
+    tk = t + dt * np.arange(1, n + 1)
+    x, y, _, _ = ref.pose_at(s + ref.arc_at(tk) - ref.arc_at(t))
+    c, sn = math.cos(pose[2]), math.sin(pose[2])
+    dx, dy = x - pose[0], y - pose[1]
+    wp = np.stack([c * dx + sn * dy, -sn * dx + c * dy], axis=1)
+    return reference_from_waypoints(wp, dt * np.arange(1, n + 1))
 
 
 # --------------------------------------------------------------------------- synthetic paths
@@ -269,8 +326,9 @@ class SyntheticPathConfig:
     length_m: float = 600.0  # path length before the final stop
     speed_min_mps: float = 5.0  # target speeds are drawn per segment in [min, max]
     speed_max_mps: float = 15.0
-    lat_accel_max_mps2: float = 2.5  # curves are no tighter than v²/this (comfortable driving)
-    radius_min_m: float = 12.0  # tightest turn (an urban corner)
+    lat_accel_max_mps2: float = 3.0  # curves are no tighter than v²/this (brisk urban driving)
+    radius_min_m: float = 10.0  # tightest turn (an urban corner)
+    transition_s: float = 1.0  # curvature ramps (clothoids) take this long at the segment's speed
     accel_mps2: float = 1.2  # speed changes up ...
     decel_mps2: float = 1.8  # ... and down (calm driving)
     stop_prob: float = 0.25  # chance that a straight ends in a stop
@@ -282,7 +340,7 @@ class SyntheticPathConfig:
 def synthetic_path(seed: int, cfg: SyntheticPathConfig | None = None) -> ReferencePath:
     """A curvy road from ``seed``: straights, turns, S-bends, speed changes and stops.
 
-    The curvature is piecewise linear in arc length (clothoid transitions taking ≈1.5 s
+    The curvature is piecewise linear in arc length (clothoid transitions taking ``transition_s``
     at the segment's speed), so the path is drivable by a car with finite steering rate.
     Speeds obey ``v ≤ sqrt(lat_accel_max / |κ|)`` and the accel / decel limits; a stop
     brings the speed to 0 and dwells. Starts at the origin heading along x.
@@ -316,7 +374,7 @@ def synthetic_path(seed: int, cfg: SyntheticPathConfig | None = None) -> Referen
                 total += hold(0.0, 15.0, v)
             continue
         k_max = min(1.0 / cfg.radius_min_m, cfg.lat_accel_max_mps2 / v**2)
-        trans = max(1.5 * v, 6.0)
+        trans = max(cfg.transition_s * v, 4.0)
         arcs = [rng.uniform(0.4, 1.0) * k_max * rng.choice([-1, 1])]
         if kind == "s_bend":
             arcs.append(-arcs[0] * rng.uniform(0.7, 1.0))
@@ -331,15 +389,38 @@ def synthetic_path(seed: int, cfg: SyntheticPathConfig | None = None) -> Referen
     kappa = np.concatenate(kap_parts)
     v_target = np.concatenate(vt_parts)
     v_target = np.minimum(v_target, np.sqrt(cfg.lat_accel_max_mps2 / np.maximum(np.abs(kappa), 1e-6)))
-    for idx, _ in stops:
+    return path_from_curvature(kappa, v_target, ds, dict(stops), cfg.accel_mps2, cfg.decel_mps2, cfg.dt_s)
+
+
+def path_from_curvature(
+    kappa: np.ndarray,
+    v_target: np.ndarray,
+    ds: float = 0.1,
+    stops: dict[int, float] | None = None,
+    accel_mps2: float = 1.2,
+    decel_mps2: float = 1.8,
+    dt: float = 0.02,
+) -> ReferencePath:
+    """Reference from a curvature profile and target speeds, both ``(M,)`` every ``ds`` metres.
+
+    The path starts at the origin heading along x; yaw and position are integrated
+    (trapezoid) from ``kappa`` (1/m). The speed is the largest profile under
+    ``v_target`` (m/s) that the accel / decel limits (m/s²) allow; ``stops`` maps a
+    sample index to a dwell (s) where the speed is 0. Extended by
+    :func:`~models.vehicle.extend_path` (braking at ``decel_mps2``).
+    """
+    kappa = np.asarray(kappa, dtype=float)
+    v_target = np.asarray(v_target, dtype=float).copy()
+    stops = stops or {}
+    for idx in stops:
         v_target[idx] = 0.0
     s = ds * np.arange(len(kappa))
     yaw = np.concatenate([[0.0], np.cumsum(0.5 * (kappa[1:] + kappa[:-1]) * ds)])
     x = np.concatenate([[0.0], np.cumsum(0.5 * (np.cos(yaw[1:]) + np.cos(yaw[:-1])) * ds)])
     y = np.concatenate([[0.0], np.cumsum(0.5 * (np.sin(yaw[1:]) + np.sin(yaw[:-1])) * ds)])
-    v = _speed_profile(v_target, ds, cfg.accel_mps2, cfg.decel_mps2)
-    t, s_t, v_t = _timing(s, v, dict(stops), cfg.dt_s)
-    return extend_path(s, x, y, yaw, kappa, t, s_t, v_t, stop_decel_mps2=cfg.decel_mps2)
+    v = _speed_profile(v_target, ds, accel_mps2, decel_mps2)
+    t, s_t, v_t = _timing(s, v, stops, dt)
+    return extend_path(s, x, y, yaw, kappa, t, s_t, v_t, stop_decel_mps2=decel_mps2)
 
 
 def _speed_profile(v_target: np.ndarray, ds: float, acc: float, dec: float) -> np.ndarray:
@@ -436,7 +517,8 @@ def template_sequence(templates: np.ndarray, length: int, seed: int, speed_range
         cand = np.flatnonzero(ok_end & (np.abs(kin["v_start"] - kin["v_end"][cur]) <= speed_tol)
                               & (np.abs(kin["w_start"] - kin["w_end"][cur]) <= yaw_rate_tol))
         if len(cand) == 0:  # no smooth continuation: take the closest in speed
-            cand = np.array([int(np.argmin(np.abs(kin["v_start"] - kin["v_end"][cur]) + ~ok_end * 1e3))])
+            gap = np.abs(kin["v_start"] - kin["v_end"][cur]) + np.where(ok_end, 0.0, 1e3)
+            cand = np.array([int(np.argmin(gap))])
         cur = int(rng.choice(cand))
         seq.append(cur)
     return np.array(seq)

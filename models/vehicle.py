@@ -85,11 +85,29 @@ def bicycle_step(z: np.ndarray, u: np.ndarray, dt: float, wheelbase_m: float) ->
 
 
 def rollout(z0: np.ndarray, controls: np.ndarray, dt: float, wheelbase_m: float) -> np.ndarray:
-    """States ``(H+1, 4)`` from ``z0`` ``(4,)`` under ``controls`` ``(H, 2)``, one RK4 step each."""
+    """States ``(H+1, 4)`` from ``z0`` ``(4,)`` under ``controls`` ``(H, 2)``, one RK4 step each.
+
+    The same integration as :func:`bicycle_step`, written on Python floats because a
+    rollout is sequential and short (a few dozen steps): 10x faster than numpy here.
+    """
     out = np.empty((len(controls) + 1, NX))
-    out[0] = z0
-    for k, u in enumerate(controls):
-        out[k + 1] = bicycle_step(out[k], u, dt, wheelbase_m)
+    x, y, yaw, v = (float(c) for c in z0[:NX])
+    out[0] = x, y, yaw, v
+    h = dt
+    for k, (delta, a) in enumerate(np.asarray(controls, dtype=float).tolist()):
+        w = math.tan(delta) / wheelbase_m  # yaw rate per unit speed, 1/m
+        # the four RK4 stages; the yaw and speed stages are explicit since a is constant
+        v2, v4 = v + 0.5 * h * a, v + h * a
+        yaw2 = yaw + 0.5 * h * v * w
+        yaw3 = yaw + 0.5 * h * v2 * w
+        yaw4 = yaw + h * v2 * w
+        x += h / 6.0 * (v * math.cos(yaw) + 2 * v2 * math.cos(yaw2) + 2 * v2 * math.cos(yaw3)
+                        + v4 * math.cos(yaw4))
+        y += h / 6.0 * (v * math.sin(yaw) + 2 * v2 * math.sin(yaw2) + 2 * v2 * math.sin(yaw3)
+                        + v4 * math.sin(yaw4))
+        yaw += h / 6.0 * w * (v + 4 * v2 + v4)
+        v = v4
+        out[k + 1] = x, y, yaw, v
     return out
 
 
@@ -137,8 +155,8 @@ class ActuatorLimits:
     def clip_box(self, delta: float, accel: float) -> tuple[float, float]:
         """Clip a command to the steering and acceleration boxes."""
         return (
-            float(np.clip(delta, -self.steer_max_rad, self.steer_max_rad)),
-            float(np.clip(accel, self.accel_min_mps2, self.accel_max_mps2)),
+            min(max(float(delta), -self.steer_max_rad), self.steer_max_rad),
+            min(max(float(accel), self.accel_min_mps2), self.accel_max_mps2),
         )
 
 
@@ -157,10 +175,10 @@ def clip_command(
     pd, pa = limits.clip_box(prev_delta, prev_accel)
     lo = max(-limits.steer_max_rad, pd - limits.steer_rate_max_radps * dt)
     hi = min(limits.steer_max_rad, pd + limits.steer_rate_max_radps * dt)
-    d = float(np.clip(delta, lo, hi))
+    d = min(max(float(delta), lo), hi)
     lo = max(limits.accel_min_mps2, pa + limits.jerk_min_mps3 * dt)
     hi = min(limits.accel_max_mps2, pa + limits.jerk_max_mps3 * dt)
-    a = float(np.clip(accel, lo, hi))
+    a = min(max(float(accel), lo), hi)
     return d, a
 
 
@@ -202,8 +220,9 @@ class Powertrain:
 class ControlCommand:
     """One control step's output, the same for the MPC and the pure-pursuit baseline.
 
-    ``predicted`` is ``(H+1, 4)`` [x, y, yaw, v] in the frame of the state passed in,
-    row 0 being that state; for pure pursuit it is the command held over the horizon.
+    ``predicted`` is ``(H+1, 4)`` [x, y, yaw, v] in the frame of the state passed in;
+    row 0 is the state the plan starts from (the MPC's is the state passed in predicted
+    ``input_delay_s`` ahead); for pure pursuit it is the command held over the horizon.
     """
 
     road_wheel_rad: float  # road-wheel angle, rad, left positive
@@ -215,6 +234,7 @@ class ControlCommand:
     predicted: np.ndarray  # (H+1, 4) predicted states
     status: str = "solved"  # "solved", "fallback: <reason>", "pure_pursuit"
     solve_ms: float = 0.0  # wall time of the whole controller step, ms
+    cpu_ms: float = 0.0  # CPU time of this thread in that step, ms (wall minus preemption)
     lateral_error_m: float = 0.0  # signed (left positive) offset of the rear axle from the path now
     heading_error_rad: float = 0.0  # yaw − path yaw now, wrapped to (−π, π]
     predicted_lateral_max_m: float = 0.0  # largest |lateral error| along the prediction
@@ -261,7 +281,7 @@ def wrap_angle(a):
     return np.pi - np.mod(np.pi - np.asarray(a, dtype=float), 2.0 * np.pi)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # arrays: compare paths by identity
 class ReferencePath:
     """A dense reference: geometry sampled by arc length, speed sampled by time.
 
@@ -328,7 +348,8 @@ class ReferencePath:
             window_m: half width of the search window, m.
 
         Returns:
-            arc lengths ``(K,)`` (or a scalar for one position), m, refined on the segment.
+            arc lengths ``(K,)`` (or a scalar for one position), m, refined on the segment;
+            NaN where the guess is not finite.
         """
         pts = np.atleast_2d(np.asarray(xy, dtype=float))
         m = len(self.s)
@@ -336,7 +357,8 @@ class ReferencePath:
             idx = np.arange(m)[None, :].repeat(len(pts), 0)
         else:
             w = max(1, int(math.ceil(window_m / self.ds)))
-            centre = np.clip(np.rint(np.broadcast_to(s_guess, (len(pts),)) / self.ds).astype(int), 0, m - 1)
+            guess = np.broadcast_to(np.asarray(s_guess, dtype=float), (len(pts),))
+            centre = np.clip(np.rint(np.nan_to_num(guess) / self.ds).astype(int), 0, m - 1)
             idx = np.clip(centre[:, None] + np.arange(-w, w + 1)[None, :], 0, m - 1)
         d2 = (self.x[idx] - pts[:, :1]) ** 2 + (self.y[idx] - pts[:, 1:2]) ** 2
         j = idx[np.arange(len(pts)), np.argmin(d2, axis=1)]
@@ -354,6 +376,8 @@ class ReferencePath:
             sel = d < bestd
             best = np.where(sel, self.s[a] + u * self.ds, best)
             bestd = np.where(sel, d, bestd)
+        if s_guess is not None:
+            best = np.where(np.isfinite(guess), best, np.nan)  # no guess, no answer
         return best if np.ndim(xy) > 1 else float(best[0])
 
     def errors(self, state: np.ndarray, s: float) -> tuple[float, float]:
@@ -418,6 +442,7 @@ def reference_from_waypoints(
     ds: float = 0.1,
     dt: float = 0.02,
     stop_decel_mps2: float = 2.0,
+    min_move_m: float = 0.2,
 ) -> ReferencePath:
     """Dense reference implied by timed waypoints (e.g. DESIGN.md's 8 at t+0.5 … t+4 s).
 
@@ -427,7 +452,8 @@ def reference_from_waypoints(
     ``start``'s yaw, resampled every ``ds`` metres of arc. Speed: the arc length at the
     waypoint times is interpolated with a monotone (PCHIP) spline, so the speed comes
     from the waypoints' spacing and is never negative (waypoints 2 m apart every 0.5 s
-    give 4 m/s); points closer than 5 cm (a stopped car) only add time. The path is
+    give 4 m/s); a point closer than ``min_move_m`` to the last point kept for the
+    geometry (a stopped car, or one whose position jitters) only adds time. The path is
     extended past its end by :func:`extend_path` (last heading held, braking to a stop
     at ``stop_decel_mps2``).
 
@@ -438,6 +464,7 @@ def reference_from_waypoints(
         ds: arc-length spacing of the dense geometry, m.
         dt: time spacing of the dense speed profile, s.
         stop_decel_mps2: deceleration of the extension past the last waypoint, m/s².
+        min_move_m: smallest move that adds a point to the geometry, m.
 
     Raises:
         ValueError: on empty, mis-shaped or non-finite input, or times not increasing.
@@ -458,8 +485,11 @@ def reference_from_waypoints(
     chord = np.linalg.norm(np.diff(pts, axis=0), axis=1)
     sk = np.concatenate([[0.0], np.cumsum(chord)])  # chord length reached at each knot
 
-    # geometry: knots that move (a stopped car repeats its position)
-    keep = np.concatenate([[True], chord >= 0.05])
+    # geometry: knots that moved from the last kept one (a stopped car repeats its position)
+    keep = [0]
+    for i in range(1, len(pts)):
+        if math.hypot(*(pts[i] - pts[keep[-1]])) >= min_move_m:
+            keep.append(i)
     gp, gs = pts[keep], sk[keep]
     if len(gp) >= 2:
         gs = gs - gs[0]

@@ -12,8 +12,11 @@ from pipelines.engine import Pipeline
 
 def default_stages() -> list:
     from pipelines.stages.ingest import Ingest
+    from pipelines.stages.pose_graph import PoseGraph, Trajectories
+    from pipelines.stages.tracks import Tracks
+    from pipelines.stages.vo import VisualOdometry
 
-    return [Ingest()]
+    return [Ingest(), Tracks(), VisualOdometry(), PoseGraph(), Trajectories()]
 
 
 def default_pipeline() -> Pipeline:
