@@ -352,6 +352,20 @@ class MonoVO:
             return best
         return hyps[0]
 
+    def _translation_parallax(self, kf: int, T: np.ndarray, ids: np.ndarray, pts: np.ndarray) -> float:
+        """Median track displacement since keyframe ``kf`` after removing the rotation (px at f=1000)."""
+        if kf not in self.obs:
+            return 0.0
+        i0, p0 = self.obs[kf]
+        _, a, b = self._common(i0, p0, ids, pts)
+        if len(a) == 0:
+            return 0.0
+        R = (inv(T) @ self.poses[kf])[:3, :3]  # kf camera -> current camera
+        H = self.K @ R @ np.linalg.inv(self.K)
+        ah = np.c_[a, np.ones(len(a))] @ H.T
+        pred = ah[:, :2] / np.where(np.abs(ah[:, 2:]) < 1e-12, 1e-12, ah[:, 2:])
+        return float(np.median(np.linalg.norm(pred - b, axis=1))) / self.px_scale
+
     def _dynamic_fraction(self, kf: int, T: np.ndarray, ids: np.ndarray, pts: np.ndarray) -> float:
         """Fraction of tracks common with keyframe ``kf`` whose Sampson error under pose ``T`` > 2 px."""
         i0, p0 = self.obs.get(kf, self.kf_obs.get(kf, (None, None)))
@@ -417,7 +431,11 @@ class MonoVO:
             self._reset(k)
             return LOST
         n_kf_tracked = sum(1 for i in self.obs[last_kf][0] if int(i) in self.landmarks)
-        make_kf = kf_flow >= cfg.kf_parallax_px or n_tracked < cfg.kf_min_tracked * max(n_kf_tracked, 1)
+        # keyframes need parallax from translation: flow explained by the rotation since the
+        # last keyframe gives no baseline (sharp turns would otherwise spawn keyframes
+        # with tiny baselines and poorly triangulated landmarks)
+        trans_flow = self._translation_parallax(last_kf, T, ids, pts)
+        make_kf = trans_flow >= cfg.kf_parallax_px or n_tracked < cfg.kf_min_tracked * max(n_kf_tracked, 1)
         if make_kf:
             self.poses[k] = T
             self.kfs.append(k)
