@@ -273,6 +273,10 @@ class MonoVO:
         cid, a, b = self._common(i0, p0, ids, pts)
         hyp = self._relative_motion(a, b)
         if hyp is None:
+            # enough parallax but no consistent motion: start again from this frame, whose
+            # tracks are fresh, instead of waiting for the reference to run out of tracks
+            self.ref = k
+            self.poses[k] = self.ref_pose.copy()
             self._record(k, INIT if not self.reinit_pending else LOST, self.ref_pose, n_common)
             return self.frames[-1]["flag"]
         n_in, R, t, inl = hyp

@@ -60,3 +60,100 @@ def bench_kitti(quick: bool) -> list[Figure]:
                target=0.5, target_op=">=",
                note=f"frames/s at 1226x370: tracking alone {fps_track:.1f}, tracks+vo {fps_both:.1f}"),
     ]
+
+
+def _synthetic_runs(quick: bool):
+    """Tracks + VO + pose-graph inputs for the benchmark's synthetic recordings (cached renders)."""
+    from pathlib import Path
+
+    import cv2
+
+    from autolabel.geometry import to44
+    from autolabel.vo import MonoVO
+    from pipelines.sources.synthetic import open_synthetic
+    from pipelines.stages.pose_graph import final_road_heights
+    from tests.conftest import REPO
+
+    seeds, frames = ((1,), 80) if quick else ((1, 2, 3), 300)
+    cache = REPO / "work" / "bench" / "sources"
+    runs = []
+    for seed in seeds:
+        rec = open_synthetic({"seed": seed, "frames": frames}, Path(cache))
+        cv2.setRNGSeed(seed)
+        from autolabel.tracking import KLTTracker
+
+        tr = KLTTracker()
+        seq = [tr.step(img) for _, img in rec.frames()]
+        vo = MonoVO(rec.camera.K, None, pitch_rad=rec.camera_pitch_rad)
+        for k, (ids, pts) in enumerate(seq):
+            vo.process(k, ids, pts)
+        res = vo.finish()
+        tid = np.concatenate([i for i, _ in seq])
+        fr = np.concatenate([np.full(len(i), k) for k, (i, _) in enumerate(seq)])
+        heights = final_road_heights(res.poses, res.landmark_ids, res.landmarks,
+                                     {"track_id": tid, "frame": fr}, rec.camera_pitch_rad, seed)
+        runs.append({"rec": rec, "seq": seq, "vo": res, "heights": heights,
+                     "gt": to44(rec.ground_truth.poses())})
+    return runs
+
+
+@register("odometry")
+def bench_synthetic(quick: bool) -> list[Figure]:
+    import dataclasses
+
+    from autolabel.geometry import ate, evaluate, path_length
+    from autolabel.kiss import KissConfig, relative_poses
+    from autolabel.pose_graph import PoseGraphConfig, PoseGraphInputs, solve
+    from autolabel.scale import body_from_camera
+    from autolabel.vo import textbook_vo
+
+    runs = _synthetic_runs(quick)
+    vo_pct, tb_pct, gps_pct, gpsimu_pct, mono_pct, speed_rms, gap = [], [], [], [], [], [], []
+    kiss_with, kiss_without = [], []
+    for r in runs:
+        rec, res, gt = r["rec"], r["vo"], r["gt"]
+        L = path_length(gt)
+        vo_pct.append(evaluate(res.poses, gt).ate_sim3_pct)
+        tb_pct.append(evaluate(textbook_vo(r["seq"], rec.camera.K), gt).ate_sim3_pct)
+        inp = PoseGraphInputs(t_ns=rec.timestamps_ns, vo_poses=res.poses, vo_causal=res.causal,
+                              vo_valid=res.valid, road_height=r["heights"], road_height_causal=res.road_height_causal,
+                              camera_height_m=rec.camera_height_m, camera_pitch_rad=rec.camera_pitch_rad,
+                              gps=rec.gps(), imu=rec.imu(), speed=rec.speed())
+        full = solve(inp, PoseGraphConfig())
+        gps_pct.append(100 * ate(full.camera, gt, "se3") / L)
+        gap.append(float(np.median(np.linalg.norm(full.camera[:, :3, 3] - full.camera_causal[:, :3, 3], axis=1))))
+        v_gt = np.linalg.norm(np.gradient(gt[:, :3, 3], axis=0), axis=1) * 10.0
+        speed_rms.append(float(np.sqrt(np.mean((full.speed_mps - v_gt) ** 2))))
+        gpsimu_pct.append(100 * ate(solve(inp, PoseGraphConfig(use_speed=False)).camera, gt, "se3") / L)
+        mono = solve(inp, PoseGraphConfig(use_gps=False, use_imu=False, use_speed=False))
+        mono_pct.append(100 * ate(mono.camera, gt, "se3") / L)
+        if not quick:
+            kcfg = KissConfig(stride=3)
+            depths = [rec.ground_truth.depth(i) for i in range(len(rec))]
+            T_bc = body_from_camera(rec.camera_height_m, rec.camera_pitch_rad)
+            T_cb = np.linalg.inv(T_bc)
+            sig = np.r_[np.full(3, np.radians(kcfg.rot_sigma_deg)), np.full(3, kcfg.trans_sigma_m)]
+            extra = [(a, b, T_bc @ T @ T_cb, sig) for a, b, T in relative_poses(depths, rec.camera.K, kcfg)]
+            mono_cfg = PoseGraphConfig(use_gps=False, use_imu=False, use_speed=False)
+            with_k = solve(dataclasses.replace(inp, extra=extra), mono_cfg)
+            kiss_with.append(100 * ate(with_k.camera, gt, "se3") / L)
+            kiss_without.append(mono_pct[-1])
+    n = len(runs)
+    frames = len(runs[0]["rec"])
+    figs = [
+        Figure("odometry.synthetic_vo_ate_sim3_pct", float(np.mean(vo_pct)), "% of path", baseline=float(np.mean(tb_pct)),
+               baseline_name="textbook frame-to-frame, same tracks", target=1.0, target_op="<=",
+               note=f"mean over {n} synthetic seeds x {frames} frames; per seed {np.round(vo_pct, 2).tolist()} vs textbook {np.round(tb_pct, 2).tolist()}"),
+        Figure("odometry.synthetic_gps_ate_pct", float(np.mean(gps_pct)), "% of path", target=1.0, target_op="<=",
+               baseline=float(np.mean(gpsimu_pct)), baseline_name="GPS + IMU without wheel speed",
+               note=f"SE(3)-aligned metric ATE, VO + GPS + IMU + wheel speed; per seed {np.round(gps_pct, 2).tolist()}; GPS+IMU only {np.round(gpsimu_pct, 2).tolist()}"),
+        Figure("odometry.synthetic_mono_ate_pct", float(np.mean(mono_pct)), "% of path", target=3.0, target_op="<=",
+               note=f"SE(3)-aligned, VO + camera-height scale only (no GPS, IMU, speed); per seed {np.round(mono_pct, 2).tolist()}"),
+        Figure("odometry.speed_rms_mps", float(np.mean(speed_rms)), "m/s",
+               note=f"fused speed vs ground truth; median causal-vs-smoothed position gap {np.mean(gap):.2f} m"),
+    ]
+    if kiss_with:
+        figs.append(Figure("odometry.kiss_icp_ate_ratio", float(np.mean(kiss_with) / np.mean(kiss_without)), "x",
+                           note=f"mono graph with / without KISS-ICP factors on ground-truth depth: "
+                                f"{np.round(kiss_with, 2).tolist()} % vs {np.round(kiss_without, 2).tolist()} %"))
+    return figs
