@@ -1,0 +1,130 @@
+"""The pose graph on exact synthetic inputs: fusion, scale and every bad-input case."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from autolabel.geometry import ate, path_length
+from autolabel.pose_graph import PG_DEAD_RECKONING, PoseGraphConfig, PoseGraphInputs, enu_to_latlon, solve
+from autolabel.scale import body_from_camera
+from pipelines.sources.base import GpsStream, ImuStream, SpeedStream
+from tests.autolabel.test_trajectory import circle_path
+
+LAT0, LON0 = 12.9716, 77.5946
+
+
+def make_inputs(seed=0, n=200, vo_scale=0.3, gps_sigma=2.0):
+    rng = np.random.default_rng(seed)
+    body, t = circle_path(n=n, v=8.0, yaw_rate=0.12)
+    T_bc = body_from_camera(1.5, 0.03)
+    cam = body @ T_bc
+    # VO: camera poses up to scale with small per-step noise
+    vo = cam.copy()
+    vo[:, :3, 3] = cam[:, :3, 3] * vo_scale + np.cumsum(rng.normal(0, 0.003, (n, 3)), 0)
+    # GPS at 2 Hz with noise
+    gi = np.arange(0, n, 5)
+    en = body[gi, :2, 3] + rng.normal(0, gps_sigma, (len(gi), 2))
+    lat, lon = enu_to_latlon(en, LAT0, LON0)
+    gps = GpsStream(t[gi], lat, lon, np.full(len(gi), np.nan), np.full(len(gi), gps_sigma))
+    # IMU at 100 Hz: constant yaw rate, gravity
+    ti = np.arange(t[0], t[-1] + 1, 10_000_000, dtype=np.int64)
+    gyro = np.tile([0.0, 0.0, 0.12], (len(ti), 1)) + rng.normal(0, 0.002, (len(ti), 3))
+    accel = np.tile([0.0, 0.96, 9.80665], (len(ti), 1))
+    imu = ImuStream(ti, gyro, accel)
+    ts = t[::1]
+    speed = SpeedStream(ts, 8.0 + rng.normal(0, 0.05, len(ts)))
+    inp = PoseGraphInputs(t_ns=t, vo_poses=vo, vo_causal=vo, vo_valid=np.ones(n, bool),
+                          road_height=np.full(n, 1.5 * vo_scale), road_height_causal=np.full(n, 1.5 * vo_scale),
+                          camera_height_m=1.5, camera_pitch_rad=0.03, gps=gps, imu=imu, speed=speed)
+    return inp, cam
+
+
+def pct(res, cam):
+    return 100 * ate(res.camera, cam, "se3") / path_length(cam)
+
+
+def test_full_fusion_is_metric_and_accurate():
+    inp, cam = make_inputs()
+    res = solve(inp)
+    assert pct(res, cam) < 1.0
+    assert np.allclose(res.speed_mps[2:-2], 8.0, atol=0.3)
+    assert np.allclose(res.yaw_rate[2:-2], 0.12, atol=0.02)
+    assert res.valid.all() and res.counts["gps_factors"] == 40
+    causal = 100 * ate(res.camera_causal, cam, "se3") / path_length(cam)
+    assert causal < 3.0
+
+
+def test_camera_height_alone_fixes_the_scale():
+    inp, cam = make_inputs()
+    res = solve(inp, PoseGraphConfig(use_gps=False, use_imu=False, use_speed=False))
+    assert res.counts["scale_source"] == "camera_height"
+    assert np.allclose(res.scale, 1 / 0.3, rtol=1e-6)
+    assert pct(res, cam) < 1.0
+
+
+def test_gps_jumps_are_rejected():
+    inp, cam = make_inputs()
+    g = inp.gps
+    lat, lon = g.lat.copy(), g.lon.copy()
+    for j in (7, 8, 21):  # hundreds of metres off
+        lat[j] += 0.004
+        lon[j] -= 0.003
+    bad = dataclasses.replace(inp, gps=GpsStream(g.t_ns, lat, lon, g.alt, g.accuracy))
+    res = solve(bad, PoseGraphConfig(use_speed=False))
+    assert res.counts["gps_rejected_jumps"] == 3
+    assert pct(res, cam) < 1.5
+
+
+def test_gps_dropout_and_no_gps_at_all():
+    inp, cam = make_inputs()
+    g = inp.gps
+    keep = (g.t_ns < 5e9) | (g.t_ns > 14e9)  # a 9 s dropout
+    lat = np.where(keep, g.lat, np.nan)
+    res = solve(dataclasses.replace(inp, gps=GpsStream(g.t_ns, lat, g.lon, g.alt, g.accuracy)))
+    assert res.counts["gps_missing"] == int((~keep).sum()) and pct(res, cam) < 1.0
+    res2 = solve(dataclasses.replace(inp, gps=None))
+    assert pct(res2, cam) < 1.0 and res2.origin_latlon is None
+
+
+def test_imu_nan_and_out_of_order_samples():
+    inp, cam = make_inputs()
+    imu = inp.imu
+    gyro = imu.gyro.copy()
+    gyro[100:150] = np.nan
+    t = imu.t_ns.copy()
+    t[300], t[301] = t[301], t[300]
+    res = solve(dataclasses.replace(inp, imu=ImuStream(t, gyro, imu.accel)))
+    assert res.counts["imu_nan_samples"] == 50 and res.counts["imu_out_of_order"] >= 1
+    assert np.isfinite(res.camera).all() and pct(res, cam) < 1.0
+
+
+def test_no_usable_vo_is_flagged_not_silent():
+    inp, cam = make_inputs()
+    dead = dataclasses.replace(inp, vo_valid=np.zeros(len(inp.t_ns), bool), gps=None, speed=None)
+    res = solve(dead)
+    assert (res.flags == PG_DEAD_RECKONING).sum() >= len(inp.t_ns) - 1
+    assert res.counts["bridged_frames"] >= len(inp.t_ns) - 1
+    assert np.isfinite(res.camera).all()
+    # with GPS and speed the same recording is still recovered
+    res2 = solve(dataclasses.replace(inp, vo_valid=np.zeros(len(inp.t_ns), bool)))
+    assert pct(res2, cam) < 1.5 and res2.valid.all()
+
+
+def test_every_factor_type_can_be_switched_off():
+    inp, _ = make_inputs(n=60)
+    off = PoseGraphConfig(use_vo=False, use_gps=False, use_imu=False, use_speed=False,
+                          use_camera_height=False, use_upright_prior=False)
+    res = solve(inp, off)
+    assert np.isfinite(res.camera).all() and (res.flags == PG_DEAD_RECKONING).sum() == 59
+
+
+@pytest.mark.parametrize("n", [1, 2])
+def test_tiny_recordings(n):
+    inp, _ = make_inputs(n=max(n, 2))
+    sub = PoseGraphInputs(t_ns=inp.t_ns[:n], vo_poses=inp.vo_poses[:n], vo_causal=inp.vo_causal[:n],
+                          vo_valid=inp.vo_valid[:n], camera_height_m=1.5, camera_pitch_rad=0.03)
+    res = solve(sub)
+    assert res.camera.shape == (n, 4, 4)
