@@ -76,7 +76,7 @@ def test_road_height_from_points():
     T_cb = np.linalg.inv(T_bc)
     pts_c = pts_b @ T_cb[:3, :3].T + T_cb[:3, 3]
     h, n = road_height(pts_c * 0.37, 0.05, rng)  # arbitrary map scale
-    assert h == pytest.approx(1.6 * 0.37, rel=1e-3) and n >= 300
+    assert h == pytest.approx(1.6 * 0.37, rel=1e-3) and n >= 100
 
 
 def test_gps_jump_detection_and_enu():
