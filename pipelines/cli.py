@@ -72,6 +72,7 @@ def build(
     force: list[str] = typer.Option([], "--force", help="Re-run this stage and everything downstream even if cached."),
     workers: int | None = typer.Option(None, "--workers", "-j", help="Processes for per-recording stages."),
     executor: str | None = typer.Option(None, "--executor", help="local (default) or ray."),
+    ray_address: str | None = typer.Option(None, "--ray-address", help="Existing Ray cluster, e.g. auto or ray://head:10001."),
     keep_going: bool = typer.Option(False, "--keep-going", "-k", help="Continue with the other recordings when one fails."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars."),
     verbose: bool = typer.Option(False, "--verbose", "-v"),
@@ -85,6 +86,8 @@ def build(
     from pipelines.runner import build as run_build
 
     try:
+        if ray_address:
+            set_ = [*set_, f"build.ray_address={ray_address}"]
         pipeline, cfg = _load(config, set_, recording)
         report = run_build(pipeline, cfg, only=only, from_=from_, force=force, keep_going=keep_going,
                            progress=not quiet, workers=workers, executor=executor,
