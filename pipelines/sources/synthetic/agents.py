@@ -25,7 +25,12 @@ import numpy as np
 from pipelines.sources.base import CLASS_ID
 from pipelines.sources.synthetic import meshes as mh
 from pipelines.sources.synthetic.config import WorldConfig
-from pipelines.sources.synthetic.ego import EGO_HALF_WIDTH, EGO_LENGTH_FRONT, EGO_LENGTH_REAR, EgoTrack
+from pipelines.sources.synthetic.ego import (
+    EGO_HALF_WIDTH,
+    EGO_LENGTH_FRONT,
+    EGO_LENGTH_REAR,
+    EgoTrack,
+)
 from pipelines.sources.synthetic.road import Road
 from pipelines.sources.synthetic.textures import M, srgb
 
@@ -334,9 +339,10 @@ class _Planner:
         tc = t[c]
         side = 1.0 if rng.uniform() < 0.3 else -1.0
         gap_final = EGO_LENGTH_FRONT + half_l + rng.uniform(3.0, 6.0)
-        # longitudinal offset to the ego: from behind to gap_final over 5 s, then opening
-        rel = np.interp(t, [tc - 5.0, tc - 1.0, tc + 1.5, tc + 60.0],
-                        [-8.0, gap_final - 1.0, gap_final, gap_final + 60.0])
+        # longitudinal offset to the ego: closing in from far behind at 2 m/s, overtaking
+        # within 4 s, merging ahead with gap_final, then slowly pulling away
+        rel = np.interp(t, [tc - 60.0, tc - 5.0, tc - 1.0, tc + 1.5, tc + 60.0],
+                        [-118.0, -8.0, gap_final - 1.0, gap_final, gap_final + 60.0])
         lat = side * (EGO_HALF_WIDTH + half_w + 1.2)
         # lateral: beside until clear ahead, then merge onto the ego's line within 2.5 s
         merge_t = np.interp(t, [tc - 1.0, tc + 1.5], [1.0, 0.0])

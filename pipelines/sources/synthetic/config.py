@@ -19,7 +19,7 @@ from typing import Any
 from pipelines.errors import SpecError
 
 # Bump whenever the generated files change for the same parameters.
-GENERATOR_VERSION = "1.0.0"
+GENERATOR_VERSION = "1.1.0"
 
 
 @dataclass(frozen=True)
@@ -260,6 +260,15 @@ def _coerce(key: str, value: Any, kind: type) -> Any:
 def default_id(cfg: WorldConfig) -> str:
     """The recording id used when none is given: ``synth-s{seed:04d}``."""
     return f"synth-s{cfg.seed:04d}"
+
+
+def check_rec_id(rec_id: str) -> str:
+    """Return ``rec_id`` if it is a plain folder name, else raise :class:`SpecError`."""
+    if (not rec_id or rec_id in (".", "..") or rec_id.startswith(".")
+            or any(c in rec_id for c in "/\\\0")):
+        raise SpecError(f"recording id {rec_id!r} must be a plain folder name (no '/', not starting "
+                        "with '.')")
+    return rec_id
 
 
 def spec_identity(cfg: WorldConfig) -> dict[str, Any]:

@@ -171,7 +171,7 @@ def _speed_plan(cfg: WorldConfig, road: Road, rng: np.random.Generator) -> np.nd
     i = 0
     while i < n:
         span = int(rng.uniform(40.0, 120.0) / DS)
-        v[i:i + span] = np.clip(cfg.cruise_speed_mps * rng.uniform(0.45, 1.35), 1.5,
+        v[i:i + span] = np.clip(cfg.cruise_speed_mps * rng.uniform(0.5, 1.6), 1.5,
                                 cfg.max_speed_mps)
         i += span
     win = int(20.0 / DS) | 1

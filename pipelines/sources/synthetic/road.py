@@ -140,7 +140,7 @@ def build_road(cfg: WorldConfig, rng: np.random.Generator) -> Road:
     """
     reach = cfg.duration_s * cfg.max_speed_mps
     length = EGO_START_S + reach + VIEW_AHEAD_M
-    expected = max(cfg.duration_s * cfg.cruise_speed_mps * 0.7, 1.0)
+    expected = max(cfg.duration_s * cfg.cruise_speed_mps * 0.5, 1.0)
     for attempt in range(30):
         road = _try_build(cfg, rng, length, expected, sharp=cfg.sharp_turns if attempt < 20 else 0)
         if _self_clear(road, cfg):

@@ -10,7 +10,7 @@ Anti-aliasing: each pattern fades to its mean where its cell size drops below a 
 pixels (``fp`` = metres covered by one pixel at the hit), so distant surfaces do not
 flicker from frame to frame and corners track like on real video.
 
-Colours are linear RGB floats in [0, 1]; :func:`srgb` converts 8-bit sRGB constants.
+Colours are linear RGB floats in [0, 1]; :func:`srgb` converts 8-bit display constants.
 """
 
 from __future__ import annotations
@@ -22,7 +22,8 @@ import numpy as np
 
 
 class M(IntEnum):
-    """Material ids (one per triangle)."""
+    """Material ids (one per triangle). The road-like strips that use road coordinates
+    (ASPHALT, PAVING, KERB) have the lowest ids: the renderer relies on it."""
 
     ASPHALT = 1
     PAVING = 2
@@ -48,8 +49,9 @@ class M(IntEnum):
 
 
 def srgb(c: tuple[float, float, float] | np.ndarray) -> np.ndarray:
-    """8-bit sRGB colour(s) -> linear RGB float32."""
-    return (np.asarray(c, dtype=np.float32) / 255.0) ** 2.2
+    """8-bit display colour(s) -> linear RGB float32 (the inverse of the camera's
+    gamma-2 response, so a lit surface shows about its nominal colour)."""
+    return (np.asarray(c, dtype=np.float32) / np.float32(255.0)) ** 2
 
 
 @dataclass
@@ -97,16 +99,39 @@ def rand2(i: np.ndarray, j: np.ndarray, seed: np.ndarray | int) -> np.ndarray:
     return (hash2(i, j, seed) >> np.uint32(8)).astype(np.float32) * np.float32(1.0 / (1 << 24))
 
 
+_TABLE_N = 512
+_TABLE = np.random.default_rng(20240531).random((_TABLE_N, _TABLE_N)).astype(np.float32)
+_COLS = 1024  # cv2.remap wants both map dimensions below 32767
+
+
 def vnoise(u: np.ndarray, v: np.ndarray, seed: np.ndarray | int) -> np.ndarray:
-    """Smooth value noise in [0, 1] on the unit lattice."""
-    fu, fv = np.floor(u), np.floor(v)
-    iu, iv = fu.astype(np.int64), fv.astype(np.int64)
-    a, b = (u - fu).astype(np.float32), (v - fv).astype(np.float32)
-    a = a * a * (3 - 2 * a)
-    b = b * b * (3 - 2 * b)
-    n00, n10 = rand2(iu, iv, seed), rand2(iu + 1, iv, seed)
-    n01, n11 = rand2(iu, iv + 1, seed), rand2(iu + 1, iv + 1, seed)
-    return (n00 + (n10 - n00) * a) * (1 - b) + (n01 + (n11 - n01) * a) * b
+    """Value noise in [0, 1] on the unit lattice: a fixed 512x512 random table
+    (period 512 cells), bilinearly interpolated by ``cv2.remap``; ``seed`` (scalar or
+    per point) shifts the table so different seeds look unrelated."""
+    import cv2
+
+    u = np.asarray(u, np.float32).ravel()
+    v = np.asarray(v, np.float32).ravel()
+    n = u.shape[0]
+    if n == 0:
+        return np.zeros(0, np.float32)
+    if np.ndim(seed) == 0:
+        h = int(hash2(np.array([int(seed)]), np.array([0]), 0)[0])
+        du, dv = np.float32(h & 511), np.float32((h >> 9) & 511)
+    else:
+        h = hash2(seed, 0, 0)
+        du = (h & np.uint32(511)).astype(np.float32)
+        dv = ((h >> np.uint32(9)) & np.uint32(511)).astype(np.float32)
+    rows = -(-n // _COLS)
+    mu = np.empty(rows * _COLS, np.float32)
+    mv = np.empty(rows * _COLS, np.float32)
+    np.add(u, du, out=mu[:n])
+    np.add(v, dv, out=mv[:n])
+    mu[n:] = 0.0
+    mv[n:] = 0.0
+    out = cv2.remap(_TABLE, mu.reshape(rows, _COLS), mv.reshape(rows, _COLS), cv2.INTER_LINEAR,
+                    borderMode=cv2.BORDER_WRAP)
+    return out.ravel()[:n]
 
 
 def lod(cell: float | np.ndarray, fp: np.ndarray, px: float = 2.5) -> np.ndarray:
@@ -119,13 +144,21 @@ def lod(cell: float | np.ndarray, fp: np.ndarray, px: float = 2.5) -> np.ndarray
 def fbm(u: np.ndarray, v: np.ndarray, fp: np.ndarray, scale: float, octaves: int,
         seed: np.ndarray | int) -> np.ndarray:
     """Fractal noise, zero mean, roughly in [-0.5, 0.5]; octave ``o`` has cell
-    ``scale / 2**o`` metres and is faded out where it would alias."""
-    out = np.zeros(np.shape(u), np.float32)
+    ``scale / 2**o`` metres and is faded out where it would alias (and only evaluated
+    where it is not)."""
+    u = np.asarray(u, np.float32)
+    v = np.asarray(v, np.float32)
+    out = np.zeros(u.shape, np.float32)
     amp, cell, norm = 1.0, scale, 0.0
+    seed = np.asarray(seed)
     for o in range(octaves):
         w = lod(cell, fp)
-        if np.any(w > 0):
-            out += (vnoise(u / cell, v / cell, np.asarray(seed) + 101 * o) - 0.5) * (amp * w)
+        live = np.flatnonzero(w > 0)
+        if live.size == u.size:
+            out += (vnoise(u / cell, v / cell, seed + 101 * o) - 0.5) * (w * amp)
+        elif live.size:
+            sd = seed if seed.ndim == 0 else seed[live]
+            out[live] += (vnoise(u[live] / cell, v[live] / cell, sd + 101 * o) - 0.5) * (w[live] * amp)
         norm += amp
         amp *= 0.55
         cell *= 0.5
@@ -168,31 +201,57 @@ def _grey(v: np.ndarray) -> np.ndarray:
 def asphalt(h: Hits) -> np.ndarray:
     s, d, w = h.uv[:, 0], h.uv[:, 1], h.uv[:, 2]
     fp = h.fp
-    base = 0.15 + 0.07 * fbm(s, d, fp, 6.0, 3, 11) + 0.06 * fbm(s, d, fp, 0.35, 4, 12)
-    col = _grey(base) * np.array([1.0, 0.98, 0.95], np.float32)
-    # tar patches and repairs
+    stains = fbm(s, d, fp, 6.0, 3, 11)
+    g = 0.15 + 0.07 * stains + 0.06 * fbm(s, d, fp, 0.35, 4, 12)
     dens = float(h.pothole_density)
-    pn = vnoise(s / 5.0, d / 5.0, 13) + 0.15 * fbm(s, d, fp, 1.0, 2, 14)
-    patch = pn > 0.86 + 0.08 * (1 - min(dens, 2.0) / 2.0) + (0.5 if dens == 0 else 0.0)
-    light = rand2(np.floor(s / 5.0), np.floor(d / 5.0), 15) > 0.5
-    col[patch & light] *= 1.55
-    col[patch & ~light] *= 0.6
+    off = 0.5 if dens == 0 else 0.0
+    # tar patches and repairs (lighter or darker by patch)
+    patch = np.flatnonzero(vnoise(s / 5.0, d / 5.0, 13) + 0.1 * stains
+                           > 0.86 + 0.08 * (1 - min(dens, 2.0) / 2.0) + off)
+    if patch.size:
+        light = rand2(np.floor(s[patch] / 5.0), np.floor(d[patch] / 5.0), 15) > 0.5
+        g[patch] *= np.where(light, 1.55, 0.6)
+    # loose stones and tar spots, sharp-edged (corners to track near the car)
+    near = np.flatnonzero(fp < 0.06)
+    if near.size:
+        sn, dn = s[near], d[near]
+        ci, cj = np.floor(sn / 0.3), np.floor(dn / 0.3)
+        r = rand2(ci, cj, 21)
+        k = np.flatnonzero(r > 0.82)
+        if k.size:
+            ox = 0.08 + 0.14 * rand2(ci[k], cj[k], 22)
+            oy = 0.08 + 0.14 * rand2(ci[k], cj[k], 23)
+            disc = (sn[k] - ci[k] * 0.3 - ox) ** 2 + (dn[k] - cj[k] * 0.3 - oy) ** 2 < 0.0049
+            k, rk = near[k[disc]], r[k[disc]]
+            wgt = lod(0.14, fp[k])
+            g[k] += (np.where(rk > 0.91, g[k] * 0.45, g[k] * 1.6 + 0.02) - g[k]) * wgt
+    # cracks along a noise iso-line, on some stretches
+    cracked = np.flatnonzero((vnoise(s / 25.0, d / 25.0, 25) > 0.45) & (fp < 0.05))
+    if cracked.size:
+        cr = vnoise(s[cracked] / 2.5, d[cracked] / 2.5, 24)
+        k = cracked[np.abs(cr - 0.5) < 0.012]
+        g[k] *= 1.0 - 0.65 * lod(0.1, fp[k])
     # potholes: dark irregular holes with a lighter broken rim
-    ph = vnoise(s / 1.3, d / 1.3, 16) + 0.25 * fbm(s, d, fp, 0.4, 2, 17)
-    thr = 1.02 - 0.06 * dens + (0.5 if dens == 0 else 0.0)
-    hole = ph > thr
-    rim = (ph > thr - 0.06) & ~hole
-    col[rim] = col[rim] * 1.4 + 0.03
-    col[hole] = _grey(0.05 + 0.03 * fbm(s[hole], d[hole], fp[hole], 0.3, 2, 18))
+    ph = vnoise(s / 1.3, d / 1.3, 16)
+    thr = 1.08 - 0.06 * dens + off
+    cand = np.flatnonzero(ph > thr - 0.17)
+    if cand.size:
+        pc = ph[cand] + 0.12 * vnoise(s[cand] / 0.3, d[cand] / 0.3, 17)
+        hole, rim = cand[pc > thr], cand[(pc > thr - 0.05) & (pc <= thr)]
+        g[rim] = g[rim] * 1.4 + 0.03
+        g[hole] = 0.05 + 0.1 * (pc[pc > thr] - thr)
+    col = _grey(g) * np.array([1.0, 0.98, 0.95], np.float32)
     # faded markings: a dashed centre line where the road layout says so
-    opacity = h.uv[:, 3]
-    dash = (np.abs(d) < 0.07) & (np.mod(s, 6.0) < 3.0) & (opacity > 0)
-    worn = np.clip(opacity * (0.7 + 1.5 * fbm(s, d, fp, 0.5, 2, 19)), 0, 1)
-    edge_w = lod(0.14, fp, px=1.5)
-    col = _mix(col, np.array([0.65, 0.65, 0.6], np.float32), dash * worn * edge_w)
+    dash = np.flatnonzero((np.abs(d) < 0.07) & (h.uv[:, 3] > 0) & (np.mod(s, 6.0) < 3.0))
+    if dash.size:
+        worn = np.clip(h.uv[dash, 3] * (0.9 + 2.0 * stains[dash]), 0, 1) * lod(0.14, fp[dash], px=1.5)
+        col[dash] += (np.array([0.65, 0.65, 0.6], np.float32) - col[dash]) * worn[:, None]
     # dust near the kerbs
-    near = np.clip((np.abs(d) - (w / 2 - 1.0)) / 0.8, 0, 1) * (0.6 + fbm(s, d, fp, 1.5, 2, 20))
-    return _mix(col, srgb((150, 135, 115)), np.clip(near, 0, 1))
+    edge = np.flatnonzero(np.abs(d) > w / 2 - 1.0)
+    if edge.size:
+        dust = np.clip((np.abs(d[edge]) - (w[edge] / 2 - 1.0)) / 0.8 * (0.6 + stains[edge]), 0, 1)
+        col[edge] += (srgb((150, 135, 115)) - col[edge]) * dust[:, None]
+    return col
 
 
 def paving(h: Hits) -> np.ndarray:
@@ -248,43 +307,63 @@ def facade(h: Hits) -> np.ndarray:
     base = h.colour.copy()
     style = rand2(seed, 0, 61)
     # bricks on some buildings
-    brick = style < 0.3
-    if brick.any():
+    brick = np.flatnonzero(style < 0.3)
+    if brick.size:
         ab, zb, fb = a[brick], z[brick], fp[brick]
         row = np.floor(zb / 0.085)
-        col_i = np.floor((ab + 0.11 * np.mod(row, 2)) / 0.22)
-        bc = srgb((150, 70, 50)) * (0.7 + 0.5 * rand2(row, col_i, seed[brick]))[:, None]
-        mort = np.maximum(_grid_line(zb, 0.085, 0.012, fb),
-                          _grid_line(ab + 0.11 * np.mod(row, 2), 0.22, 0.012, fb))
-        w = lod(0.085, fb)[:, None]
-        bc = bc * w + srgb((150, 70, 50)) * 0.95 * (1 - w)
-        base[brick] = _mix(bc, srgb((175, 165, 150)), mort)
+        shift = ab + 0.11 * np.mod(row, 2)
+        w = lod(0.085, fb)
+        tone = 0.95 + (0.5 * rand2(row, np.floor(shift / 0.22), seed[brick]) - 0.25) * w
+        mort = np.maximum(_grid_line(zb, 0.085, 0.012, fb), _grid_line(shift, 0.22, 0.012, fb))
+        base[brick] = _mix(srgb((150, 70, 50)) * tone[:, None], srgb((175, 165, 150)), mort)
+    # tiled cladding on some buildings
+    tiled = np.flatnonzero((style >= 0.3) & (style < 0.45))
+    if tiled.size:
+        at, zt, ft = a[tiled], z[tiled], fp[tiled]
+        tv = 0.8 + 0.4 * rand2(np.floor(at / 0.6), np.floor(zt / 0.3), seed[tiled] + 69)
+        grout = np.maximum(_grid_line(at, 0.6, 0.02, ft), _grid_line(zt, 0.3, 0.02, ft))
+        base[tiled] = _mix(base[tiled] * tv[:, None], srgb((90, 90, 88)), grout)
+    # stains, sharp-edged damp patches and peeled plaster
     stain = 1 + 0.45 * fbm(a, z * 0.5, fp, 3.0, 4, seed + 62) - 0.25 * (z < 0.6)
+    stain *= np.where(vnoise(a / 0.8, z / 0.8, seed + 70) > 0.78, 0.7, 1.0)
     base *= np.clip(stain, 0.3, 1.6)[:, None]
     # windows on the street face above the ground floor
-    cell_a, cell_z = 2.6, 3.2
-    ci, cj = np.floor(a / cell_a), np.floor(z / cell_z)
-    fa, fz = a - ci * cell_a, z - cj * cell_z
-    has = (rand2(ci, cj, seed + 63) > 0.2) & (cj >= 1) & front
-    win = has & (fa > 0.55) & (fa < 2.05) & (fz > 0.9) & (fz < 2.4)
-    frame = has & (fa > 0.42) & (fa < 2.18) & (fz > 0.78) & (fz < 2.52) & ~win
-    glass = srgb((40, 50, 60)) * (0.6 + 0.8 * rand2(ci, cj, seed + 64))[:, None]
-    shutter = rand2(ci, cj, seed + 65) > 0.75
-    glass = np.where(shutter[:, None], srgb((120, 115, 100)), glass)
-    wl = lod(1.5, fp)[:, None]
-    base = np.where(frame[:, None], base * (1 - wl) + srgb((215, 210, 200)) * wl, base)
-    base = np.where(win[:, None], base * (1 - wl) + glass * wl, base)
+    up = np.flatnonzero(front & (z >= 3.2))
+    if up.size:
+        au, zu, fu, su = a[up], z[up], fp[up], seed[up]
+        ci, cj = np.floor(au / 2.6), np.floor(zu / 3.2)
+        fa, fz = au - ci * 2.6, zu - cj * 3.2
+        has = rand2(ci, cj, su + 63) > 0.2
+        win = has & (fa > 0.55) & (fa < 2.05) & (fz > 0.9) & (fz < 2.4)
+        frame = has & (fa > 0.42) & (fa < 2.18) & (fz > 0.78) & (fz < 2.52) & ~win
+        ac = has & ~win & ~frame & (rand2(ci, cj, su + 72) > 0.6) & (fa > 0.75) & (fa < 1.55) \
+            & (fz > 0.2) & (fz < 0.7)
+        wl = lod(1.5, fu)[:, None]
+        col = base[up]
+        k = np.flatnonzero(win)
+        if k.size:
+            glass = srgb((40, 50, 60)) * (0.6 + 0.8 * rand2(ci[k], cj[k], su[k] + 64))[:, None]
+            glass[rand2(ci[k], cj[k], su[k] + 65) > 0.75] = srgb((120, 115, 100))  # shutters
+            bars = (rand2(ci[k], cj[k], su[k] + 71) > 0.5) & (np.mod(fa[k], 0.15) < 0.03)
+            glass[bars] += (srgb((60, 60, 60)) - glass[bars]) * lod(0.05, fu[k][bars])[:, None]
+            col[k] += (glass - col[k]) * wl[k]
+        k = np.flatnonzero(frame)
+        col[k] += (srgb((215, 210, 200)) - col[k]) * wl[k]
+        k = np.flatnonzero(ac)  # outdoor AC units and meter boxes
+        col[k] = srgb((215, 215, 210)) * (0.85 + 0.3 * _grid_line(fz[k], 0.06, 0.015, fu[k]))[:, None]
+        base[up] = col
     # shop fronts on the ground floor: rolling shutters or an open, dark shop
-    shop = front & (z < 2.6) & (rand2(np.floor(a / 4.0), 0, seed + 66) > 0.35)
-    if shop.any():
-        zs, fs = z[shop], fp[shop]
-        open_ = rand2(np.floor(a[shop] / 4.0), 1, seed[shop] + 67) > 0.5
-        ribs = 0.75 + 0.5 * _grid_line(zs, 0.09, 0.03, fs)
-        sh = srgb((140, 140, 135)) * ribs[:, None]
-        inside = srgb((35, 30, 28)) * (1 + 1.5 * fbm(a[shop], zs, fs, 0.6, 3, 68))[:, None]
-        base[shop] = np.where(open_[:, None], inside, sh)
-    roof = np.abs(h.nl[:, 2]) > 0.7
-    base[roof] = srgb((110, 108, 105))
+    low = np.flatnonzero(front & (z < 2.6))
+    if low.size:
+        cell = np.floor(a[low] / 4.0)
+        shop = low[rand2(cell, 0, seed[low] + 66) > 0.35]
+        if shop.size:
+            zs, fs = z[shop], fp[shop]
+            open_ = rand2(np.floor(a[shop] / 4.0), 1, seed[shop] + 67) > 0.5
+            sh = srgb((140, 140, 135)) * (0.75 + 0.5 * _grid_line(zs, 0.09, 0.03, fs))[:, None]
+            inside = srgb((35, 30, 28)) * (1 + 1.5 * fbm(a[shop], zs, fs, 0.6, 3, 68))[:, None]
+            base[shop] = np.where(open_[:, None], inside, sh)
+    base[np.abs(h.nl[:, 2]) > 0.7] = srgb((110, 108, 105))  # roofs
     return np.clip(base, 0, 1)
 
 
@@ -475,7 +554,7 @@ def sky(dirs: np.ndarray, fp_rad: float) -> np.ndarray:
         k = 1500.0 / e[up]
         u, v = dirs[up, 0] * k, dirs[up, 1] * k
         fp = np.full(u.shape, 1500.0 * fp_rad, np.float32) / e[up] ** 2
-        c = fbm(u, v, fp, 900.0, 5, 211)
+        c = fbm(u, v, fp, 900.0, 4, 211)
         cloud = np.clip((c + 0.05) * 2.5, 0, 1) * np.clip((e[up] - 0.03) * 8, 0, 1)
         col[up] = _mix(col[up], srgb((240, 240, 240)), cloud)
     return col
