@@ -1,0 +1,253 @@
+"""Dataset benchmarks: trajectory-template quality on held-out paths, reader throughput.
+
+Templates (``dataset.template_ade_pct``, ``dataset.template_fde_p95_m``): K = 256
+K-means templates fitted on the future and mirrored past paths of synthetic-world ego
+drives (the world's kinematic-bicycle ego with turns, sharp turns, stops and speed
+changes; its exact ground-truth motion from ``build_road`` + ``simulate_ego``, no
+rendering and no odometry, so there is no pose noise in these paths) and measured on
+the paths of drives with other seeds. The cruise speed varies per seed (4-14 m/s, the
+world caps speeds at 15 m/s). Baseline, same run: a codebook of K random train paths.
+
+Reader (``dataset.reader_ratio_vs_memmap``, ``dataset.reader_vs_xs_model_ratio``): a
+dataset built through the engine (the ``shards`` stage on the test stand-in drives
+of ``tests/pipelines/test_dataset.py`` with T = 128, V_img = 1024, K = 256), every
+train window of 6 + 6 frames one frame apart (1563 tokens) delivered in batches of 32
+by :class:`pipelines.dataset_reader.DatasetReader`, against a flat uint16 memmap of
+the same tokens (nanoGPT style: the per-frame blocks ``BOS_FRAME, past token, T image
+tokens`` as one (N, T + 2) uint16 file, the future tokens in memory), windows gathered
+from it into the same int64 sequences by the same code; files in the page cache for
+both; best of ``reps`` passes each, interleaved. The world-model rate is one AdamW training step of
+the XS GPT (models/gpt.py: 6 layers x 384) on a batch of those windows, on this CPU.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from tests.bench.harness import Figure, register
+
+log = logging.getLogger(__name__)
+
+
+def ego_paths(seeds, frames: int) -> np.ndarray:
+    """Future and mirrored past paths (M, 16) of the synthetic world's ego on drives ``seeds``."""
+    from autolabel.trajectory import mirror_past, trajectories
+    from pipelines.sources.synthetic import world as W
+    from pipelines.sources.synthetic.config import WorldConfig
+    from pipelines.sources.synthetic.ego import simulate_ego
+    from pipelines.sources.synthetic.road import build_road
+
+    out = []
+    for s in seeds:
+        rng = np.random.default_rng([7, s])
+        cfg = WorldConfig(seed=int(s), frames=frames, cruise_speed_mps=float(rng.uniform(4, 14)),
+                          stops=int(rng.integers(0, 3)), sharp_turns=int(rng.integers(1, 4)))
+        road = build_road(cfg, W.rng_for(cfg, W._ROAD))
+        ego = simulate_ego(cfg, road, W.rng_for(cfg, W._EGO))
+        t = np.asarray(cfg.frame_times_ms(), np.int64) * 1_000_000
+        st = ego.state_at(t)
+        body = np.tile(np.eye(4), (len(t), 1, 1))
+        c, si = np.cos(st["psi"]), np.sin(st["psi"])
+        body[:, 0, 0], body[:, 0, 1], body[:, 1, 0], body[:, 1, 1] = c, -si, si, c
+        body[:, 0, 3], body[:, 1, 3] = st["x"], st["y"]
+        fut, fv, past, pv = trajectories(body, body, t, np.ones(len(t), bool))
+        out += [fut[fv], mirror_past(past[pv])]
+    return np.concatenate(out)
+
+
+def _template_figures(quick: bool) -> list[Figure]:
+    from models.trajectory_quantizer import FitConfig, TrajectoryQuantizer, quantization_report
+
+    k = 256
+    n_train, n_held, frames = (6, 3, 600) if quick else (16, 6, 600)
+    t0 = time.perf_counter()
+    train = ego_paths(range(1, n_train + 1), frames)
+    held = ego_paths(range(1000, 1000 + n_held), frames)
+    t_gen = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    q, rep = TrajectoryQuantizer.fit(train, FitConfig(k=k, seed=0))
+    t_fit = time.perf_counter() - t0
+    r = quantization_report(held, q.encode(held), q, 4.0)
+    rnd = TrajectoryQuantizer(train[np.random.default_rng(0).choice(len(train), k, replace=False)])
+    r0 = quantization_report(held, rnd.encode(held), rnd, 4.0)
+    bins = "; ".join(f"{b}: n={v['n']}" + (f", ADE {v['ade_mean_m']:.2f} m" if v["n"] else "")
+                     for b, v in r["by_speed"].items())
+    note = (f"K={k} fitted ({rep.method}) on {len(train)} paths (>= 20·K = {20 * k}: "
+            f"{len(train) >= 20 * k}) from {n_train} synthetic-world ego drives of {frames} frames "
+            f"(exact kinematic-bicycle ego motion, not odometry); measured on {len(held)} held-out paths of "
+            f"{n_held} other seeds; mean path length {r['mean_path_length_m']:.1f} m; ADE mean "
+            f"{r['ade_mean_m']:.3f} m, p95 {r['ade_p95_m']:.3f} m; FDE mean {r['fde_mean_m']:.3f} m; DTW mean "
+            f"{r['dtw_mean_m']:.2f} m; templates used {r['templates_used']}, perplexity {r['perplexity']:.0f}; "
+            f"by speed: {bins}; paths {t_gen:.1f} s, fit {t_fit:.1f} s")
+    return [
+        Figure("dataset.template_ade_pct", r["ade_pct_of_length"], "% of mean path length",
+               baseline=r0["ade_pct_of_length"], baseline_name=f"K={k} random train paths as templates",
+               target=5.0, target_op="<=", note=note),
+        Figure("dataset.template_fde_p95_m", r["fde_p95_m"], "m", baseline=r0["fde_p95_m"],
+               baseline_name=f"K={k} random train paths as templates", note="held-out paths, see template_ade_pct"),
+    ]
+
+
+def _build_dataset(work: Path, quick: bool) -> Path:
+    from pipelines.runner import build
+    from tests.pipelines.test_dataset import dataset_config, dataset_pipeline
+
+    n_rec, frames = (4, 300) if quick else (8, 600)
+    seeds = range(1, n_rec + 3)
+    ids = [f"synth-s{i:04d}" for i in seeds]
+    p = dataset_pipeline()
+    cfg = dataset_config(work, ["fake_tokenizer.T=128", "fake_tokenizer.V_img=1024", "trajectory_quantizer.k=256",
+                                "fake_drive.gap_ids=[]"], p, frames=frames, seeds=seeds,
+                         train=ids[:n_rec], val=ids[n_rec:n_rec + 1], test=ids[n_rec + 1:])
+    report = build(p, cfg)
+    if not report.ok:
+        raise RuntimeError(f"dataset build failed: {[o.error for o in report.outcomes if o.status == 'failed']}")
+    return report.output_dir("shards") / "dataset"
+
+
+def _memmap_windows(ds: Path, reader, tmp: Path):
+    """(iterate-all function, n windows): the same windows from a flat uint16 memmap."""
+    import pyarrow.parquet as pq
+
+    img, past, fut, rows = [], [], [], []
+    offset = 0
+    runs = reader.runs
+    for f in reader.files:
+        t = pq.read_table(f, columns=["recording_id", "frame_index", "image_tokens", "traj_past_token",
+                                      "traj_future_token"])
+        rid = np.asarray(t.column("recording_id").to_pylist(), dtype=object)
+        fi = t.column("frame_index").to_numpy()
+        img.append(t.column("image_tokens").combine_chunks().flatten().to_numpy().reshape(t.num_rows, -1))
+        past.append(t.column("traj_past_token").to_numpy().astype(np.int64))
+        fut.append(t.column("traj_future_token").to_numpy().astype(np.int64))
+        for r in dict.fromkeys(rid):
+            sel = np.flatnonzero(rid == r)
+            for start, n in runs.get(r, []):
+                r0 = offset + sel[np.searchsorted(fi[sel], start)]
+                k = reader._starts(n)
+                offs = np.arange(reader.n_frames) * reader.step
+                rows.append(r0 + (np.arange(k) * reader.hop)[:, None] + offs[None, :])
+        offset += t.num_rows
+    # the frame blocks of the layout (BOS_FRAME, past token, T image tokens) as one flat uint16 file
+    blocks = reader.frame_blocks(np.concatenate(img), np.concatenate(past)).astype(np.uint16)
+    path = tmp / "tokens.bin"
+    blocks.tofile(path)
+    mm = np.memmap(path, dtype=np.uint16, mode="r", shape=blocks.shape)
+    future = np.concatenate(fut)
+    all_rows = np.concatenate(rows)
+
+    def run(batch: int):
+        s = 0
+        for a in range(0, len(all_rows), batch):
+            s += int(reader._assemble(mm, future, all_rows[a:a + batch])[:, -2].sum())
+        return s
+
+    return run, len(all_rows)
+
+
+def _xs_windows_per_s(batch: np.ndarray, steps: int) -> tuple[float, str]:
+    import torch
+    import torch.nn.functional as F
+
+    from models.gpt import GPT, GPTConfig
+
+    torch.manual_seed(0)
+    cfg = GPTConfig.from_size("XS", block_size=batch.shape[1])
+    model = GPT(cfg)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    x = torch.from_numpy(batch)
+
+    def step():
+        logits = model(x[:, :-1])
+        loss = F.cross_entropy(logits.flatten(0, 1), x[:, 1:].flatten())
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+
+    step()  # warm-up
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        step()
+    dt = (time.perf_counter() - t0) / steps
+    return len(batch) / dt, (f"XS GPT ({sum(p.numel() for p in model.parameters()) / 1e6:.1f} M params) training "
+                             f"step on {len(batch)} windows of {batch.shape[1]} tokens: {dt:.2f} s on "
+                             f"{torch.get_num_threads()} torch threads")
+
+
+def _reader_figures(quick: bool) -> list[Figure]:
+    from pipelines.dataset_reader import DatasetReader
+
+    reps, bs = (2, 32) if quick else (4, 32)
+    figs: list[Figure] = []
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        t0 = time.perf_counter()
+        ds = _build_dataset(tmp / "w", quick)
+        t_build = time.perf_counter() - t0
+        reader = DatasetReader(ds, "train", n_in=6, n_out=6, stride_s=0.1)
+        n = len(reader)
+        mm_run, n_mm = _memmap_windows(ds, reader, tmp)
+        if n_mm != n:
+            raise RuntimeError(f"memmap baseline has {n_mm} windows, the reader {n}")
+        check_r = sum(int(b[:, -2].sum()) for b, _ in reader.batches(bs))
+        if check_r != mm_run(bs):
+            raise RuntimeError("memmap baseline and reader give different windows")
+        t_reader, t_mm, t_dec = [], [], []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            for _rec in reader.recordings():
+                pass
+            t_dec.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            got = sum(len(b) for b, _ in reader.batches(bs))
+            t_reader.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            mm_run(bs)
+            t_mm.append(time.perf_counter() - t0)
+        assert got == n
+        r_rate, m_rate = n / min(t_reader), n / min(t_mm)
+        shards = json.loads((ds / "meta" / "info.json").read_text())["splits"]["train"]
+        figs.append(Figure(
+            "dataset.reader_ratio_vs_memmap", r_rate / m_rate, "x", target=0.5, target_op=">=",
+            baseline_name="flat uint16 memmap of the same tokens, same assembly",
+            note=f"{n} train windows (6+6 frames, stride 1 frame, {reader.block_size} tokens) of "
+                 f"{shards['recordings']} recordings, {shards['rows']} rows in {shards['shards']} shard(s), batches "
+                 f"of {bs}: reader {r_rate:.0f} windows/s, memmap {m_rate:.0f} windows/s (best of {reps}); "
+                 f"reading + decoding the Parquet rows alone takes {1e3 * min(t_dec):.1f} ms of the reader's "
+                 f"{1e3 * min(t_reader):.1f} ms per pass ({1e6 * min(t_dec) / shards['rows']:.2f} µs per frame: "
+                 f"pyarrow's decoding of the fixed-size list of T uint16, whatever codec/encoding), the memmap "
+                 f"pass {1e3 * min(t_mm):.1f} ms; decoding runs in a prefetch thread, which only helps with a free "
+                 f"core (load average {_load():.1f} on {_cpus()} cores here); dataset built in {t_build:.1f} s"))
+        try:
+            batch = next(reader.batches(2 if quick else 8))[0]
+            xs_rate, xs_note = _xs_windows_per_s(batch, 1 if quick else 2)
+            figs.append(Figure(
+                "dataset.reader_vs_xs_model_ratio", r_rate / xs_rate, "x", target=10.0, target_op=">=",
+                baseline_name="XS world model training consumption",
+                note=f"reader {r_rate:.0f} windows/s vs XS model {xs_rate:.2f} windows/s; {xs_note}"))
+        except Exception as e:  # noqa: BLE001 - models/gpt.py is another issue's; report, don't fail
+            log.warning("XS world-model comparison skipped: %s", e)
+    return figs
+
+
+def _load() -> float:
+    import os
+
+    return os.getloadavg()[0]
+
+
+def _cpus() -> int:
+    import os
+
+    return os.cpu_count() or 1
+
+
+@register("dataset")
+def bench_dataset(quick: bool) -> list[Figure]:
+    return _template_figures(quick) + _reader_figures(quick)
