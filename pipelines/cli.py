@@ -74,6 +74,7 @@ def build(
     executor: str | None = typer.Option(None, "--executor", help="local (default) or ray."),
     ray_address: str | None = typer.Option(None, "--ray-address", help="Existing Ray cluster, e.g. auto or ray://head:10001."),
     keep_going: bool = typer.Option(False, "--keep-going", "-k", help="Continue with the other recordings when one fails."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace another dataset already at build.output."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars."),
     verbose: bool = typer.Option(False, "--verbose", "-v"),
 ):
@@ -91,7 +92,7 @@ def build(
         pipeline, cfg = _load(config, set_, recording)
         report = run_build(pipeline, cfg, only=only, from_=from_, force=force, keep_going=keep_going,
                            progress=not quiet, workers=workers, executor=executor,
-                           command=" ".join(["d3nav", *sys.argv[1:]]))
+                           command=" ".join(["d3nav", *sys.argv[1:]]), overwrite=overwrite)
     except D3navError as e:
         _fail(e)
         return
@@ -114,9 +115,8 @@ def _summary(report) -> None:
         typer.echo(f"FAILED {rid}: {err}", err=True)
     if report.manifest_path:
         typer.echo(f"manifest: {report.manifest_path}")
-    out = Path(report.config.build.output)
-    if out.exists():
-        typer.echo(f"dataset: {out.resolve()}")
+    if report.exported:
+        typer.echo(f"dataset: {report.exported}")
 
 
 @app.command()
@@ -167,6 +167,17 @@ def show_config(
         _fail(e)
         return
     typer.echo(dump_yaml(cfg), nl=False)
+
+
+@app.command()
+def validate(path: Path = typer.Argument(..., help="A built (or published) dataset folder.")):
+    """Check a dataset: schema, token ranges, splits, counts, templates, windows. Exit 1 on problems.
+
+    Example: d3nav validate work/dataset
+    """
+    from pipelines.validate import main as validate_main
+
+    raise typer.Exit(code=validate_main([str(path)]))
 
 
 @app.command()

@@ -39,8 +39,8 @@ class BuildConfig:
     name: str = "bengaluru-synthetic"
     # Folder holding the content-addressed cache, manifests and generated sources.
     workdir: str = "work"
-    # Where the finished dataset is placed (filled by the dataset stages).
-    output: str = "work/dataset"
+    # Where the finished dataset is placed (None = <workdir>/dataset).
+    output: str | None = None
     # Base seed; per-(recording, stage) seeds are derived from it.
     seed: int = 0
     executor: Literal["local", "ray"] = "local"

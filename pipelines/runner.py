@@ -209,6 +209,7 @@ class BuildReport:
     manifest_path: Path | None = None
     failed_recordings: dict[str, str] = field(default_factory=dict)
     cache_root: Path | None = None
+    exported: Path | None = None
 
     def by_status(self, status: str) -> list[TaskOutcome]:
         return [o for o in self.outcomes if o.status == status]
@@ -285,10 +286,27 @@ def plan(pipeline: Pipeline, config: Config, registry: Registry | None = None,
     return out
 
 
+def _export(stages, report, cache: Cache, config: Config, base_dir: Path, overwrite: bool) -> Path | None:
+    """Global stages with an ``export`` method place their result at ``build.output``."""
+    dest = Path(config.build.output) if config.build.output else Path(config.build.workdir) / "dataset"
+    if not dest.is_absolute():
+        dest = (base_dir / dest).resolve()
+    out = None
+    for stage in stages:
+        fn = getattr(stage, "export", None)
+        if fn is None or stage.scope != "global":
+            continue
+        done = [o for o in report.outcomes if o.task.stage == stage.name and o.status in ("ran", "cached")]
+        if done:
+            out = fn(cache.path(stage.name, done[0].task.key), dest, overwrite)
+            log.info("%s: %s", stage.name, out)
+    return out
+
+
 def build(pipeline: Pipeline, config: Config, *, base_dir: Path | None = None,
           only=(), from_=(), force=(), keep_going: bool = False, progress: bool = False,
           workers: int | None = None, executor: str | None = None,
-          command: str = "") -> BuildReport:
+          command: str = "", overwrite: bool = False) -> BuildReport:
     """Run the pipeline for ``config``; see the module docstring."""
     from pipelines.manifest import write_manifest
 
@@ -358,6 +376,7 @@ def build(pipeline: Pipeline, config: Config, *, base_dir: Path | None = None,
                     if stage_failures and (not keep_going or stage.scope == "global"):
                         first = stage_failures[0]
                         raise StageFailed(stage.name, first.task.recording, first.error or "")
+                report.exported = _export(stages, report, cache, config, base_dir, overwrite)
         finally:
             report.duration_s = time.perf_counter() - t_start
             report.manifest_path = write_manifest(workdir, report, pipeline, command)

@@ -697,6 +697,13 @@ class Shards(Stage):
         self.labels = tuple(x for x in LABEL_INPUTS if x in labels)
         self.inputs = type(self).inputs + self.labels
 
+    def export(self, stage_dir: Path, dest: Path, overwrite: bool) -> Path:
+        """Place the finished dataset at ``dest`` (the build's ``build.output``); skipped when up to date."""
+        src = Path(stage_dir) / DATASET_FOLDER
+        if Path(dest).is_dir() and _dataset_id(Path(dest)) == _dataset_id(src):
+            return Path(dest)
+        return export_dataset(src, dest, overwrite=overwrite)
+
     # ------------------------------------------------------------ reading one recording
     def _recording_rows(self, ctx, rid: str, t_info: dict, q) -> dict:
         import pyarrow.parquet as pq
