@@ -62,7 +62,7 @@ class PoseGraphConfig:
     use_upright_prior: bool = True
     use_extra: bool = True
     # VO noise per frame: rotation (deg), translation (fraction of the step, floor in m).
-    vo_rot_sigma_deg: float = 0.2
+    vo_rot_sigma_deg: float = 0.05
     vo_trans_sigma_rel: float = 0.05
     vo_trans_sigma_min_m: float = 0.02
     # Along the direction of travel the VO step length is only as good as its scale:
@@ -81,7 +81,7 @@ class PoseGraphConfig:
     # IMU: gyro white noise (rad/s/sqrt(Hz)) and bias (rad/s) for rotation factors; gravity prior (deg).
     gyro_noise: float = 0.003
     gyro_bias_sigma: float = 0.003
-    gravity_sigma_deg: float = 1.0
+    gravity_sigma_deg: float = 3.0
     # Speed: noise (m/s); lateral / vertical slip (m per frame).
     speed_sigma_mps: float = 0.15
     slip_sigma_m: float = 0.03
@@ -465,7 +465,7 @@ class _Builder:
         if i1 <= i0:
             return np.eye(3)
         a = self.imu.accel[i0:i1].mean(0)
-        if abs(np.linalg.norm(a) - GRAVITY) > 1.5:
+        if abs(np.linalg.norm(a) - GRAVITY) > 0.3:  # accelerating or turning: not a gravity reading
             return np.eye(3)
         z = a / np.linalg.norm(a)  # body-frame up
         roll = np.arctan2(z[1], z[2])
