@@ -8,12 +8,14 @@ ARGS ?=
 BENCH ?=
 TORCH_PINS := torch==2.14.1 torchvision==0.29.1
 
-.PHONY: help install system-deps test test-slow dataset bench bench-quick lint format clean distclean
+.PHONY: help install system-deps test test-slow dataset publish report bench bench-quick lint format clean distclean
 
 help:
 	@echo "make install      create $(VENV) from scratch (quick when nothing changed)"
 	@echo "make dataset      build the dataset (CONFIG=$(CONFIG), extra flags in ARGS=...)"
 	@echo "make test         run the tests"
+	@echo "make publish      publish the dataset (TO=hf://datasets/OWNER/NAME or a folder)"
+	@echo "make report       HTML report of the build + screenshot"
 	@echo "make test-slow    run the slower tests too"
 	@echo "make bench        run the benchmarks (BENCH=name for a subset) -> tests/bench/RESULTS.md"
 	@echo "make bench-quick  the benchmarks with reduced budgets"
@@ -22,12 +24,18 @@ help:
 
 install: system-deps $(STAMP)
 
-# open3d needs Debian's libusb-1.0-0; installed only when the loader cannot find it.
+# Debian packages: libusb-1.0-0 for open3d; chromium (headless) for the report's
+# screenshot test. Each is installed only when missing.
 system-deps:
-	@if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then \
+	@SUDO=""; [ "$$(id -u)" = 0 ] || SUDO=sudo; \
+	if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then \
 	  echo "installing Debian package libusb-1.0-0 (needed by open3d)"; \
-	  SUDO=""; [ "$$(id -u)" = 0 ] || SUDO=sudo; \
 	  $$SUDO apt-get install -y libusb-1.0-0 || { $$SUDO apt-get update && $$SUDO apt-get install -y libusb-1.0-0; }; \
+	fi; \
+	if ! command -v chromium >/dev/null 2>&1; then \
+	  echo "installing Debian package chromium (report screenshots)"; \
+	  $$SUDO apt-get install -y chromium || { $$SUDO apt-get update && $$SUDO apt-get install -y chromium; } || \
+	    echo "warning: chromium not installed; the report screenshot test will skip"; \
 	fi
 
 $(STAMP): pyproject.toml
@@ -45,6 +53,14 @@ test-slow: install
 
 dataset: install
 	$(VENV)/bin/d3nav build --config $(CONFIG) $(ARGS)
+
+# make publish TO=hf://datasets/OWNER/NAME (token in $$HF_TOKEN) or TO=/some/folder
+DATASET ?= work/dataset
+publish: install
+	$(VENV)/bin/d3nav publish $(DATASET) --to $(TO) $(ARGS)
+
+report: install
+	$(VENV)/bin/d3nav report $(DATASET) --screenshot work/report.png
 
 bench: install
 	$(PY) -m tests.bench.run $(if $(BENCH),--only $(BENCH))

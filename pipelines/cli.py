@@ -96,6 +96,13 @@ def build(
     except D3navError as e:
         _fail(e)
         return
+    if report.exported and report.manifest_path:
+        from pipelines.card import write_card
+
+        try:
+            write_card(report.exported, report.manifest_path)
+        except D3navError as e:
+            typer.echo(f"warning: dataset card not written: {e}", err=True)
     _summary(report)
     if not report.ok:
         raise typer.Exit(code=1)
@@ -178,6 +185,59 @@ def validate(path: Path = typer.Argument(..., help="A built (or published) datas
     from pipelines.validate import main as validate_main
 
     raise typer.Exit(code=validate_main([str(path)]))
+
+
+@app.command()
+def publish(
+    path: Path = typer.Argument(..., help="A built dataset folder."),
+    to: str = typer.Option(..., "--to", help="hf://datasets/OWNER/NAME, a folder, or an fsspec URL."),
+    dry_run: bool = typer.Option(False, "--dry-run", help="List what would be uploaded."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing target."),
+    license_: list[str] = typer.Option([], "--license", help="SOURCE=LICENCE for sources without a known licence, e.g. bdd=cc-by-nc-4.0."),
+    private: bool = typer.Option(False, "--private", help="Create a private Hub repo."),
+):
+    """Publish a validated dataset (token read from $HF_TOKEN, never echoed).
+
+    Example: d3nav publish work/dataset --to hf://datasets/me/bengaluru-synthetic --dry-run
+    """
+    _setup_logging(False)
+    from pipelines.errors import D3navError
+    from pipelines.publish import format_result
+    from pipelines.publish import publish as do_publish
+
+    try:
+        lic = dict(item.split("=", 1) for item in license_)
+        result = do_publish(path, to, dry_run=dry_run, overwrite=overwrite, licences=lic or None,
+                            private=private or None)
+    except (D3navError, ValueError) as e:
+        _fail(e)
+        return
+    typer.echo(format_result(result))
+
+
+@app.command()
+def report(
+    path: Path = typer.Argument(..., help="A dataset folder or the build's workdir."),
+    out: Path | None = typer.Option(None, "--out", help="HTML file (default <workdir>/report.html)."),
+    samples: int = typer.Option(3, "--samples", help="Sample frames shown."),
+    screenshot_png: Path | None = typer.Option(None, "--screenshot", help="Also render the page to this PNG (headless Chromium)."),
+):
+    """One self-contained HTML page: frames, labels, reconstructions, paths, histograms, timings.
+
+    Example: d3nav report work/dataset --screenshot work/report.png
+    """
+    _setup_logging(False)
+    from pipelines.errors import D3navError
+    from pipelines.report import report as make_report
+    from pipelines.report import screenshot
+
+    try:
+        html = make_report(path, out, samples=samples)
+        typer.echo(f"report: {html}")
+        if screenshot_png:
+            typer.echo(f"screenshot: {screenshot(html, screenshot_png)}")
+    except D3navError as e:
+        _fail(e)
 
 
 @app.command()

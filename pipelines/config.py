@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import re
 import types
 import typing
 from dataclasses import dataclass, field
@@ -29,7 +30,8 @@ import yaml
 
 from pipelines.errors import ConfigError
 
-SECRET_WORDS = ("token", "secret", "password", "api_key", "apikey", "credential")
+# Whole-word secret key names (``hf_token``, ``api-key``, ``password``), not ``tokenizer``.
+SECRET_KEY = re.compile(r"(^|[_\-.])(token|secret|password|passwd|api_?key|credentials?)$")
 
 
 @dataclass(frozen=True)
@@ -123,11 +125,23 @@ def stable_hash(obj: Any, n: int = 16) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:n]
 
 
+def redact_command(command: str) -> str:
+    """A command line with the values of secret-looking ``KEY=VALUE`` arguments replaced by '***'."""
+    out = []
+    for word in command.split():
+        if "=" in word:
+            k, _ = word.split("=", 1)
+            if SECRET_KEY.search(k.lower().lstrip("-")):
+                word = f"{k}=***"
+        out.append(word)
+    return " ".join(out)
+
+
 def redact_secrets(d: Any) -> Any:
     """Replace values of keys that look like secrets by '***'."""
     if isinstance(d, dict):
         return {
-            k: ("***" if any(w in str(k).lower() for w in SECRET_WORDS) and v else redact_secrets(v))
+            k: ("***" if SECRET_KEY.search(str(k).lower()) and v else redact_secrets(v))
             for k, v in d.items()
         }
     if isinstance(d, list):

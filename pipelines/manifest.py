@@ -19,7 +19,7 @@ from importlib import metadata
 from pathlib import Path
 
 from pipelines import __version__
-from pipelines.config import redact_secrets
+from pipelines.config import redact_command, redact_secrets
 
 log = logging.getLogger(__name__)
 
@@ -81,7 +81,7 @@ def manifest_dict(report, pipeline, command: str) -> dict:
     return redact_secrets({
         "format": "d3nav-manifest/1",
         "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "command": command,
+        "command": redact_command(command),
         "code": code_version(),
         "tools": tool_versions(),
         "platform": {"system": platform.system(), "machine": platform.machine(),

@@ -223,8 +223,10 @@ def test_hash_split_rule_is_deterministic():
 def test_secrets_are_redacted():
     from pipelines.config import redact_secrets
 
-    d = redact_secrets({"hub": {"token": "hf_abc", "repo": "x"}, "list": [{"api_key": "k"}]})
-    assert d == {"hub": {"token": "***", "repo": "x"}, "list": [{"api_key": "***"}]}
+    d = redact_secrets({"hub": {"token": "hf_abc", "repo": "x"}, "list": [{"api_key": "k"}],
+                        "tokenizer": {"steps": 3}, "image_tokens": 1, "hf_token": "s"})
+    assert d == {"hub": {"token": "***", "repo": "x"}, "list": [{"api_key": "***"}],
+                 "tokenizer": {"steps": 3}, "image_tokens": 1, "hf_token": "***"}
 
 
 def test_changed_raw_file_invalidates_its_recording(tmp_path):
