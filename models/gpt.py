@@ -1,0 +1,534 @@
+"""The GPT world model: a decoder-only transformer over DESIGN.md's token sequences.
+
+One file, read top to bottom: config and named sizes, the layout-derived positions,
+attention with a KV cache, the block, the model, the weighted loss, sampling.
+
+Sequence (DESIGN.md, built by :func:`pipelines.schema.build_sequence`)::
+
+    for each input frame:  BOS_FRAME  past_traj  img[0..T)
+    then:                  BOS_TRAJ   future_traj
+    for each output frame: BOS_FRAME  past_traj  img[0..T)
+    EOS, PAD ...
+
+or, for token streams without trajectories (commaVQ, the pre-training phase), the
+*frames-only* layout ``for each frame: BOS_FRAME img[0..T)`` (``traj_slots=False``).
+
+Positions (our choice, documented): every token gets
+
+- a **frame-index** embedding (which frame block of the window it lies in),
+- a **slot** embedding: its role (BOS_FRAME, past trajectory, image, BOS_TRAJ, future
+  trajectory, EOS, PAD) plus, for image tokens, a **row** and a **column** embedding of
+  its cell in the ``grid_h x grid_w`` token grid (factorised so that the 128 cells share
+  8 + 16 vectors; attention can match "same cell, previous frame" with a sum of a row
+  match and a column match),
+- the **history of the slot being predicted**: the tokens of the same slot in the
+  previous ``history_frames`` frame blocks (lag 1, 2, ...), as token embeddings (lag 1
+  added as is, all lags also through one learned projection of their concatenation).
+  Frame-to-frame persistence is the strongest regularity of driving video (35 % of
+  commaVQ tokens equal the token one frame earlier in the same cell; a count table on
+  that one token gives 3.75 nats where a per-position unigram gives 6.6). Handing the
+  cell's recent tokens to the position that predicts the cell lets the tied output
+  head score "keep it or move to a similar code" from the first layer, where a model
+  trained on a thousand frames would otherwise have to discover the lookup through
+  attention first (measured on commaVQ: see ``models/gpt_train.py``). It is causal:
+  every looked-up token lies in an earlier frame block.
+
+All of these are computed from the token ids themselves (:func:`layout_positions`),
+so a prefix being generated gets the same positions as a training window.
+
+Named sizes follow the layer counts of the D³Nav paper's Table 1 (XS, S, M, L, XL =
+6, 12, 24, 36, 48 layers); widths and heads are ours, the GPT-2 family's for the
+shared depths (S = GPT-2 small, M = medium, L = large, XL = XL) and 384 x 6 heads for
+XS. ``tiny`` is for tests, ``cpu`` for the commaVQ run on two CPU cores.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from pipelines.errors import D3navError
+from pipelines.schema import Vocab
+
+# ---------------------------------------------------------------- errors
+
+
+class WorldModelError(D3navError, ValueError):
+    """Bad input to the world model, its data or its checkpoints (a ValueError)."""
+
+
+class ContextTooLongError(WorldModelError):
+    """A sequence is longer than the model's block size (or has too many frames)."""
+
+
+class ConfigMismatchError(WorldModelError):
+    """A checkpoint's model config differs from the one asked for."""
+
+
+# ---------------------------------------------------------------- config
+
+# Slot roles (embedding rows of ``GPT.wke``); image cells add a row and a column vector.
+KIND_IMAGE, KIND_BOS_FRAME, KIND_PAST_TRAJ, KIND_BOS_TRAJ, KIND_FUTURE_TRAJ, KIND_EOS, KIND_PAD, KIND_OTHER = range(8)
+N_KINDS = 8
+
+SIZES: dict[str, dict[str, int]] = {
+    "tiny": dict(n_layer=2, n_head=2, n_embd=32),
+    "cpu": dict(n_layer=4, n_head=4, n_embd=128),
+    "XS": dict(n_layer=6, n_head=6, n_embd=384),
+    "S": dict(n_layer=12, n_head=12, n_embd=768),
+    "M": dict(n_layer=24, n_head=16, n_embd=1024),
+    "L": dict(n_layer=36, n_head=20, n_embd=1280),
+    "XL": dict(n_layer=48, n_head=25, n_embd=1600),
+}
+
+# Fields that change the shapes of the weights: a checkpoint must match them to resume.
+ARCH_FIELDS = ("image_vocab", "traj_vocab", "tokens_per_frame", "grid_h", "grid_w", "block_size",
+               "max_frames", "n_layer", "n_head", "n_embd", "bias", "history_frames")
+
+
+@dataclass
+class GPTConfig:
+    image_vocab: int = 1024  # V_img of meta/info.json (the tokenizer's codebook)
+    traj_vocab: int = 256  # K of meta/info.json (the trajectory templates); 0 for token streams without trajectories
+    tokens_per_frame: int = 128  # T: the 8 x 16 grid of the default tokenizer
+    grid_h: int = 8  # rows of the token grid (T = grid_h * grid_w), row-major flattening
+    grid_w: int = 16  # columns of the token grid
+    traj_slots: bool = True  # DESIGN.md layout (past-trajectory slot per frame); False = frames-only layout
+    block_size: int = 4096  # the issue's context limit: 6 + 6 frames of T = 128 need 1563
+    max_frames: int = 16  # frame-index embeddings: 6 input + 6 output frames with room to spare
+    n_layer: int = 6  # XS of the paper's Table 1
+    n_head: int = 6  # 64-dim heads, as in GPT-2
+    n_embd: int = 384  # XS width
+    dropout_emb: float = 0.0  # on the summed input embeddings; raise for small data sets
+    dropout_resid: float = 0.0  # on each residual branch (attention output and MLP output)
+    dropout_attn: float = 0.0  # on the attention weights inside scaled_dot_product_attention
+    bias: bool = False  # no biases in Linear / LayerNorm: a little faster, as good (nanoGPT)
+    history_frames: int = 3  # same-slot tokens of this many earlier frames as inputs (module doc); 0 = plain GPT
+
+    def __post_init__(self):
+        if self.grid_h * self.grid_w != self.tokens_per_frame:
+            raise WorldModelError(f"grid {self.grid_h}x{self.grid_w} does not hold T={self.tokens_per_frame} tokens")
+        if self.n_embd % self.n_head:
+            raise WorldModelError(f"n_embd={self.n_embd} is not a multiple of n_head={self.n_head}")
+
+    @property
+    def vocab(self) -> Vocab:
+        return Vocab(image_vocab=self.image_vocab, traj_vocab=self.traj_vocab)
+
+    @property
+    def vocab_size(self) -> int:
+        return self.vocab.size
+
+    @property
+    def frame_block(self) -> int:
+        """Tokens per frame block: BOS_FRAME [+ past trajectory] + T image tokens."""
+        return 1 + int(self.traj_slots) + self.tokens_per_frame
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> GPTConfig:
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ConfigMismatchError(f"unknown model config keys {unknown}; known: {sorted(names)}")
+        return cls(**d)
+
+    @classmethod
+    def from_size(cls, size: str, **overrides) -> GPTConfig:
+        if size not in SIZES:
+            raise WorldModelError(f"unknown model size {size!r}; known: {list(SIZES)}")
+        return cls(**{**SIZES[size], **overrides})
+
+    def arch_diff(self, other: GPTConfig) -> dict[str, tuple]:
+        """Architecture fields that differ: ``{name: (self's, other's)}``."""
+        return {k: (getattr(self, k), getattr(other, k)) for k in ARCH_FIELDS if getattr(self, k) != getattr(other, k)}
+
+
+# ---------------------------------------------------------------- positions from the layout
+
+
+def layout_positions(idx: torch.Tensor, cfg: GPTConfig) -> dict[str, torch.Tensor]:
+    """Frame index, slot role, grid cell and previous-frame token of every position.
+
+    ``idx``: (B, L) token ids of windows that start at a frame block (or with stray
+    tokens before the first BOS_FRAME, which get role OTHER). Returns (B, L) tensors:
+    ``frame`` (block index, 0 before the first block), ``kind`` (KIND_*), ``row``,
+    ``col`` (0 outside image slots); ``prev`` (B, L, history_frames): the tokens of the
+    slot that position i predicts (the slot of i + 1) in the 1st, 2nd, ... earlier frame
+    block, with ``prev_ok`` (bool, same shape) false where there is none.
+    """
+    v = cfg.vocab
+    b, n = idx.shape
+    ar = torch.arange(n, device=idx.device).expand(b, n)
+    neg = torch.full_like(ar, -1)
+    is_bf = idx == v.bos_frame
+    last_bf = torch.where(is_bf, ar, neg).cummax(1).values  # position of the latest BOS_FRAME <= i
+    is_brk = (idx == v.bos_traj) | (idx == v.eos) | (idx == v.pad)
+    last_brk = torch.where(is_brk, ar, neg).cummax(1).values
+    off = ar - last_bf  # offset inside the current frame block
+    in_block = (last_bf >= 0) & (last_bf > last_brk) & (off < cfg.frame_block)
+    frame = (is_bf.cumsum(1) - 1).clamp(min=0)
+
+    g0 = 1 + int(cfg.traj_slots)  # offset of image cell 0 inside a block
+    cell = off - g0
+    is_img = in_block & (cell >= 0)
+    kind = torch.full_like(idx, KIND_OTHER)
+    kind = torch.where(is_img, KIND_IMAGE, kind)
+    kind = torch.where(in_block & (off == 0), KIND_BOS_FRAME, kind)
+    if cfg.traj_slots:
+        kind = torch.where(in_block & (off == 1), KIND_PAST_TRAJ, kind)
+    after_bt = torch.zeros_like(is_bf)
+    after_bt[:, 1:] = idx[:, :-1] == v.bos_traj
+    kind = torch.where(~in_block & after_bt, KIND_FUTURE_TRAJ, kind)
+    kind = torch.where(idx == v.bos_traj, KIND_BOS_TRAJ, kind)
+    kind = torch.where(idx == v.eos, KIND_EOS, kind)
+    kind = torch.where(idx == v.pad, KIND_PAD, kind)
+    cell = torch.where(is_img, cell, 0)
+
+    # the slot predicted at position i is off + 1 of its block; lag k's block starts at the
+    # latest BOS_FRAME before lag k-1's block start
+    nxt_ok = in_block & (off + 1 < cfg.frame_block)
+    start, prev, prev_ok = last_bf, [], []
+    for _ in range(cfg.history_frames):
+        start = torch.where(start >= 1, torch.gather(last_bf, 1, (start - 1).clamp(min=0)), -1)
+        ok = nxt_ok & (start >= 0)
+        prev.append(torch.gather(idx, 1, torch.where(ok, start + off + 1, 0)))
+        prev_ok.append(ok)
+    if cfg.history_frames:
+        prev_t, ok_t = torch.stack(prev, -1), torch.stack(prev_ok, -1)
+    else:
+        prev_t, ok_t = idx.new_zeros(b, n, 0), torch.zeros(b, n, 0, dtype=torch.bool, device=idx.device)
+    return dict(frame=frame, kind=kind, row=cell // cfg.grid_w, col=cell % cfg.grid_w, prev=prev_t, prev_ok=ok_t)
+
+
+# ---------------------------------------------------------------- the transformer
+
+
+class KVCache:
+    """Keys and values of every layer for the tokens seen so far, plus those tokens.
+
+    ``k[l]``, ``v[l]``: (B, n_head, P, head_dim); ``tokens``: (B, P). The tokens are
+    kept because the layout-derived positions of a new token depend on its prefix.
+    """
+
+    def __init__(self, n_layer: int):
+        self.k: list[torch.Tensor | None] = [None] * n_layer
+        self.v: list[torch.Tensor | None] = [None] * n_layer
+        self.tokens: torch.Tensor | None = None
+
+    def __len__(self) -> int:
+        return 0 if self.tokens is None else self.tokens.shape[1]
+
+
+class CausalSelfAttention(nn.Module):
+    def __init__(self, cfg: GPTConfig):
+        super().__init__()
+        self.n_head, self.n_embd = cfg.n_head, cfg.n_embd
+        self.c_attn = nn.Linear(cfg.n_embd, 3 * cfg.n_embd, bias=cfg.bias)
+        self.c_proj = nn.Linear(cfg.n_embd, cfg.n_embd, bias=cfg.bias)
+        self.attn_dropout = cfg.dropout_attn
+        self.resid_dropout = nn.Dropout(cfg.dropout_resid)
+
+    def forward(self, x: torch.Tensor, cache: KVCache | None = None, layer: int = 0) -> torch.Tensor:
+        b, n, c = x.shape
+        q, k, v = self.c_attn(x).split(self.n_embd, dim=2)
+        # 'b n (h d) -> b h n d'
+        q, k, v = (t.view(b, n, self.n_head, c // self.n_head).transpose(1, 2) for t in (q, k, v))
+        past = 0
+        if cache is not None:
+            if cache.k[layer] is not None:
+                past = cache.k[layer].shape[2]
+                k = torch.cat([cache.k[layer], k], dim=2)
+                v = torch.cat([cache.v[layer], v], dim=2)
+            cache.k[layer], cache.v[layer] = k, v
+        drop = self.attn_dropout if self.training else 0.0
+        if past == 0:
+            y = F.scaled_dot_product_attention(q, k, v, dropout_p=drop, is_causal=True)
+        elif n == 1:
+            y = F.scaled_dot_product_attention(q, k, v, dropout_p=drop)
+        else:  # several new tokens after a cached prefix: new token j sees the prefix and new tokens <= j
+            mask = torch.ones(n, past + n, dtype=torch.bool, device=x.device).tril(diagonal=past)
+            y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=drop)
+        y = y.transpose(1, 2).contiguous().view(b, n, c)  # 'b h n d -> b n (h d)'
+        return self.resid_dropout(self.c_proj(y))
+
+
+class MLP(nn.Module):
+    def __init__(self, cfg: GPTConfig):
+        super().__init__()
+        self.c_fc = nn.Linear(cfg.n_embd, 4 * cfg.n_embd, bias=cfg.bias)
+        self.c_proj = nn.Linear(4 * cfg.n_embd, cfg.n_embd, bias=cfg.bias)
+        self.dropout = nn.Dropout(cfg.dropout_resid)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.dropout(self.c_proj(F.gelu(self.c_fc(x))))
+
+
+class Block(nn.Module):
+    """Pre-norm transformer block: x + attn(ln(x)), then x + mlp(ln(x))."""
+
+    def __init__(self, cfg: GPTConfig):
+        super().__init__()
+        self.ln_1 = nn.LayerNorm(cfg.n_embd, bias=cfg.bias)
+        self.attn = CausalSelfAttention(cfg)
+        self.ln_2 = nn.LayerNorm(cfg.n_embd, bias=cfg.bias)
+        self.mlp = MLP(cfg)
+
+    def forward(self, x: torch.Tensor, cache: KVCache | None = None, layer: int = 0) -> torch.Tensor:
+        x = x + self.attn(self.ln_1(x), cache, layer)
+        return x + self.mlp(self.ln_2(x))
+
+
+class GPT(nn.Module):
+    """``forward(idx (B, L)) -> logits (B, L, vocab_size)``; with a :class:`KVCache`,
+    ``idx`` holds only the new tokens and the cache grows by L."""
+
+    def __init__(self, cfg: GPTConfig):
+        super().__init__()
+        self.cfg = cfg
+        d = cfg.n_embd
+        self.wte = nn.Embedding(cfg.vocab_size, d)  # token; tied with the output head
+        self.wfe = nn.Embedding(cfg.max_frames, d)  # frame index in the window
+        self.wke = nn.Embedding(N_KINDS, d)  # slot role
+        self.wre = nn.Embedding(cfg.grid_h, d)  # grid row of an image token
+        self.wce = nn.Embedding(cfg.grid_w, d)  # grid column of an image token
+        # 'b l k d -> b l (k d)' -> d: the slot's history (module doc)
+        self.hist = nn.Linear(cfg.history_frames * d, d, bias=False) if cfg.history_frames else None
+        self.drop = nn.Dropout(cfg.dropout_emb)
+        self.h = nn.ModuleList([Block(cfg) for _ in range(cfg.n_layer)])
+        self.ln_f = nn.LayerNorm(d, bias=cfg.bias)
+        self.lm_head = nn.Linear(d, cfg.vocab_size, bias=False)
+        self.lm_head.weight = self.wte.weight  # weight tying
+        self.apply(self._init_weights)
+        for name, p in self.named_parameters():  # GPT-2: scaled init of the residual projections
+            if name.endswith("c_proj.weight"):
+                nn.init.normal_(p, mean=0.0, std=0.02 / math.sqrt(2 * cfg.n_layer))
+
+    @staticmethod
+    def _init_weights(m: nn.Module) -> None:
+        if isinstance(m, nn.Linear):
+            nn.init.normal_(m.weight, mean=0.0, std=0.02)
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
+        elif isinstance(m, nn.Embedding):
+            nn.init.normal_(m.weight, mean=0.0, std=0.02)
+
+    def num_params(self, non_embedding: bool = True) -> int:
+        """Parameter count; ``non_embedding`` leaves out the position-like tables (the
+        token table stays: it is the output head's weight)."""
+        n = sum(p.numel() for p in self.parameters())
+        if non_embedding:
+            n -= sum(e.weight.numel() for e in (self.wfe, self.wke, self.wre, self.wce))
+        return n
+
+    def flops_per_token(self, context: int) -> float:
+        """Training FLOPs per token: 6 N (forward + backward of every weight matmul) plus
+        the attention scores and weighted sum, 12 · n_layer · n_embd · context
+        (PaLM appendix B / nanoGPT's estimate_mfu)."""
+        c = self.cfg
+        return 6.0 * self.num_params() + 12.0 * c.n_layer * c.n_embd * context
+
+    def embed(self, idx: torch.Tensor, full: torch.Tensor | None = None) -> torch.Tensor:
+        """Input embeddings (B, L, d) of ``idx``, the last L tokens of ``full`` (the whole
+        prefix, needed for layout positions when decoding with a cache)."""
+        full = idx if full is None else full
+        pos = {k: t[:, -idx.shape[1]:] for k, t in layout_positions(full, self.cfg).items()}
+        if int(pos["frame"].max()) >= self.cfg.max_frames:
+            raise ContextTooLongError(f"window has {int(pos['frame'].max()) + 1} frames, model max_frames={self.cfg.max_frames}")
+        x = self.wte(idx) + self.wfe(pos["frame"]) + self.wke(pos["kind"])
+        img = (pos["kind"] == KIND_IMAGE).unsqueeze(-1)
+        x = x + img * (self.wre(pos["row"]) + self.wce(pos["col"]))
+        if self.hist is not None:
+            h = pos["prev_ok"].unsqueeze(-1) * self.wte(pos["prev"])  # (B, L, k, d)
+            x = x + h[:, :, 0] + self.hist(h.flatten(2))
+        return self.drop(x)
+
+    def forward(self, idx: torch.Tensor, cache: KVCache | None = None) -> torch.Tensor:
+        past = len(cache) if cache is not None else 0
+        total = past + idx.shape[1]
+        if total > self.cfg.block_size:
+            raise ContextTooLongError(f"context of {total} tokens exceeds the model's block size {self.cfg.block_size}")
+        if int(idx.max()) >= self.cfg.vocab_size or int(idx.min()) < 0:
+            raise WorldModelError(f"token ids in [{int(idx.min())}, {int(idx.max())}] outside the model's vocabulary [0, {self.cfg.vocab_size})")
+        full = idx if past == 0 else torch.cat([cache.tokens, idx], dim=1)
+        x = self.embed(idx, full)
+        for i, block in enumerate(self.h):
+            x = block(x, cache, i)
+        if cache is not None:
+            cache.tokens = full
+        return self.lm_head(self.ln_f(x))
+
+    def configure_optimizer(self, weight_decay: float, lr: float, betas: tuple[float, float], device_type: str):
+        """AdamW; weight decay on matrices only (not on norms, biases or embedding tables
+        other than the tied token/head matrix)."""
+        decay, no_decay = [], []
+        for name, p in self.named_parameters():
+            if not p.requires_grad:
+                continue
+            (decay if p.dim() >= 2 and not name.startswith(("wfe", "wke", "wre", "wce")) else no_decay).append(p)
+        groups = [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+        extra = {"fused": True} if device_type == "cuda" else {}
+        return torch.optim.AdamW(groups, lr=lr, betas=betas, **extra)
+
+
+# ---------------------------------------------------------------- loss
+
+COMPONENTS = ("image", "video", "traj")  # component ids 0, 1, 2; -1 = no loss (PAD, structural tokens)
+
+
+def normalise_weights(weights: dict[str, float] | tuple[float, float, float]) -> torch.Tensor:
+    """Loss weights (image, video, traj) → a convex combination (non-negative, sum 1)."""
+    w = [float(weights[c]) for c in COMPONENTS] if isinstance(weights, dict) else [float(x) for x in weights]
+    if len(w) != 3 or any(x < 0 or not math.isfinite(x) for x in w) or sum(w) <= 0:
+        raise WorldModelError(f"loss weights {weights} must be 3 non-negative numbers (image, video, traj) with a positive sum")
+    t = torch.tensor(w, dtype=torch.float64)
+    return (t / t.sum()).float()
+
+
+def weighted_loss(logits: torch.Tensor, targets: torch.Tensor, components: torch.Tensor,
+                  weights: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """Convex combination of the per-component mean cross-entropies.
+
+    ``logits``: (B, L, V); ``targets``: (B, L) next tokens; ``components``: (B, L)
+    component id of each target (0 image, 1 video, 2 traj, -1 none: PAD and structural
+    tokens carry no loss); ``weights``: (3,) from :func:`normalise_weights`. A component
+    absent from the batch drops out and the others' weights are renormalised. Returns
+    (loss, {component: (sum of CE, count)} as float64 tensors of shape (2,)).
+    """
+    ce = F.cross_entropy(logits.float().flatten(0, 1), targets.flatten(), reduction="none")
+    comp = components.flatten()
+    total = logits.new_zeros((), dtype=torch.float32)
+    wsum = logits.new_zeros((), dtype=torch.float32)
+    parts: dict[str, torch.Tensor] = {}
+    for i, name in enumerate(COMPONENTS):
+        m = comp == i
+        cnt = m.sum()
+        s = (ce * m).sum()
+        parts[name] = torch.stack([s.detach().double(), cnt.double()])
+        if cnt > 0 and weights[i] > 0:
+            total = total + weights[i] * s / cnt
+            wsum = wsum + weights[i]
+    if wsum == 0:  # nothing to learn from in this batch: a zero loss that still has a graph
+        return logits.sum() * 0.0, parts
+    return total / wsum, parts
+
+
+# ---------------------------------------------------------------- sampling
+
+
+def _restrict(logits: torch.Tensor, lo: int, hi: int) -> torch.Tensor:
+    """Keep logits of ids in [lo, hi) (the grammar of the layout), −inf elsewhere."""
+    out = torch.full_like(logits, float("-inf"))
+    out[..., lo:hi] = logits[..., lo:hi]
+    return out
+
+
+def sample_logits(logits: torch.Tensor, temperature: float = 1.0, top_k: int | None = None,
+                  generator: torch.Generator | None = None) -> torch.Tensor:
+    """(B, V) logits → (B,) ids; temperature 0 = argmax."""
+    if temperature <= 0:
+        return logits.argmax(-1)
+    logits = logits / temperature
+    if top_k is not None and top_k < logits.shape[-1]:
+        kth = torch.topk(logits, top_k, dim=-1).values[..., -1:]
+        logits = logits.masked_fill(logits < kth, float("-inf"))
+    return torch.multinomial(F.softmax(logits.float(), dim=-1), 1, generator=generator).squeeze(-1)
+
+
+class Sampler:
+    """KV-cached decoding of the trajectory token and of future frames.
+
+    ``prime(prefix (B, P))`` runs the prefix once; ``step`` feeds one token and returns
+    the next-token logits (B, V). Without a cache (``use_cache=False``) every step
+    re-runs the whole prefix: the same numbers, O(P) times the work. Priming puts the
+    model in eval mode (no dropout).
+    """
+
+    def __init__(self, model: GPT, use_cache: bool = True):
+        self.model, self.use_cache = model, use_cache
+        self.cache: KVCache | None = None
+        self.tokens: torch.Tensor | None = None
+        self.logits: torch.Tensor | None = None
+
+    @torch.no_grad()
+    def prime(self, prefix: torch.Tensor) -> torch.Tensor:
+        self.model.eval()
+        self.cache = KVCache(self.model.cfg.n_layer) if self.use_cache else None
+        self.tokens = prefix
+        self.logits = self.model(prefix, self.cache)[:, -1]
+        return self.logits
+
+    @torch.no_grad()
+    def step(self, token: torch.Tensor) -> torch.Tensor:
+        """Append ``token`` (B,) and return the logits (B, V) for the token after it."""
+        token = token.view(-1, 1).to(self.tokens)
+        self.tokens = torch.cat([self.tokens, token], dim=1)
+        if self.use_cache:
+            self.logits = self.model(token, self.cache)[:, -1]
+        else:
+            self.logits = self.model(self.tokens)[:, -1]
+        return self.logits
+
+    def draw(self, lo: int, hi: int, temperature: float, top_k: int | None,
+             generator: torch.Generator | None) -> torch.Tensor:
+        """Sample the next token restricted to ids [lo, hi) from the current logits."""
+        return sample_logits(_restrict(self.logits, lo, hi), temperature, top_k, generator)
+
+
+@torch.no_grad()
+def sample_trajectory(model: GPT, context: torch.Tensor, temperature: float = 0.0, top_k: int | None = None,
+                      use_cache: bool = True, generator: torch.Generator | None = None) -> torch.Tensor:
+    """Future-trajectory template of the last input frame.
+
+    ``context``: (B, P) the input frame blocks (DESIGN.md layout, up to and excluding
+    BOS_TRAJ). Returns (B,) template indices in [0, K) (temperature 0 = most likely).
+    """
+    v = model.cfg.vocab
+    s = Sampler(model, use_cache)
+    s.prime(context)
+    s.step(torch.full((context.shape[0],), v.bos_traj, dtype=context.dtype, device=context.device))
+    tok = s.draw(v.traj_offset, v.traj_offset + v.traj_vocab, temperature, top_k, generator)
+    return tok - v.traj_offset
+
+
+@torch.no_grad()
+def sample_frames(model: GPT, prefix: torch.Tensor, n_frames: int = 1, temperature: float = 1.0,
+                  top_k: int | None = None, past_templates: torch.Tensor | None = None,
+                  use_cache: bool = True, generator: torch.Generator | None = None) -> torch.Tensor:
+    """Generate ``n_frames`` future frames after ``prefix`` (B, P).
+
+    Each frame is ``BOS_FRAME [past_traj] img[0..T)``: BOS_FRAME is written by the
+    layout, the past-trajectory slot (``traj_slots`` models) is taken from
+    ``past_templates`` (B, n_frames) when given or sampled among trajectory tokens, and
+    image tokens are sampled among image codes. Returns (B, n_frames, T) image tokens.
+    """
+    cfg, v = model.cfg, model.cfg.vocab
+    b = prefix.shape[0]
+    s = Sampler(model, use_cache)
+    s.prime(prefix)
+    frames = []
+    for j in range(n_frames):
+        s.step(torch.full((b,), v.bos_frame, dtype=prefix.dtype, device=prefix.device))
+        if cfg.traj_slots:
+            if past_templates is not None:
+                tok = past_templates[:, j].to(prefix) + v.traj_offset
+            else:
+                tok = s.draw(v.traj_offset, v.traj_offset + v.traj_vocab, temperature, top_k, generator)
+            s.step(tok)
+        cells = []
+        for t in range(cfg.tokens_per_frame):
+            tok = s.draw(0, v.image_vocab, temperature, top_k, generator)
+            cells.append(tok)
+            if t + 1 < cfg.tokens_per_frame or j + 1 < n_frames:
+                s.step(tok)
+            else:  # the last token: append it without running the model for its successor
+                s.tokens = torch.cat([s.tokens, tok.view(-1, 1)], dim=1)
+        frames.append(torch.stack(cells, dim=1))
+    return torch.stack(frames, dim=1)

@@ -1,0 +1,509 @@
+"""The GPT world model: shapes, causality, KV cache, loss, data round trips, training
+checkpoints and resume, bad input, NaN handling, baselines and metrics."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from models.gpt import (
+    GPT,
+    ConfigMismatchError,
+    ContextTooLongError,
+    GPTConfig,
+    KVCache,
+    WorldModelError,
+    layout_positions,
+    normalise_weights,
+    sample_frames,
+    sample_trajectory,
+    weighted_loss,
+)
+from models.gpt_data import (
+    IMAGE,
+    NONE,
+    TRAJ,
+    VIDEO,
+    ShardSchemaError,
+    ShardWindows,
+    TokenArrayWindows,
+    VocabMismatchError,
+    WindowSampler,
+    frames_sequence,
+    parse_frames_sequence,
+)
+from models.gpt_train import (
+    CountTable,
+    GPTTrainConfig,
+    TrainConfig,
+    choose_alpha,
+    constant_velocity_paths,
+    dtw,
+    evaluate,
+    load_checkpoint,
+    main,
+    mean_dtw,
+    most_frequent_paths,
+    per_position_unigram_ce,
+    predicted_frame_psnr,
+    psnr,
+    template_paths,
+    throughput,
+    train,
+    train_gpt,
+    traj_prf,
+)
+from pipelines.schema import Vocab, build_sequence, frame_schema, parse_sequence
+
+REPO = Path(__file__).resolve().parents[2]
+V_IMG, K, T, GRID = 16, 4, 8, (2, 4)  # a small vocabulary and a 2 x 4 token grid
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Tiny models on a shared 2-core machine: one intra-op thread is several times faster."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def tiny_cfg(**kw) -> GPTConfig:
+    base = dict(image_vocab=V_IMG, traj_vocab=K, tokens_per_frame=T, grid_h=GRID[0], grid_w=GRID[1], block_size=128,
+                max_frames=8, n_layer=2, n_head=2, n_embd=32, history_frames=2)
+    return GPTConfig(**{**base, **kw})
+
+
+def full_window(rng, vocab: Vocab, n_in=3, n_out=3, block=None) -> np.ndarray:
+    img = rng.integers(0, vocab.image_vocab, (n_in + n_out, T))
+    past = rng.integers(0, vocab.traj_vocab, n_in + n_out)
+    return build_sequence(vocab, img, past, int(rng.integers(vocab.traj_vocab)), n_in, block)
+
+
+def tcfg(**kw) -> TrainConfig:
+    base = dict(max_steps=6, batch_size=4, lr=3e-3, warmup_steps=2, eval_interval=3, checkpoint_interval=1,
+                progress=False, loss_weights=(0.3, 0.7, 0.0), eval_batch_size=8)
+    return TrainConfig(**{**base, **kw})
+
+
+# ---------------------------------------------------------------- a small dataset folder
+
+
+def write_dataset(root: Path, recordings: dict[str, tuple[str, int]], k: int = K, seed: int = 0,
+                  windows: list[tuple] | None = None, drop_column: str | None = None,
+                  row_group: int = 5) -> dict[str, dict[str, np.ndarray]]:
+    """DIR/meta/info.json + DIR/data/<split>-*.parquet (pipelines.schema.frame_schema rows);
+    ``recordings``: id -> (split, frames). Returns the columns written per recording."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    rng = np.random.default_rng(seed)
+    vocab = Vocab(V_IMG, k)
+    (root / "meta").mkdir(parents=True, exist_ok=True)
+    (root / "data").mkdir(parents=True, exist_ok=True)
+    info = {"fps": 10.0, "T": T, "V_img": V_IMG, "K": k, "token_ids": vocab.to_dict(), "grid": list(GRID)}
+    (root / "meta" / "info.json").write_text(json.dumps(info))
+    schema = frame_schema(tokens_per_frame=T)
+    written: dict[str, dict[str, np.ndarray]] = {}
+    by_split: dict[str, list[str]] = {}
+    for rid, (split, n) in recordings.items():
+        by_split.setdefault(split, []).append(rid)
+        written[rid] = {
+            "frame_index": np.arange(n, dtype=np.int32),
+            "image_tokens": rng.integers(0, V_IMG, (n, T)).astype(np.uint16),
+            "traj_past_token": rng.integers(0, k, n).astype(np.int16),
+            "traj_future_token": rng.integers(0, k, n).astype(np.int16),
+        }
+    for split, rids in by_split.items():
+        for i, rid in enumerate(rids):  # one shard per recording, row groups of `row_group` rows
+            w = written[rid]
+            n = len(w["frame_index"])
+            cols = {
+                "recording_id": pa.array([rid] * n, pa.string()),
+                "frame_index": pa.array(w["frame_index"], pa.int32()),
+                "timestamp_ns": pa.array(w["frame_index"].astype(np.int64) * 100_000_000, pa.int64()),
+                "image_tokens": pa.FixedSizeListArray.from_arrays(pa.array(w["image_tokens"].ravel(), pa.uint16()), T),
+                "traj_future": pa.FixedSizeListArray.from_arrays(pa.array(np.zeros(n * 16), pa.float32()), 16),
+                "traj_past": pa.FixedSizeListArray.from_arrays(pa.array(np.zeros(n * 16), pa.float32()), 16),
+                "traj_future_valid": pa.array(w["traj_future_token"] >= 0),
+                "traj_past_valid": pa.array(w["traj_past_token"] >= 0),
+                "traj_future_token": pa.array(w["traj_future_token"], pa.int16()),
+                "traj_past_token": pa.array(w["traj_past_token"], pa.int16()),
+                "pose": pa.FixedSizeListArray.from_arrays(pa.array(np.zeros(n * 12), pa.float32()), 12),
+                "speed_mps": pa.array(np.zeros(n), pa.float32()),
+                "yaw_rate": pa.array(np.zeros(n), pa.float32()),
+                "gps_lat": pa.array([None] * n, pa.float64()),
+                "gps_lon": pa.array([None] * n, pa.float64()),
+            }
+            table = pa.Table.from_pydict(cols, schema=schema)
+            if drop_column:
+                table = table.drop_columns([drop_column])
+            pq.write_table(table, root / "data" / f"{split}-{i:05d}-of-{len(rids):05d}.parquet", row_group_size=row_group)
+    if windows is not None:
+        sp, rid, s, n = zip(*windows, strict=True)
+        pq.write_table(pa.table({"split": list(sp), "recording_id": list(rid), "start_frame": list(s),
+                                 "n_frames": list(n)}), root / "meta" / "windows.parquet")
+    return written
+
+
+# ---------------------------------------------------------------- model
+
+
+def test_shapes_and_sizes():
+    cfg = tiny_cfg()
+    model = GPT(cfg)
+    x = torch.from_numpy(np.stack([full_window(np.random.default_rng(i), cfg.vocab) for i in range(2)]))
+    assert model(x).shape == (2, x.shape[1], cfg.vocab_size)
+    assert GPTConfig.from_size("XS").n_layer == 6 and GPTConfig.from_size("XL").n_layer == 48
+    assert [GPTConfig.from_size(s).n_layer for s in ("XS", "S", "M", "L", "XL")] == [6, 12, 24, 36, 48]
+    assert GPTConfig.from_dict(cfg.to_dict()) == cfg
+    with pytest.raises(WorldModelError, match="unknown model size"):
+        GPTConfig.from_size("XXL")
+
+
+def test_layout_positions_follow_design_layout():
+    cfg = tiny_cfg()
+    v = cfg.vocab
+    seq = torch.from_numpy(full_window(np.random.default_rng(0), v, 3, 3, block=80))[None]
+    pos = layout_positions(seq, cfg)
+    b = cfg.frame_block  # BOS_FRAME, past traj, 8 image tokens
+    assert pos["kind"][0, 0] == 1 and pos["kind"][0, 1] == 2 and pos["kind"][0, 2] == 0
+    bt = 3 * b
+    assert int(seq[0, bt]) == v.bos_traj and pos["kind"][0, bt] == 3 and pos["kind"][0, bt + 1] == 4
+    assert pos["frame"][0, bt + 2] == 3 and pos["frame"][0, b] == 1
+    assert (pos["row"][0, 2:2 + T].tolist(), pos["col"][0, 2:2 + T].tolist()) == ([0] * 4 + [1] * 4, [0, 1, 2, 3] * 2)
+    # the position predicting image cell 3 of frame 2 sees cell 3 of frames 1 and 0
+    i = 2 * b + 2 + 2
+    assert pos["prev"][0, i].tolist() == [int(seq[0, b + 2 + 3]), int(seq[0, 2 + 3])]
+    assert pos["prev_ok"][0, i].tolist() == [True, True] and not pos["prev_ok"][0, 5].any()
+    # first output frame: its lag-1 block is the last input frame, across BOS_TRAJ + future
+    j = bt + 2 + 2
+    assert pos["prev"][0, j, 0] == seq[0, 2 * b + 2 + 1]
+
+
+def test_causal_masking():
+    cfg = tiny_cfg()
+    torch.manual_seed(0)
+    model = GPT(cfg).eval()
+    x = torch.from_numpy(full_window(np.random.default_rng(1), cfg.vocab))[None]
+    with torch.no_grad():
+        a = model(x)
+        for cut in (5, 30, x.shape[1] - 2):
+            y = x.clone()
+            y[0, cut + 1:] = torch.randint(0, V_IMG, (x.shape[1] - cut - 1,))
+            b = model(y)
+            assert torch.allclose(a[0, : cut + 1], b[0, : cut + 1], atol=1e-6)
+            assert not torch.allclose(a[0, cut + 1:], b[0, cut + 1:])
+
+
+def test_kv_cache_matches_full_forward():
+    cfg = tiny_cfg()
+    torch.manual_seed(0)
+    model = GPT(cfg).eval()
+    x = torch.from_numpy(np.stack([full_window(np.random.default_rng(i), cfg.vocab) for i in range(2)]))
+    with torch.no_grad():
+        full = model(x)
+        cache = KVCache(cfg.n_layer)
+        parts = [model(x[:, :7], cache)]  # a prefix, then a chunk of several tokens, then one at a time
+        parts.append(model(x[:, 7:20], cache))
+        parts += [model(x[:, i:i + 1], cache) for i in range(20, x.shape[1])]
+    assert len(cache) == x.shape[1]
+    assert torch.allclose(torch.cat(parts, 1), full, atol=1e-5)
+    # sampling with and without the cache draws the same tokens
+    prefix = x[:, : 3 * cfg.frame_block]
+    a = sample_frames(model, prefix, 2, generator=torch.Generator().manual_seed(3))
+    b = sample_frames(model, prefix, 2, use_cache=False, generator=torch.Generator().manual_seed(3))
+    assert a.shape == (2, 2, T) and torch.equal(a, b) and int(a.max()) < V_IMG
+    tr = sample_trajectory(model, prefix)
+    assert tr.shape == (2,) and torch.equal(tr, sample_trajectory(model, prefix, use_cache=False))
+    assert 0 <= int(tr.min()) and int(tr.max()) < K
+    assert throughput(model, prefix, "frame") > 0 and throughput(model, prefix, "traj") > 0
+
+
+def test_context_longer_than_block_size():
+    cfg = tiny_cfg(block_size=40)
+    model = GPT(cfg)
+    with pytest.raises(ContextTooLongError, match="exceeds the model's block size 40"):
+        model(torch.zeros(1, 41, dtype=torch.long))
+    assert isinstance(ContextTooLongError("x"), ValueError)
+
+
+# ---------------------------------------------------------------- loss
+
+
+def test_loss_weights_convex_and_pad_ignored():
+    w = normalise_weights((1, 2, 5))
+    assert torch.allclose(w.sum(), torch.tensor(1.0)) and torch.allclose(w, torch.tensor([1, 2, 5]) / 8)
+    with pytest.raises(WorldModelError):
+        normalise_weights((0.5, -0.1, 0.6))
+    with pytest.raises(WorldModelError):
+        normalise_weights((0, 0, 0))
+    torch.manual_seed(0)
+    logits = torch.randn(1, 6, 10)
+    tgt = torch.tensor([[1, 2, 3, 4, 9, 9]])
+    comp = torch.tensor([[IMAGE, IMAGE, VIDEO, TRAJ, NONE, NONE]])
+    w = normalise_weights((0.2, 0.3, 0.5))
+    loss, parts = weighted_loss(logits, tgt, comp, w)
+    ce = torch.nn.functional.cross_entropy(logits[0], tgt[0], reduction="none")
+    want = 0.2 * ce[:2].mean() + 0.3 * ce[2] + 0.5 * ce[3]
+    assert torch.allclose(loss, want) and parts["image"][1] == 2
+    logits2 = logits.clone()
+    logits2[0, 4:] = 100 * torch.randn(2, 10)  # PAD / structural positions: no effect
+    assert torch.allclose(weighted_loss(logits2, tgt, comp, w)[0], loss)
+    # an absent component drops out; the others are renormalised (still convex)
+    comp3 = torch.tensor([[IMAGE, IMAGE, VIDEO, NONE, NONE, NONE]])
+    want3 = (0.2 * ce[:2].mean() + 0.3 * ce[2]) / 0.5
+    assert torch.allclose(weighted_loss(logits, tgt, comp3, w)[0], want3)
+
+
+# ---------------------------------------------------------------- data
+
+
+def test_shard_rows_to_sequences_and_back(tmp_path):
+    rows = write_dataset(tmp_path, {"rec_a": ("train", 9), "rec_b": ("train", 13)}, row_group=4)
+    ds = ShardWindows(tmp_path, "train", 3, 3, stride_s=0.1, block_size=80)
+    items = list(ds)
+    assert len(items) == (9 - 5) + (13 - 5)
+    vocab = Vocab(V_IMG, K)
+    starts = [("rec_a", s) for s in range(4)] + [("rec_b", s) for s in range(8)]
+    for (seq, comp), (rid, s) in zip(items, starts, strict=True):
+        assert seq.shape == (80,) and comp[1] == TRAJ and comp[2] == IMAGE
+        img, past, fut = parse_sequence(vocab, seq, 3, 3, T)
+        r = rows[rid]
+        assert np.array_equal(img, r["image_tokens"][s:s + 6])
+        assert np.array_equal(past, r["traj_past_token"][s:s + 6])
+        assert fut == r["traj_future_token"][s + 2]
+    # frames-only layout (pre-training) and a stride of two frames
+    ds2 = ShardWindows(tmp_path, "train", 3, 3, stride_s=0.2, layout="frames")
+    seq, comp = next(iter(ds2))
+    assert np.array_equal(parse_frames_sequence(vocab, seq, T), rows["rec_b"]["image_tokens"][0:11:2])  # rec_a is too short
+    assert comp[T + 2] == IMAGE and comp[-1] == VIDEO and comp[0] == NONE
+    with pytest.raises(WorldModelError, match="whole positive number of frames"):
+        ShardWindows(tmp_path, "train", 3, 3, stride_s=0.15)
+
+
+def test_windows_parquet_and_invalid_tokens(tmp_path):
+    rows = write_dataset(tmp_path, {"r": ("train", 12)}, windows=[("train", "r", 2, 7), ("validation", "r", 0, 9)])
+    items = list(ShardWindows(tmp_path, "train", 3, 3, stride_s=0.1))
+    assert len(items) == 2  # the run 2..8 holds windows starting at 2 and 3
+    img, _, _ = parse_sequence(Vocab(V_IMG, K), items[1][0], 3, 3, T)
+    assert np.array_equal(img, rows["r"]["image_tokens"][3:9])
+
+
+def test_token_array_windows_and_sampler_resume():
+    tokens = np.random.default_rng(0).integers(0, V_IMG, (30, T))
+    vocab = Vocab(V_IMG, 0)
+    tr = TokenArrayWindows(tokens, vocab, 3, 0, 20)
+    assert len(tr) == 18 and tr[0][0].shape == (3 * (T + 1),)
+    ev = TokenArrayWindows(tokens, vocab, 3, 20, 30, last_only=True)
+    assert len(ev) == 10 and int(ev.starts[0]) == 18
+    seq, comp = ev[0]
+    assert (comp[: 2 * (T + 1)] == NONE).all() and (comp[2 * (T + 1) + 1:] == VIDEO).all()
+    assert np.array_equal(parse_frames_sequence(vocab, seq, T)[2], tokens[20])
+    a = WindowSampler(tr, 4, seed=1)
+    batches = [a.next_batch()[0] for _ in range(7)]  # crosses an epoch boundary
+    b = WindowSampler(tr, 4, seed=1)
+    [b.next_batch() for _ in range(3)]
+    c = WindowSampler(tr, 4, seed=1)
+    c.load_state_dict(b.state_dict())
+    assert all(torch.equal(c.next_batch()[0], x) for x in batches[3:])
+    with pytest.raises(VocabMismatchError):
+        TokenArrayWindows(tokens + 100, vocab, 3)
+    s, _ = frames_sequence(vocab, tokens[:2], 1)
+    assert s[0] == vocab.bos_frame == V_IMG
+
+
+def test_missing_column_is_named(tmp_path):
+    write_dataset(tmp_path, {"r": ("train", 8)}, drop_column="traj_past_token")
+    with pytest.raises(ShardSchemaError, match=r"missing column\(s\) \['traj_past_token'\]") as e:
+        ShardWindows(tmp_path, "train", 3, 3, 0.1)
+    assert "train-00000-of-00001.parquet" in str(e.value) and isinstance(e.value, ValueError)
+
+
+def test_window_longer_than_block_size(tmp_path):
+    write_dataset(tmp_path, {"r": ("train", 8)})
+    with pytest.raises(ContextTooLongError, match="longer than the block size 50"):
+        ShardWindows(tmp_path, "train", 3, 3, 0.1, block_size=50)
+
+
+# ---------------------------------------------------------------- training
+
+
+def _array_sources(seed=0):
+    tokens = np.random.default_rng(seed).integers(0, V_IMG, (40, T))
+    tokens[1::2] = tokens[::2]  # some frame-to-frame persistence to learn
+    vocab = Vocab(V_IMG, 0)
+    return (TokenArrayWindows(tokens, vocab, 3, 0, 30), TokenArrayWindows(tokens, vocab, 3, 30, 40, last_only=True))
+
+
+def _frames_cfg(**kw):
+    return tiny_cfg(traj_vocab=0, traj_slots=False, **kw)
+
+
+def test_resume_gives_identical_training(tmp_path):
+    tr, va = _array_sources()
+    cfg = _frames_cfg(dropout_emb=0.1, dropout_resid=0.1, dropout_attn=0.1)
+    ref = train(cfg, tcfg(), tr, va, tmp_path / "ref")
+    assert ref.status == "done" and ref.step == 6 and ref.best_val is not None
+
+    def crash(step, model, metrics):
+        if step == 4:
+            raise KeyboardInterrupt  # the machine goes down after step 4 was written
+
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg, tcfg(), tr, va, tmp_path / "run", callback=crash)
+    assert load_checkpoint(tmp_path / "run" / "last.pt")["step"] == 4
+    res = train(cfg, tcfg(), tr, va, tmp_path / "run")
+    assert res.step == 6
+    a, b = load_checkpoint(tmp_path / "ref" / "last.pt"), load_checkpoint(tmp_path / "run" / "last.pt")
+    assert all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
+    assert a["model_config"] == cfg.to_dict() and "optimizer" in a and a["finished"]
+    assert [h["loss"] for h in ref.history] == [h["loss"] for h in res.history]
+    again = train(cfg, tcfg(), tr, va, tmp_path / "run")  # finished: nothing more to do
+    assert again.step == 6 and again.message == "already finished"
+
+
+def test_resume_from_another_size_is_refused(tmp_path):
+    tr, va = _array_sources()
+    train(_frames_cfg(), tcfg(max_steps=1), tr, None, tmp_path)
+    with pytest.raises(ConfigMismatchError, match=r"n_embd: requested 64 vs checkpoint 32"):
+        train(_frames_cfg(n_embd=64), tcfg(max_steps=2), tr, None, tmp_path)
+
+
+def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path, caplog):
+    tr, va = _array_sources()
+
+    def poison(step, model, metrics):
+        if step == 3:
+            with torch.no_grad():
+                model.h[0].mlp.c_fc.weight.fill_(float("nan"))
+
+    res = train(_frames_cfg(), tcfg(max_steps=10, eval_interval=100), tr, None, tmp_path, callback=poison)
+    assert res.status == "nan" and res.step == 3
+    assert "step 4" in res.message and "keeps the last good state (step 3)" in res.message
+    ck = load_checkpoint(tmp_path / "last.pt")
+    assert ck["step"] == 3 and all(torch.isfinite(v).all() for v in ck["model"].values())
+    assert any("non-finite loss" in r.message for r in caplog.records)
+
+
+def _dataset_cfg(steps=2) -> GPTTrainConfig:
+    t = dict(max_steps=steps, batch_size=2, eval_interval=steps, checkpoint_interval=steps, progress=False,
+             eval_batch_size=4, warmup_steps=1)
+    return GPTTrainConfig(size="tiny", n_in=3, n_out=3, stride_s=0.1, block_size=64,
+                          pretrain=TrainConfig(**t, loss_weights=(0.3, 0.7, 0.0)), finetune=TrainConfig(**t))
+
+
+def test_two_phases_on_a_dataset_and_vocab_mismatch(tmp_path):
+    write_dataset(tmp_path / "ds", {"a": ("train", 10), "b": ("validation", 8)})
+    out = train_gpt(tmp_path / "ds", tmp_path / "run", _dataset_cfg())
+    assert out["status"] == "done" and out["pretrain"]["step"] == 2 and out["finetune"]["step"] == 2
+    assert out["heldout"]["traj"] is not None and out["heldout"]["n_traj"] == 3 * (6 + 1)
+    ck = load_checkpoint(tmp_path / "run" / "finetune" / "best.pt")
+    assert ck["model_config"]["traj_slots"] and not load_checkpoint(tmp_path / "run" / "pretrain" / "best.pt")[
+        "model_config"]["traj_slots"]
+    # a dataset whose vocabulary differs from the checkpoint's
+    write_dataset(tmp_path / "ds2", {"a": ("train", 10)}, k=6)
+    with pytest.raises(VocabMismatchError, match=r"V_img=16, K=6, T=8 \(vocab 26\).*K=4, T=8 \(vocab 24\)"):
+        train_gpt(tmp_path / "ds2", tmp_path / "run", _dataset_cfg())
+
+
+def test_ddp_gloo_two_processes(tmp_path):
+    """torchrun with 2 CPU processes (gloo): both phases run, rank 0 writes the checkpoints."""
+    write_dataset(tmp_path / "ds", {"a": ("train", 16), "b": ("validation", 8)})
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+           "-m", "models.gpt_train", "--data", str(tmp_path / "ds"), "--out", str(tmp_path / "run"), "--size", "tiny",
+           "--n-in", "3", "--n-out", "3", "--stride", "0.1", "--pretrain-steps", "2", "--finetune-steps", "2",
+           "--batch-size", "2", "--no-progress", "--device", "cpu"]
+    r = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-3000:]
+    ck = load_checkpoint(tmp_path / "run" / "finetune" / "last.pt")
+    assert ck["step"] == 2 and len(ck["sampler"]) == 2 and ck["finished"]
+    assert ck["sampler"][0]["offset"] == ck["sampler"][1]["offset"] == 4  # each rank drew its own 2 x 2 windows
+
+
+def test_main_reports_bad_input(tmp_path, capsys):
+    write_dataset(tmp_path, {"r": ("train", 8)}, drop_column="image_tokens")
+    assert main(["--data", str(tmp_path), "--out", str(tmp_path / "o"), "--size", "tiny", "--no-progress"]) == 2
+    assert "missing column(s) ['image_tokens']" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------- baselines and metrics
+
+
+def test_count_table_by_hand():
+    # 2 positions, 4 frames; same-position pairs: 0->0, 0->1, 1->0 (position 0), 1->2, 2->2, 2->2 (position 1)
+    tokens = np.array([[0, 1], [0, 2], [1, 2], [0, 2]])
+    table = CountTable(vocab=3, alpha=1.0).fit(tokens)
+    u = np.array([4, 3, 4]) / 11.0  # add-one unigram of the 8 tokens, counts (3, 2, 3)
+    assert np.allclose(table.uni, u)
+    # p(x | c=0) = (n(0, x) + u(x)) / (n(0) + 1) with n(0, .) = (1, 1, 0)
+    assert np.allclose(table.prob(np.array([0, 0, 0]), np.arange(3)), (np.array([1, 1, 0]) + u) / 3)
+    test = np.array([[0, 2], [1, 2]])  # frame 1 given frame 0: pairs 0->1, 2->2
+    p1 = (1 + u[1]) / 3  # n(0, 1) = 1, n(0) = 2
+    p2 = (2 + u[2]) / 3  # n(2, 2) = 2, n(2) = 2
+    assert math.isclose(table.ce(test, 1, 2), -(math.log(p1) + math.log(p2)) / 2)
+    # per-position add-one unigram on the 4 frames, scored on frame 0 = (0, 1):
+    # position 0 counts (3, 1, 0) + 1 -> p(0) = 4/7; position 1 counts (0, 1, 3) + 1 -> p(1) = 2/7
+    assert math.isclose(per_position_unigram_ce(tokens, slice(0, 4), slice(0, 1), 3, add=1.0),
+                        -(math.log(4 / 7) + math.log(2 / 7)) / 2)
+
+
+def test_commavq_count_table_reference(commavq_tokens):
+    tokens = np.load(commavq_tokens)
+    alpha, _ = choose_alpha(tokens, 900, 1000, 1024)
+    ce = CountTable(1024, alpha).fit(tokens[:1000]).ce(tokens, 1000, 1200)
+    assert 3.65 < ce < 3.85  # the README: about 3.75 nats
+
+
+def test_trajectory_metrics():
+    pred, true = np.array([0, 0, 1, 2, 2, 2]), np.array([0, 1, 1, 2, 2, 0])
+    m = traj_prf(pred, true, 3)
+    # template 0: P 1/2 R 1/2; 1: P 1 R 1/2; 2: P 2/3 R 1
+    assert math.isclose(m["precision"], (0.5 + 1 + 2 / 3) / 3) and math.isclose(m["recall"], (0.5 + 0.5 + 1) / 3)
+    assert math.isclose(m["f1"], (0.5 + 2 / 3 + 0.8) / 3) and math.isclose(m["accuracy"], 4 / 6)
+    a = np.array([[0, 0], [1, 0], [2, 0]], float)
+    assert dtw(a, a) == 0 and math.isclose(dtw(a, a + [0, 1]), 3.0)
+    assert math.isclose(dtw(a, np.array([[0, 0], [2, 0]], float)), 1.0)  # the middle point warps to either end
+    templates = np.stack([a, a * 2, -a])
+    paths = template_paths(templates, np.array([1, 2]))
+    assert paths.shape == (2, 3, 2) and np.allclose(paths[1], -a)
+    assert math.isclose(mean_dtw(paths, np.stack([a * 2, -a])), 0.0)
+    assert np.allclose(most_frequent_paths(np.array([2, 2, 0]), templates, 4), np.repeat(-a[None], 4, 0))
+    past = np.array([[[-3, 0], [-2, 0], [-1, 0.5]]])  # last step moved +1 m forward, -0.5 m left
+    assert np.allclose(constant_velocity_paths(past)[0], [[1, -0.5], [2, -1.0], [3, -1.5]])
+
+
+def test_psnr_with_a_stand_in_decoder():
+    rng = np.random.default_rng(0)
+    palette = rng.uniform(-1, 1, (V_IMG, 3))
+
+    def decode(tokens):  # (B, T) -> (B, 3, 16, 32): each token a flat 8 x 8 patch of its palette colour
+        img = palette[np.asarray(tokens)].reshape(-1, GRID[0], GRID[1], 3)
+        return np.repeat(np.repeat(img, 8, axis=1), 8, axis=2).transpose(0, 3, 1, 2)
+
+    true = rng.integers(0, V_IMG, (3, T))
+    assert predicted_frame_psnr(true, true, decode)["psnr"] == float("inf")
+    pred = true.copy()
+    pred[:, 0] = (pred[:, 0] + 1) % V_IMG  # one wrong token of eight
+    out = predicted_frame_psnr(pred, true, decode)
+    want = [psnr(decode(pred[i:i + 1]), decode(true[i:i + 1])) for i in range(3)]
+    assert np.allclose(out["per_frame"], want) and 5 < out["psnr"] < 40
+    assert math.isclose(psnr(np.zeros(4), np.full(4, 0.2)), 10 * math.log10(4 / 0.04))
+
+
+def test_evaluate_reports_components_and_perplexity():
+    tr, va = _array_sources()
+    model = GPT(_frames_cfg())
+    ev = evaluate(model, va, (0.3, 0.7, 0.0), batch_size=4)
+    assert ev["image"] is None and ev["traj"] is None and ev["n_video"] == 10 * T
+    assert math.isclose(ev["ppl"], math.exp(ev["ce"])) and math.isclose(ev["ce"], ev["video"])
+    assert abs(ev["ce"] - math.log(V_IMG + 4)) < 0.5  # untrained: close to uniform over the vocabulary
