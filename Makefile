@@ -8,7 +8,7 @@ ARGS ?=
 BENCH ?=
 TORCH_PINS := torch==2.14.1 torchvision==0.29.1
 
-.PHONY: help install system-deps test test-slow dataset publish report bench bench-quick lint format clean distclean
+.PHONY: help install system-deps test test-slow dataset publish report train-gpt bench bench-quick lint format clean distclean
 
 help:
 	@echo "make install      create $(VENV) from scratch (quick when nothing changed)"
@@ -58,6 +58,10 @@ dataset: install
 DATASET ?= work/dataset
 publish: install
 	$(VENV)/bin/d3nav publish $(DATASET) --to $(TO) $(ARGS)
+
+# the world model on the built dataset (GPU used when present)
+train-gpt: install
+	$(VENV)/bin/d3nav train-gpt --data $(DATASET) --out work/gpt $(ARGS)
 
 report: install
 	$(VENV)/bin/d3nav report $(DATASET) --screenshot work/report.png

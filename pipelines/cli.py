@@ -240,6 +240,19 @@ def report(
         _fail(e)
 
 
+@app.command("train-gpt", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+def train_gpt(ctx: typer.Context):
+    """Train the GPT world model on a dataset (or commaVQ tokens); all options of models.gpt_train.
+
+    Example: d3nav train-gpt --data work/dataset --out work/gpt --size XS
+    Example: d3nav train-gpt --commavq ../shared/data/commavq/tokens.npy --out work/gpt-commavq
+    """
+    _setup_logging(False)
+    from models.gpt_train import main as gpt_main
+
+    raise typer.Exit(code=gpt_main(list(ctx.args)) or 0)
+
+
 @app.command()
 def sources():
     """List the recording sources and their spec syntax."""
