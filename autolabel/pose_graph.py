@@ -571,7 +571,7 @@ def solve(inp: PoseGraphInputs, cfg: PoseGraphConfig = PoseGraphConfig()) -> Pos
         if k == 0:
             g2.add(gtsam.PriorFactorPose3(bc.X(0), gtsam.Pose3(guess), gtsam.noiseModel.Diagonal.Sigmas(prior_sig)))
         v2.insert(bc.X(k), gtsam.Pose3(guess))
-        for f in bc.factors(k, lambda j, guess=guess: est.get(j, guess) if j < k else guess):
+        for f in bc.factors(k, lambda j, guess=guess, k=k: est.get(j, guess) if j < k else guess):
             g2.add(f)
         try:
             isam.update(g2, v2)

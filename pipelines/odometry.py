@@ -43,11 +43,13 @@ def run_odometry(rec, out: Path, tracker: TrackerConfig = TrackerConfig(), vo: V
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     n = len(rec)
-    bar = (lambda it, **kw: it)
-    if progress:
+    def bar(it, **kw):
+        if not progress:
+            return it
         from tqdm import tqdm
 
-        bar = (lambda it, **kw: tqdm(it, unit="frames", **kw))
+        return tqdm(it, unit="frames", **kw)
+
     t0 = time.perf_counter()
     table = track_recording(rec, np.arange(n), tracker, bar=bar)
     t1 = time.perf_counter()

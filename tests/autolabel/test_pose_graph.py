@@ -8,7 +8,13 @@ import numpy as np
 import pytest
 
 from autolabel.geometry import ate, path_length
-from autolabel.pose_graph import PG_DEAD_RECKONING, PoseGraphConfig, PoseGraphInputs, enu_to_latlon, solve
+from autolabel.pose_graph import (
+    PG_DEAD_RECKONING,
+    PoseGraphConfig,
+    PoseGraphInputs,
+    enu_to_latlon,
+    solve,
+)
 from autolabel.scale import body_from_camera
 from pipelines.sources.base import GpsStream, ImuStream, SpeedStream
 from tests.autolabel.test_trajectory import circle_path
