@@ -240,6 +240,82 @@ def report(
         _fail(e)
 
 
+def _stage_dir(workdir: Path, stage: str, recording: str) -> Path:
+    """The cache folder of one stage run, found through the build's manifest."""
+    import json
+
+    from pipelines.errors import D3navError
+
+    mpath = Path(workdir) / "manifest.json"
+    if not mpath.is_file():
+        raise D3navError(f"{mpath} does not exist: run d3nav build first (or pass --workdir)")
+    m = json.loads(mpath.read_text())
+    for s in m["stages"]:
+        if s["name"] == stage:
+            for r in s["runs"]:
+                if r["recording"] == recording and r["status"] in ("ran", "cached"):
+                    return Path(workdir) / "cache" / stage / r["key"] / stage
+    raise D3navError(f"{mpath}: no finished '{stage}' run for recording '{recording}'")
+
+
+@app.command("eval-depth")
+def eval_depth(
+    recording: str = typer.Argument(..., help="Recording id of the build (e.g. synth-s0009)."),
+    workdir: Path = typer.Option(Path("work"), "--workdir", help="The build's workdir."),
+    max_depth: float = typer.Option(40.0, "--max-depth", help="Evaluate pixels up to this depth (m)."),
+    median_scaling: bool = typer.Option(False, "--median-scaling"),
+):
+    """Depth metrics (AbsRel, SqRel, RMSE, RMSE-log, delta<1.25^i, edge F) of a build's depth labels.
+
+    Example: d3nav eval-depth synth-s0009 --workdir work
+    """
+    import json
+
+    from autolabel.depth.metrics import evaluate_recording
+    from pipelines.errors import D3navError
+
+    _setup_logging(False)
+    try:
+        depth_dir = _stage_dir(workdir, "depth", recording)
+        frames_dir = _stage_dir(workdir, "ingest", recording).parent / "frames"
+        m = json.loads((Path(workdir) / "manifest.json").read_text())
+        spec = next(e["spec"] for e in m["registry"] if e["id"] == recording)
+        from pipelines.sources.spec import open_recording
+
+        rec = open_recording(spec, cache_dir=Path(workdir) / "sources")
+        typer.echo(json.dumps(evaluate_recording(depth_dir, frames_dir, rec, max_depth=max_depth,
+                                                 median_scaling=median_scaling), indent=1, default=float))
+    except D3navError as e:
+        _fail(e)
+
+
+@app.command("depth-cloud")
+def depth_cloud(
+    recording: str = typer.Argument(..., help="Recording id of the build."),
+    frame: int = typer.Option(0, "--frame", help="Dataset frame index."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output folder for the PLY / occupancy files."),
+    workdir: Path = typer.Option(Path("work"), "--workdir"),
+):
+    """Coloured 3-D point cloud (PLY) of one frame's depth, and its semantic occupancy grid when segmented.
+
+    Example: d3nav depth-cloud synth-s0001 --frame 40 --out work/cloud
+    """
+    from autolabel.depth.pointcloud import export_frame
+    from pipelines.errors import D3navError
+
+    try:
+        depth_dir = _stage_dir(workdir, "depth", recording)
+        frames_dir = _stage_dir(workdir, "ingest", recording).parent / "frames"
+        try:
+            seg = _stage_dir(workdir, "segmentation", recording)
+        except D3navError:
+            seg = None
+        for name, path in export_frame(depth_dir, frames_dir, frame, out, segmentation_dir=seg).items():
+            typer.echo(f"{name}: {path}")
+    except D3navError as e:
+        _fail(e)
+
+
 @app.command("train-gpt", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
 def train_gpt(ctx: typer.Context):
     """Train the GPT world model on a dataset (or commaVQ tokens); all options of models.gpt_train.
