@@ -1,5 +1,5 @@
 # The default build: the built-in synthetic world of unstructured traffic.
-# 10 recordings of 30 s at 10 Hz: 6 train, 2 validation, 2 test (explicit lists).
+# 10 recordings of 20 s at 10 Hz: 6 train, 2 validation, 2 test (explicit lists).
 # Build your own drives with:  make dataset CONFIG=my_drives.yaml
 build:
   name: bengaluru-synthetic
@@ -10,16 +10,16 @@ build:
   threads_per_worker: 1
 
 recordings:
-  - synthetic:seed=1,frames=300
-  - synthetic:seed=2,frames=300
-  - synthetic:seed=3,frames=300
-  - synthetic:seed=4,frames=300
-  - synthetic:seed=5,frames=300
-  - synthetic:seed=6,frames=300
-  - synthetic:seed=7,frames=300
-  - synthetic:seed=8,frames=300
-  - synthetic:seed=9,frames=300
-  - synthetic:seed=10,frames=300
+  - synthetic:seed=1,frames=200
+  - synthetic:seed=2,frames=200
+  - synthetic:seed=3,frames=200
+  - synthetic:seed=4,frames=200
+  - synthetic:seed=5,frames=200
+  - synthetic:seed=6,frames=200
+  - synthetic:seed=7,frames=200
+  - synthetic:seed=8,frames=200
+  - synthetic:seed=9,frames=200
+  - synthetic:seed=10,frames=200
 
 splits:
   train: [synth-s0001, synth-s0002, synth-s0003, synth-s0004, synth-s0005, synth-s0006]
