@@ -11,15 +11,17 @@ from pipelines.engine import Pipeline
 
 
 def default_stages() -> list:
-    from pipelines.stages.dataset import TrajectoryQuantizerStage, TrajectoryTokens
+    from pipelines.stages.dataset import Shards, TrajectoryQuantizerStage, TrajectoryTokens
     from pipelines.stages.depth import Depth
     from pipelines.stages.ingest import Ingest
     from pipelines.stages.pose_graph import PoseGraph, Trajectories
+    from pipelines.stages.tokenizer import ImageTokens, Importance, Tokenizer
     from pipelines.stages.tracks import Tracks
     from pipelines.stages.vo import VisualOdometry
 
     return [Ingest(), Tracks(), VisualOdometry(), PoseGraph(), Depth(), Trajectories(),
-            TrajectoryQuantizerStage(), TrajectoryTokens()]
+            TrajectoryQuantizerStage(), TrajectoryTokens(), Importance(), Tokenizer(), ImageTokens(),
+            Shards(labels=("depth", "importance"))]
 
 
 def default_pipeline() -> Pipeline:
