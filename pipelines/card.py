@@ -726,7 +726,12 @@ def _importance_section(info: dict, build: dict) -> str:
                 for k, v in (r.get("provenance") or {}).items():
                     prov.setdefault(k, v)
     used = isinstance(cfg, dict)
-    params = from_dict(ImportanceParams, cfg, "importance") if used else ImportanceParams()
+    import dataclasses
+
+    known = {f.name for f in dataclasses.fields(ImportanceParams)}
+    # the stage's config may carry stage-level keys beside the map's parameters
+    params = from_dict(ImportanceParams, {k: v for k, v in (cfg or {}).items() if k in known},
+                       "importance") if used else ImportanceParams()
     f = formula(params)
     p = f["parameters"]
     text = []
