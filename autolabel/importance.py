@@ -180,7 +180,8 @@ def formula(params: ImportanceParams | None = None) -> dict:
     return {
         "formula": FORMULA,
         "parameters": {
-            "class_weights": {name: float(p.weight_table()[CLASS_ID[name]]) for name in CLASSES},
+            "class_weights": {name: float({**DEFAULT_CLASS_WEIGHTS, **p.class_weights}.get(name, p.default_weight))
+                              for name in CLASSES},
             "falloff": p.falloff,
             "d0_m": p.d0_m,
             "floor": p.floor,

@@ -13,22 +13,27 @@ batch (never held in memory); frames of another size or with 1 / 4 channels go t
 
 Training (:func:`train_tokenizer`): AdamW with linear warm-up and cosine decay, gradient
 clipping, the importance-weighted squared error of :func:`models.vqvae.reconstruction_loss`
-plus the quantizer's commitment loss. Batches are a function of (seed, step) — epoch
-permutations of all frames — and the quantizer's random draws use a generator seeded
-by (seed, step), so a run resumed from its state file gives the same bytes as an
-uninterrupted one. The state (model, optimizer, step, history) is written atomically
-to ``<work_dir>/train_state.pt`` every ``ckpt_every`` steps. A non-finite loss or
-gradient stops training with :class:`~models.vqvae.TrainingDivergedError`, leaving the
-last good state file untouched.
+(weights = importance ** ``importance_power``, 0.5 by default) plus the quantizer's
+commitment loss; the same weights steer the codebook's EMA k-means
+(``importance_codebook``). Batches are a function of (seed, step) — epoch permutations
+of all frames — and the quantizer's random draws use a generator seeded by (seed, step),
+so a run resumed from its state file gives the same bytes as an uninterrupted one. The
+state (model, optimizer, step, history) is written atomically to
+``<work_dir>/train_state.pt`` every ``ckpt_every`` steps. A non-finite loss or gradient
+stops training with :class:`~models.vqvae.TrainingDivergedError`, leaving the last good
+state file untouched.
 
 Outputs in ``out_dir``: ``vqvae-<sha256[:16]>.pt`` (weights + config, named by the
 file's sha256), ``vqvae-<sha256[:16]>.json`` (sha256, config, steps, metrics, data) and
 ``vqvae-<sha256[:16]>-recon.png`` (originals above reconstructions).
 
-CPU budget of the default config (``cpu`` preset, batch 8, 600 steps): about 0.27 s
-per step on 2 free cores, i.e. under 4 minutes for ``make dataset``'s tokenizer on the
-6 x 300 synthetic training frames; the full bench uses 1500 steps. Larger configs
-(``preset('gpu')``, batch 32, 20k+ steps) are for accelerators.
+CPU budget of the default config (``cpu`` preset: 0.36 GFLOP to encode a frame, 0.87
+GFLOP encode + decode; batch 8; 600 steps = 4800 frames seen, 2.7 passes over the 6 x 300
+synthetic training frames): measured 0.24 CPU-s per step on one thread; 600 steps took
+135-240 s of wall time on the shared 2-core machine (one torch thread: two threads were
+ten times slower there while other jobs ran). That is ``make dataset``'s tokenizer in
+about 3-4 minutes. Larger configs (``preset('gpu')``, batch 32, 20k+ steps) are for
+accelerators.
 """
 
 from __future__ import annotations
@@ -343,7 +348,7 @@ def split_holdout(frames_dirs: Sequence, frac: float) -> tuple[list[tuple[int, i
     for fd in frames_dirs:
         n = int(np.load(_npy(fd, "frames.npy"), mmap_mode="r").shape[0])
         k = int(math.floor(n * frac)) if frac > 0 else 0
-        k = min(k, n - 1)
+        k = max(0, min(k, n - 1))  # at least one training frame per recording
         train.append((0, n - k))
         held.append((n - k, n))
     return train, held

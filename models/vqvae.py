@@ -81,8 +81,9 @@ def prepare_frames(images, horizon_frac: float = 0.45) -> np.ndarray:
     """Any image(s) -> uint8 (B, 128, 256, 3) RGB tokenizer frames.
 
     Accepts one image or a batch: (H, W) grey, (H, W, 1) grey, (H, W, 3) RGB, (H, W, 4)
-    RGBA (alpha dropped), or (B, H, W[, C]) / a list of such. uint8 values, or floats in
-    [0, 1]. Grey is repeated to three channels. Frames that are not 128x256 are resized and
+    RGBA (alpha dropped), or (B, H, W[, C]) / a list of such (a 3-D array whose last axis
+    has 1, 3 or 4 entries is one image). uint8 values, or floats in [0, 1] (NaN -> 0).
+    Grey is repeated to three channels. Frames that are not 128x256 are resized and
     cropped by the DESIGN rule (:func:`autolabel.frames.crop_plan` with the principal
     point at the image centre and unknown pitch: scale to cover 256x128, centre the
     columns, put the image's middle row at ``horizon_frac`` of the height). Never

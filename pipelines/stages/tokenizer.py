@@ -24,13 +24,15 @@ retrains). Resumes from its state file in the stage's scratch folder. Output
 T, V_img, grid, config, train_config, training_steps, validation_metrics, ...}),
 ``recon.png`` (held-out originals above reconstructions). TorchScript exports are not
 part of the output (their bytes depend on the process's name-mangling counter); make them
-with :func:`models.vqvae.export_torchscript`. 600 CPU steps: about 3 minutes on 2 cores.
+with :func:`models.vqvae.export_torchscript`. The default 600 steps: 135-240 s on the shared
+2-core machine (one torch thread, ``tokenizer.threads``).
 
 ``image_tokens`` — per recording; inputs ``frames``, ``tokenizer``. Output
 ``image_tokens/``: ``tokens.npy`` uint16 (N, T), row-major over the grid, values in
 [0, V_img); ``info.json`` ({T, V_img, grid, variant, tokenizer_sha256, frames}).
 Metrics: reconstruction PSNR / RMSE / a1 on every ``eval_stride``-th frame, codebook
-usage and perplexity of the recording's tokens. 300 frames: about 10 s on one core.
+usage and perplexity of the recording's tokens. 300 frames: encoding 1-2 s on one core
+(180-300 frames/s, batch 32), plus the reconstructions of the evaluated frames.
 """
 
 from __future__ import annotations

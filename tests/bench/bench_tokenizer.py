@@ -224,6 +224,8 @@ def bench_tokenizer(quick: bool) -> list[Figure]:
     log.info("held-out: importance %s | plain %s | downsample %s", m_im, m_plain, base)
     fps, gflop, mm = _encode_speed(im, frames)
     budget = f"{plan['steps']} steps x 8 frames, cpu preset, {len(train_ids)} train recordings"
+    if quick:
+        budget += "; quick mode: the targets are for the full budget (600 steps)"
     figs = [
         Figure("tokenizer.masked_rmse_ratio_im_vs_plain", m_im["masked_rmse"] / m_plain["masked_rmse"], "ratio",
                target=1.0, target_op="<",
@@ -263,5 +265,7 @@ def bench_tokenizer(quick: bool) -> list[Figure]:
         figs.append(Figure(f"tokenizer.{name}_psnr", m["psnr"], "dB", baseline=b["psnr"],
                            baseline_name="8x16 area downsample + bicubic",
                            note=f"{len(rf)} real frames, model trained on the synthetic world only; RMSE "
-                                f"{m['rmse']:.4f}, a1 {m['a1']:.3f}{masked}; reported as they are"))
+                                f"{m['rmse']:.4f}, a1/a2/a3 {m['a1']:.3f}/{m['a2']:.3f}/{m['a3']:.3f}{masked}, "
+                                f"codes used {m['codebook_usage']:.3f}, perplexity {m['perplexity']:.0f}; "
+                                f"downsample RMSE {b['rmse']:.4f}; reported as they are"))
     return figs

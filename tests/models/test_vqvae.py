@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import warnings
 
 import numpy as np
 import pytest
@@ -265,8 +266,10 @@ def test_torchscript_export_gives_the_same_tokens(tmp_path):
     m(to_model(scenes(4)))  # initialise the codebook from data
     m.eval()
     paths = export_torchscript(m, tmp_path / "export")
-    enc = torch.jit.load(str(paths["encoder"]))
-    dec = torch.jit.load(str(paths["decoder"]))
+    with warnings.catch_warnings():  # torch.jit is deprecated in favour of torch.export, still supported
+        warnings.simplefilter("ignore", FutureWarning)
+        enc = torch.jit.load(str(paths["encoder"]))
+        dec = torch.jit.load(str(paths["decoder"]))
     x = to_model(scenes(3, seed=9))  # another batch size than the trace's
     t = m.encode_indices(x)
     assert torch.equal(enc(x), t)

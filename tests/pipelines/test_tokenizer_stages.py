@@ -89,10 +89,12 @@ def built(tmp_path_factory):
 def test_importance_outputs_follow_the_ground_truth(built):
     work, report = built
     from autolabel.frames import CropPlan, apply_crop_nearest
+    from autolabel.importance import ground_mask
     from pipelines.sources.base import CLASS_ID
     from pipelines.sources.spec import open_recording, parse_spec
 
     obj_w, sky_w, road_w = [], [], []
+    tp = fp = fn = 0
     for rid in IDS:
         out = report.output_dir("importance", rid) / "importance"
         imp = np.load(out / "importance.npy")
@@ -112,10 +114,22 @@ def test_importance_outputs_follow_the_ground_truth(built):
             obj_w += list(imp[k][near_obj].astype(float))
             sky_w += list(imp[k][gt == CLASS_ID["sky"]].astype(float))
             road_w += list(imp[k][(gt == CLASS_ID["road"]) & (depth > 0) & (depth < 15)].astype(float))
+            cam = json.loads((fdir / "camera.json").read_text())
+            c = cam["camera_128x256"]
+            g = ground_mask(apply_crop_nearest(rec.depth(k), plan), c["fx"], c["fy"], c["cx"], c["cy"],
+                            cam["camera_height_m"], cam["camera_pitch_rad"])
+            flat = np.isin(gt, [CLASS_ID["road"], CLASS_ID["footpath"]])
+            tp, fp, fn = tp + (g & flat).sum(), fp + (g & ~flat).sum(), fn + (~g & flat).sum()
+    # the ground plane from source depth finds the true road and footpath; its false
+    # positives are mostly the flat ground beside the road (ground-truth 'background')
+    assert tp / (tp + fn) > 0.95 and tp / (tp + fp) > 0.6
     res = report.outcomes
     prov = [o.result.provenance for o in res if o.task.stage == "importance"]
     assert all(p["importance"] == "source-provided" for p in prov)
     assert all("disparity" in p["importance.depth"] or "depth" in p["importance.depth"] for p in prov)
+    # the bdd palette has no road class: road comes from the ground plane (depth + camera height)
+    assert all("ground plane" in p["importance.road"] for p in prov)
+    assert all(o.result.counts["road_from_depth"] == 12 for o in res if o.task.stage == "importance")
     # near agents matter most, the sky least (ground-truth classes, not the labels used)
     assert len(obj_w) > 50 and np.mean(obj_w) > 0.5
     assert np.mean(sky_w) < 0.1 and np.mean(obj_w) > np.mean(road_w) > np.mean(sky_w)
@@ -210,3 +224,43 @@ def test_interrupted_training_restarts_from_its_checkpoint(built, tmp_path, monk
     b = clean.output_dir("tokenizer") / "tokenizer" / "checkpoint.pt"
     assert sha(a) == sha(b)
     assert not states[0].parent.exists()  # the run's scratch is removed once its output is committed
+
+
+def test_importance_from_the_depth_and_segmentation_stages(built):
+    """The variant the lead switches to once the depth and segmentation stages land."""
+    from autolabel.frames import CropPlan, apply_crop_nearest
+    from autolabel.importance import ImportanceParams, importance_map
+    from pipelines.engine import RAW, Stage
+    from pipelines.stages.tokenizer import ImportanceFromLabels
+
+    class GtLabels(Stage):  # stands in for the depth + segmentation stages: ground truth at 128x256
+        name = "gt_labels"
+        inputs = (RAW, "frames")
+        outputs = ("depth", "segmentation")
+
+        def run(self, ctx):
+            plan = CropPlan(**json.loads((ctx.input("frames") / "camera.json").read_text())["crop_plan"])
+            gt = ctx.open_recording().ground_truth
+            d = np.stack([apply_crop_nearest(gt.depth(i), plan) for i in range(12)]).astype(np.float16)
+            s = np.stack([apply_crop_nearest(gt.semantic(i), plan) for i in range(12)])
+            np.save(ctx.output("depth") / "depth_128x256.npy", d)
+            np.save(ctx.output("segmentation") / "semantic_128x256.npy", s)
+
+    work, _ = built
+    pipe = Pipeline([Ingest(), GtLabels(), ImportanceFromLabels()])
+    recs = [f"synthetic:seed={i},frames=12,width=256,height=128" for i in (1, 2, 3)]
+    cfg = load_config(None, [f"build.workdir={work}", "build.workers=1", f"recordings={json.dumps(recs)}",
+                             f"splits.train={json.dumps(IDS[:2])}", f"splits.validation={json.dumps(IDS[2:])}",
+                             "splits.required=[train, validation]"], pipe.config_classes())
+    report = build(pipe, cfg, base_dir=work.parent)
+    assert report.ok
+    st = {o.task.label: o.status for o in report.outcomes}
+    assert st[f"ingest[{IDS[0]}]"] == "cached"
+    lab = report.output_dir("gt_labels", IDS[0])
+    imp = np.load(report.output_dir("importance", IDS[0]) / "importance" / "importance.npy")
+    d = np.load(lab / "depth" / "depth_128x256.npy")
+    s = np.load(lab / "segmentation" / "semantic_128x256.npy")
+    want = importance_map(s[5], d[5].astype(np.float32), ImportanceParams())
+    assert np.allclose(imp[5].astype(np.float32), want, atol=1e-3)
+    prov = next(o.result.provenance for o in report.outcomes if o.task.stage == "importance")
+    assert prov["importance"] == "derived from the depth and segmentation stages"
