@@ -316,6 +316,32 @@ def depth_cloud(
         _fail(e)
 
 
+@app.command("train-tokenizer", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+def train_tokenizer(ctx: typer.Context):
+    """Train / fine-tune the VQ-VAE frame tokenizer; all options of models.tokenizer_train (train).
+
+    Example: d3nav train-tokenizer --help-tool   (prints the tool's own options)
+    """
+    _setup_logging(False)
+    from models.tokenizer_train import main as tok_main
+
+    args = list(ctx.args)
+    raise typer.Exit(code=tok_main(["train", "--help"] if args == ["--help-tool"] else ["train", *args]) or 0)
+
+
+@app.command("eval-tokenizer", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+def eval_tokenizer(ctx: typer.Context):
+    """RMSE, masked RMSE, a1/a2/a3, PSNR, codebook usage and perplexity of a tokenizer on held-out frames.
+
+    Example: d3nav eval-tokenizer --help-tool   (prints the tool's own options)
+    """
+    _setup_logging(False)
+    from models.tokenizer_train import main as tok_main
+
+    args = list(ctx.args)
+    raise typer.Exit(code=tok_main(["eval", "--help"] if args == ["--help-tool"] else ["eval", *args]) or 0)
+
+
 @app.command("train-gpt", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
 def train_gpt(ctx: typer.Context):
     """Train the GPT world model on a dataset (or commaVQ tokens); all options of models.gpt_train.
