@@ -8,7 +8,7 @@ ARGS ?=
 BENCH ?=
 TORCH_PINS := torch==2.14.1 torchvision==0.29.1
 
-.PHONY: help install system-deps test test-slow dataset publish report train-gpt bench bench-quick lint format clean distclean
+.PHONY: help install system-deps test test-slow dataset publish report train-gpt segmenter bench bench-quick lint format clean distclean
 
 help:
 	@echo "make install      create $(VENV) from scratch (quick when nothing changed)"
@@ -58,6 +58,10 @@ dataset: install
 DATASET ?= work/dataset
 publish: install
 	$(VENV)/bin/d3nav publish $(DATASET) --to $(TO) $(ARGS)
+
+# the synthetic-world segmenter the build uses when present (CPU budget: see autolabel/segmentation/train.py)
+segmenter: install
+	nice -n 10 $(PY) -m autolabel.segmentation.train --out work/models/segmenter-synthetic.pt $(ARGS)
 
 # the world model on the built dataset (GPU used when present)
 train-gpt: install

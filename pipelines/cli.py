@@ -342,6 +342,45 @@ def eval_tokenizer(ctx: typer.Context):
     raise typer.Exit(code=tok_main(["eval", "--help"] if args == ["--help-tool"] else ["eval", *args]) or 0)
 
 
+@app.command("train-segmenter", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+def train_segmenter(ctx: typer.Context):
+    """Train the Mask R-CNN + PointRend segmenter; all options of autolabel.segmentation.train.
+
+    Example: d3nav train-segmenter --out work/models/segmenter-synthetic.pt
+    """
+    _setup_logging(False)
+    from autolabel.segmentation.train import main as seg_main
+
+    raise typer.Exit(code=seg_main(list(ctx.args)) or 0)
+
+
+@app.command("eval-segmentation")
+def eval_segmentation_cmd(
+    recording: list[str] = typer.Argument(..., help="Recording specs with instance ground truth."),
+    checkpoint: Path | None = typer.Option(None, "--checkpoint", help="Segmenter checkpoint (default: the make segmenter model)."),
+    sha256: str | None = typer.Option(None, "--sha256"),
+    no_refine: bool = typer.Option(False, "--no-refine", help="Plain bilinear masks instead of PointRend."),
+    max_frames: int | None = typer.Option(None, "--max-frames"),
+):
+    """Per-class pixel IoU, matched mask IoU and boundary F-score on recordings with ground truth.
+
+    Example: d3nav eval-segmentation synthetic:seed=2001,frames=20 cityscapes:../shared/data/cityscapes_sample
+    """
+    import json
+
+    from autolabel.segmentation.metrics import eval_segmentation
+    from pipelines.errors import D3navError
+
+    _setup_logging(False)
+    try:
+        res = eval_segmentation(recording, checkpoint=None if checkpoint is None else str(checkpoint),
+                                sha256=sha256, refine=not no_refine, max_frames=max_frames)
+    except D3navError as e:
+        _fail(e)
+        return
+    typer.echo(json.dumps(res, indent=1, default=float))
+
+
 @app.command("train-gpt", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
 def train_gpt(ctx: typer.Context):
     """Train the GPT world model on a dataset (or commaVQ tokens); all options of models.gpt_train.

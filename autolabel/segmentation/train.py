@@ -23,8 +23,15 @@ states, history) is written; a re-run with the same config resumes from it, and 
 re-run after completion returns the finished report without training again.
 
 Default data (``make segmenter``): synthetic seeds 1001-1012 (50 frames at 2 Hz, so
-consecutive frames differ; 600 frames), held out: seeds 2001-2003 (20 frames at 1 Hz).
-None of them is a recording of the default build (seeds 1-10).
+consecutive frames differ; 600 frames, 4242 instances), held out: seeds 2001-2003
+(20 frames at 1 Hz). None of them is a recording of the default build (seeds 1-10).
+
+Budget of ``make segmenter`` (ResNet-18-FPN, 64 channels, 512x256, batch 2, 1600 steps,
+one torch thread), measured on the 2-core machine: rendering the 15 recordings ~2.5 min
+(11 s per 50 frames), training 39.3 CPU-min (48.7 min wall under a load of 4-8 from
+other jobs), i.e. ~42 min on one idle core. Held-out pixel IoU (vehicle / two-wheeler /
+pedestrian) against steps: 400: 0.54 / 0.10 / 0.23; 800: 0.68 / 0.12 / 0.40;
+1200: 0.79 / 0.46 / 0.51; 1600: 0.84 / 0.65 / 0.53.
 """
 
 from __future__ import annotations

@@ -434,6 +434,12 @@ def test_cityscapes_sample_reader_and_metrics(cityscapes_sample, tmp_path, tiny_
                             min_size=128, max_size=256, cache_dir=str(cache))
     assert res["all"]["frames"] == 1 and (tmp_path / "ev" / "metrics.json").is_file()
     assert (tmp_path / "ev" / "overlay.png").stat().st_size > 1000
+    # ... and so does training on it (instances + instance_classes of the reader)
+    cs_cfg = TrainConfig(train=(f"cityscapes:{cityscapes_sample}?split=val",), heldout=(), arch=TINY_ARCH,
+                         min_size=128, max_size=256, steps=1, warmup_steps=1)
+    rep = train_segmenter(cs_cfg, RunConfig(out=str(tmp_path / "cs.pt"), cache_dir=str(cache), threads=1,
+                                            progress=False))
+    assert rep["train_frames"] == 1 and rep["train_instances"] == 7
     # a corrupt label PNG in that layout is a clear error
     bad = tmp_path / "cs"
     shutil.copytree(cityscapes_sample, bad)
@@ -549,3 +555,18 @@ def test_stage_cityscapes_layout_uses_source_instances(tmp_path, cityscapes_samp
     assert res.provenance["instances"] == "source-provided (source-provided instance ids)"
     t = pq.read_table(r.output_dir("segmentation", r.registry.ids[0]) / "segmentation" / "instances.parquet")
     assert sorted(t.column("class_name").to_pylist()) == ["pedestrian"] * 4 + ["vehicle"] * 3
+
+
+def test_mobilenet_backbone_trains_and_predicts(tiny_rec):
+    import dataclasses
+
+    from autolabel.segmentation.train import label_lookup, to_sample, to_target
+
+    arch = dataclasses.replace(TINY_ARCH, backbone="mobilenet_v3_fpn")
+    model = Segmenter(arch)
+    s = to_sample(read_truth(tiny_rec, [0])[0], label_lookup(arch), 128, 256, 6)
+    x, t = to_target(s.image, s.ids, s.labels)
+    losses = model.forward_train([x], [t])
+    assert set(losses) >= {"loss_mask", "loss_point", "loss_classifier"}
+    sum(losses.values()).backward()
+    assert model.predict([tiny_rec.frame(0)], TINY_INF)[0].masks.shape[1:] == (128, 256)
