@@ -22,6 +22,7 @@ import uuid
 from pathlib import Path
 
 from pipelines.engine import StageResult
+from pipelines.fsutil import fsync_tree
 
 log = logging.getLogger(__name__)
 
@@ -55,7 +56,7 @@ class Cache:
     def commit(self, stage: str, key: str, tmp: Path, result: StageResult) -> Path:
         """Write the result file into ``tmp``, then move it into place atomically."""
         (tmp / RESULT_FILE).write_text(json.dumps(result.to_dict(), indent=1, sort_keys=True))
-        _fsync_tree(tmp)
+        fsync_tree(tmp)
         final = self.path(stage, key)
         if final.exists():
             # A previous (or forced) run: replace it. The old copy is renamed aside first
@@ -94,12 +95,3 @@ class Cache:
             log.info("removed %d unfinished outputs of an interrupted build", n)
         return n
 
-
-def _fsync_tree(root: Path) -> None:
-    for dirpath, _dirs, files in os.walk(root):
-        for f in files:
-            fd = os.open(os.path.join(dirpath, f), os.O_RDONLY)
-            try:
-                os.fsync(fd)
-            finally:
-                os.close(fd)

@@ -19,6 +19,7 @@ skips the run. Outputs live at ``<workdir>/cache/<stage>/<key>/<output>/``.
 
 from __future__ import annotations
 
+import abc
 import dataclasses
 import hashlib
 import json
@@ -65,8 +66,8 @@ class StageResult:
         return cls(**value)
 
 
-class Stage:
-    """Base class of a DAG stage. Subclasses set the class attributes and ``run``."""
+class Stage(abc.ABC):
+    """Base class of a DAG stage. Subclasses set the class attributes and implement ``run``."""
 
     name: ClassVar[str]
     version: ClassVar[str] = "1"
@@ -80,8 +81,9 @@ class Stage:
     uses_torch: ClassVar[bool] = False
     description: ClassVar[str] = ""
 
-    def run(self, ctx) -> StageResult | dict | None:  # pragma: no cover - interface
-        raise NotImplementedError(f"stage {self.name} has no run()")
+    @abc.abstractmethod
+    def run(self, ctx) -> StageResult | dict | None:
+        """Compute the outputs into ``ctx.output(name)``; return counts, metrics, model hashes."""
 
     def __repr__(self) -> str:
         return f"<Stage {self.name} v{self.version} {self.scope}>"

@@ -59,6 +59,7 @@ from pipelines.card import (
     render_card,
 )
 from pipelines.errors import DatasetError
+from pipelines.fsutil import fsync_tree, replace_dir
 
 log = logging.getLogger(__name__)
 
@@ -387,16 +388,6 @@ def _check_local(files: list[PlannedFile], folder: Path, exact: bool = True) -> 
     return problems
 
 
-def _fsync_tree(root: Path) -> None:
-    for dirpath, _dirs, names in os.walk(root):
-        for n in names:
-            fd = os.open(os.path.join(dirpath, n), os.O_RDONLY)
-            try:
-                os.fsync(fd)
-            finally:
-                os.close(fd)
-
-
 def _publish_folder(dest: Path, files: list[PlannedFile], overwrite: bool, result: dict) -> None:
     old = False
     if dest.is_symlink() or (dest.exists() and not dest.is_dir()):
@@ -425,24 +416,11 @@ def _publish_folder(dest: Path, files: list[PlannedFile], overwrite: bool, resul
             else:
                 shutil.copyfile(f.source, out)
             done += 1
-        _fsync_tree(tmp)
+        fsync_tree(tmp)
         problems = _check_local(files, tmp)
         if problems:
             raise DatasetError("the copy differs from the source: " + "; ".join(problems[:5]))
-        if old or dest.exists():
-            aside = dest.with_name(f".old-{dest.name}-{nonce}")
-            os.rename(dest, aside)
-            try:
-                os.rename(tmp, dest)
-            except OSError:
-                os.rename(aside, dest)
-                raise
-            if aside.is_dir() and not aside.is_symlink():
-                shutil.rmtree(aside, ignore_errors=True)
-            else:
-                aside.unlink(missing_ok=True)
-        else:
-            os.rename(tmp, dest)
+        replace_dir(tmp, dest, nonce)
     except Exception as e:
         shutil.rmtree(tmp, ignore_errors=True)
         state = "it still holds the previous content" if old else "it was not created"

@@ -76,6 +76,7 @@ import numpy as np
 
 from pipelines.engine import Stage, StageResult
 from pipelines.errors import ConfigError, DatasetError, PipelineError
+from pipelines.fsutil import fsync_tree, replace_dir
 from pipelines.schema import (
     SPLITS,
     TRAJ_HORIZON_S,
@@ -1108,27 +1109,8 @@ def export_dataset(stage_output_dir: str | Path, dest: str | Path, overwrite: bo
     tmp = dest.with_name(f".tmp-{dest.name}-{nonce}")
     try:
         shutil.copytree(src, tmp)
-        for dirpath, _dirs, fnames in os.walk(tmp):
-            for f in fnames:
-                fd = os.open(os.path.join(dirpath, f), os.O_RDONLY)
-                try:
-                    os.fsync(fd)
-                finally:
-                    os.close(fd)
-        if dest.exists() or dest.is_symlink():
-            old = dest.with_name(f".old-{dest.name}-{nonce}")
-            os.rename(dest, old)
-            try:
-                os.rename(tmp, dest)
-            except OSError:
-                os.rename(old, dest)
-                raise
-            if old.is_dir() and not old.is_symlink():
-                shutil.rmtree(old, ignore_errors=True)
-            else:
-                old.unlink(missing_ok=True)
-        else:
-            os.rename(tmp, dest)
+        fsync_tree(tmp)
+        replace_dir(tmp, dest, nonce)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

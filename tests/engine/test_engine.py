@@ -167,6 +167,9 @@ class _S(Stage):
     def __init__(self, name, inputs, outputs, scope="recording"):
         self.name, self.inputs, self.outputs, self.scope = name, tuple(inputs), tuple(outputs), scope
 
+    def run(self, ctx):
+        return None
+
 
 def test_pipeline_rejects_cycles_duplicates_missing():
     with pytest.raises(PipelineError, match="cycle between stages: .*a.*b"):
