@@ -35,6 +35,20 @@ def _span_ok(t: np.ndarray, valid: np.ndarray, t_lo: float, t_hi: float, max_gap
     return bool(i1 == i0 or np.max(np.diff(t[i0:i1 + 1])) <= max_gap)
 
 
+def ego_path(positions: np.ndarray, t: np.ndarray, pose_now: np.ndarray, t_query: np.ndarray) -> np.ndarray:
+    """Positions at times ``t_query`` in the ego frame of ``pose_now`` (DESIGN.md).
+
+    ``positions``: (N, 3) body positions, metres, at times ``t`` (N,) s, increasing;
+    ``pose_now``: 4x4 body-to-world of the frame the path is seen from (its yaw sets x
+    forward, y left); ``t_query``: (W,) s. Returns (W, 2) float32 [x, y], metres.
+    """
+    q = _interp_positions(t, positions, t_query)
+    yaw = yaw_of(pose_now[:3, :3])
+    c, s = np.cos(yaw), np.sin(yaw)
+    d = q[:, :2] - pose_now[:2, 3]
+    return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], 1).astype(np.float32)
+
+
 def trajectories(body: np.ndarray, body_causal: np.ndarray, t_ns: np.ndarray, valid: np.ndarray,
                  valid_causal: np.ndarray | None = None, n_waypoints: int = 8, horizon_s: float = 4.0,
                  max_gap_s: float = 0.35):
@@ -59,13 +73,7 @@ def trajectories(body: np.ndarray, body_causal: np.ndarray, t_ns: np.ndarray, va
             lo, hi = t[k] + min(offs.min(), 0.0), t[k] + max(offs.max(), 0.0)
             if not _span_ok(t, vmask, lo, hi, max_gap_s):
                 continue
-            q = _interp_positions(t, poses[:, :3, 3], t[k] + offs)
-            yaw = yaw_of(poses[k, :3, :3])
-            c, s = np.cos(yaw), np.sin(yaw)
-            d = q[:, :2] - poses[k, :2, 3]
-            x = c * d[:, 0] + s * d[:, 1]
-            y = -s * d[:, 0] + c * d[:, 1]
-            out[k] = np.stack([x, y], 1).reshape(-1).astype(np.float32)
+            out[k] = ego_path(poses[:, :3, 3], t, poses[k], t[k] + offs).reshape(-1)
             flags[k] = True
     return fut, fv, past, pv
 

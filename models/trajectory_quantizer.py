@@ -266,6 +266,32 @@ class TrajectoryQuantizer:
         return cls(arr)
 
 
+    @classmethod
+    def from_dataset(cls, data_dir: str | Path) -> TrajectoryQuantizer:
+        """The templates of a built dataset: ``meta/trajectory_templates.parquet``, checked
+        against the sha256 and K of ``meta/info.json``."""
+        import json
+
+        import pyarrow.parquet as pq
+
+        root = Path(data_dir)
+        info_path, path = root / "meta" / "info.json", root / "meta" / "trajectory_templates.parquet"
+        for p in (info_path, path):
+            if not p.is_file():
+                raise TemplateError(f"{p}: missing (a dataset folder holds meta/info.json and "
+                                    "meta/trajectory_templates.parquet)")
+        want = json.loads(info_path.read_text()).get("trajectory_templates", {})
+        t = pq.read_table(path, columns=["template", "path"])
+        order = np.argsort(t.column("template").to_numpy())
+        paths = np.asarray(t.column("path").to_pylist(), np.float32)[order]
+        q = cls(paths, k_fitted=want.get("k_fitted"))
+        if want.get("sha256") and q.sha256 != want["sha256"]:
+            raise TemplateError(f"{path}: templates sha256 {q.sha256} differs from meta/info.json's {want['sha256']}")
+        if want.get("K") is not None and q.K != int(want["K"]):
+            raise TemplateError(f"{path}: {q.K} templates, meta/info.json says K={want['K']}")
+        return q
+
+
 # ---------------------------------------------------------------- metrics
 
 

@@ -113,3 +113,29 @@ def write_manifest(workdir: Path, report, pipeline, command: str = "") -> Path:
     tmp.replace(latest)
     log.info("manifest: %s", path)
     return path
+
+
+def built_output(workdir: str | Path, stage: str, output: str | None = None, recording: str | None = None) -> Path:
+    """Folder of a stage's output in the cache of the last build of ``workdir``.
+
+    Reads ``<workdir>/manifest.json`` (written by every build) for the stage's task key,
+    e.g. ``built_output("work", "tokenizer") / "checkpoint.pt"`` is the tokenizer the
+    dataset was encoded with. ``output`` defaults to the stage name; ``recording`` picks
+    the task of a per-recording stage. Raises ``FileNotFoundError`` naming what is missing.
+    """
+    workdir = Path(workdir)
+    mpath = workdir / "manifest.json"
+    if not mpath.is_file():
+        raise FileNotFoundError(f"{mpath}: no build manifest (run `d3nav build` with this workdir first)")
+    stages = {s["name"]: s for s in json.loads(mpath.read_text()).get("stages", [])}
+    if stage not in stages:
+        raise FileNotFoundError(f"{mpath}: the last build has no stage '{stage}' (stages: {sorted(stages)})")
+    runs = [r for r in stages[stage]["runs"] if recording is None or r.get("recording") == recording]
+    runs = [r for r in runs if r.get("key") and r.get("status") in ("ran", "cached")] or runs
+    if not runs:
+        raise FileNotFoundError(f"{mpath}: stage '{stage}' has no task for recording {recording!r}")
+    path = workdir / "cache" / stage / runs[0]["key"] / (output or stage)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: output '{output or stage}' of stage '{stage}' is not in the cache "
+                                f"(cleaned? rebuild with `d3nav build`)")
+    return path

@@ -118,6 +118,21 @@ def sequence_len(n_in: int, n_out: int, tokens_per_frame: int) -> int:
     return (n_in + n_out) * frame_block_len(tokens_per_frame) + 2 + 1
 
 
+def build_context(vocab: Vocab, image_tokens: np.ndarray, past_templates: np.ndarray) -> np.ndarray:
+    """The input part of a window: ``BOS_FRAME past_traj_token(i) image_tokens(i)`` per frame.
+
+    ``image_tokens``: (F, T) ints in [0, V_img); ``past_templates``: (F,) template indices
+    in [0, K). Returns int64 (F * (T + 2),): what the world model sees before
+    ``BOS_TRAJ`` (the driving agent's prompt; the start of :func:`build_sequence`).
+    """
+    image_tokens = np.asarray(image_tokens)
+    if image_tokens.ndim != 2 or len(past_templates) != len(image_tokens):
+        raise ValueError(f"image tokens {image_tokens.shape} and {len(past_templates)} past templates do not pair up")
+    blocks = [np.concatenate([[vocab.bos_frame, vocab.traj_token(int(past_templates[j]))],
+                              image_tokens[j].astype(np.int64)]) for j in range(len(image_tokens))]
+    return np.concatenate(blocks).astype(np.int64) if blocks else np.zeros(0, np.int64)
+
+
 def build_sequence(vocab: Vocab, image_tokens: np.ndarray, past_templates: np.ndarray,
                    future_template: int, n_in: int, block_size: int | None = None) -> np.ndarray:
     """Lay out one window as DESIGN.md fixes it.
@@ -128,20 +143,11 @@ def build_sequence(vocab: Vocab, image_tokens: np.ndarray, past_templates: np.nd
     ``block_size`` when given.
     """
     image_tokens = np.asarray(image_tokens)
-    frames, t = image_tokens.shape
-    out: list[np.ndarray] = []
-
-    def frame_block(j: int) -> np.ndarray:
-        return np.concatenate([[vocab.bos_frame, vocab.traj_token(int(past_templates[j]))],
-                               image_tokens[j].astype(np.int64)])
-
-    for j in range(n_in):
-        out.append(frame_block(j))
-    out.append(np.array([vocab.bos_traj, vocab.traj_token(int(future_template))]))
-    for j in range(n_in, frames):
-        out.append(frame_block(j))
-    out.append(np.array([vocab.eos]))
-    seq = np.concatenate(out).astype(np.int64)
+    past_templates = np.asarray(past_templates)
+    seq = np.concatenate([build_context(vocab, image_tokens[:n_in], past_templates[:n_in]),
+                          [vocab.bos_traj, vocab.traj_token(int(future_template))],
+                          build_context(vocab, image_tokens[n_in:], past_templates[n_in:]),
+                          [vocab.eos]]).astype(np.int64)
     if block_size is not None:
         if seq.size > block_size:
             raise ValueError(f"window of {seq.size} tokens exceeds the block size {block_size}")
