@@ -481,6 +481,52 @@ def odometry(
     typer.echo(f"written to {out}")
 
 
+@app.command()
+def drive(
+    recording: str = typer.Argument(..., help="Recording spec, e.g. kitti:../shared/data/kitti06 or "
+                                              "synthetic:seed=9,frames=200"),
+    gpt: Path = typer.Option(..., "--gpt", help="Fine-tuned GPT checkpoint (d3nav train-gpt: <out>/finetune/best.pt)."),
+    data: Path = typer.Option(Path("work/dataset"), "--data", help="The dataset the GPT was trained on "
+                                                                   "(vocabulary, fps, templates)."),
+    tokenizer: Path | None = typer.Option(None, "--tokenizer", help="Tokenizer checkpoint.pt (default: the one of "
+                                                                    "the build that made --data)."),
+    out: Path = typer.Option(Path("work/drive"), "--out", "-o", help="Output folder."),
+    n_in: int = typer.Option(3, "--n-in", help="Input frames of the GPT's window (as trained)."),
+    stride: float = typer.Option(0.5, "--stride", help="Seconds between those frames (as trained)."),
+    future_frames: int = typer.Option(0, "--future-frames", help="Also generate this many future frames "
+                                                                 "(Figure-4 grids, slow on a CPU)."),
+    future_every: float = typer.Option(2.0, "--future-every", help="Seconds between Figure-4 grids."),
+    max_frames: int | None = typer.Option(None, "--max-frames", help="Stop after this many frames."),
+    camera_height: float | None = typer.Option(None, "--camera-height", help="Camera height over the road, m "
+                                                                             "(default: the recording's)."),
+    no_video: bool = typer.Option(False, "--no-video", help="Do not write drive.mp4."),
+):
+    """Drive a recording: causal odometry, tokenizer, GPT trajectory token, MPC → controls.csv, drive.mp4.
+
+    Example: d3nav drive synthetic:seed=9,frames=200 --gpt work/gpt-synth/finetune/best.pt --out work/drive
+    Example: d3nav drive kitti:../shared/data/kitti06 --gpt work/gpt-synth/finetune/best.pt --max-frames 200
+    """
+    _setup_logging(False)
+    from models.agent import AgentConfig, drive as run_drive, load_models
+    from pipelines.errors import D3navError
+    from pipelines.sources.spec import open_recording
+
+    try:
+        cfg = AgentConfig(n_in=n_in, stride_s=stride, future_frames=future_frames, future_every_s=future_every,
+                          camera_height_m=camera_height)
+        g, tok, q, fps, horizon = load_models(gpt, data, tokenizer)
+        rec = open_recording(recording, cache_dir=Path("work") / "sources")
+        s = run_drive(rec, g, tok, q, fps, horizon, out, cfg, max_frames=max_frames, video=not no_video,
+                      progress=True)
+    except D3navError as e:
+        _fail(e)
+        return
+    share = ", ".join(f"{k} {100 * v:.0f}%" for k, v in s["part_share"].items())
+    typer.echo(f"{s['frames']} frames, {s['predictions']} with a trajectory and controls "
+               f"(first at frame {s['first_prediction_frame']}); agent {s['agent_fps']:.1f} frames/s ({share})")
+    typer.echo(f"written to {out}: {', '.join(s['outputs'])}")
+
+
 @app.command("eval-odometry")
 def eval_odometry_cmd(
     est: Path = typer.Argument(..., help="Estimated poses, KITTI format."),
