@@ -92,6 +92,10 @@ class PoseGraphConfig:
     # Weak motion prior bridging frames without any measurement (rotation deg, translation m).
     bridge_rot_sigma_deg: float = 10.0
     bridge_trans_sigma_m: float = 3.0
+    # Causal window: at every frame, the causal (iSAM2) estimate of the frames of the last
+    # this many seconds is kept as that frame saw it (past paths are read from it, so a
+    # GPS fix that moves the current pose moves its recent past with it).
+    causal_window_s: float = 6.0
 
 
 @dataclass
@@ -125,6 +129,10 @@ class PoseGraphResult:
     scale: np.ndarray  # (N,) VO scale used (metres per VO unit), NaN if unused
     origin_latlon: tuple[float, float] | None
     counts: dict = field(default_factory=dict)
+    # per frame k: the first frame of its causal window and the body positions (m) of
+    # frames window_start[k]..k as estimated at frame k (data up to k only)
+    causal_window_start: np.ndarray | None = None  # (N,) int
+    causal_window: list | None = None  # N arrays (k - start + 1, 3)
 
     @property
     def valid(self) -> np.ndarray:
@@ -564,6 +572,9 @@ def solve(inp: PoseGraphInputs, cfg: PoseGraphConfig = PoseGraphConfig()) -> Pos
     causal = np.zeros((n, 4, 4))
     est: dict[int, np.ndarray] = {}
     heading_fixed = not bool(bc.gps_by_frame)
+    t_s = inp.t_ns.astype(np.float64) / 1e9
+    win_start = np.searchsorted(t_s, t_s - cfg.causal_window_s - 1e-9).astype(np.int64)
+    windows: list[np.ndarray] = []
     for k in range(n):
         g2 = gtsam.NonlinearFactorGraph()
         v2 = gtsam.Values()
@@ -577,11 +588,14 @@ def solve(inp: PoseGraphInputs, cfg: PoseGraphConfig = PoseGraphConfig()) -> Pos
             isam.update(g2, v2)
             cur = isam.calculateEstimate()
             pose_k = cur.atPose3(bc.X(k)).matrix()
+            seen = np.stack([cur.atPose3(bc.X(j)).translation() for j in range(int(win_start[k]), k + 1)])
         except RuntimeError as e:  # indeterminant: keep the prediction
             log.warning("causal pose graph: update at frame %d failed (%s); keeping the prediction", k, e)
             pose_k = guess
+            seen = np.stack([est[j][:3, 3] for j in range(int(win_start[k]), k)] + [guess[:3, 3]])
         est[k] = pose_k
         causal[k] = pose_k
+        windows.append(np.asarray(seen, np.float64).reshape(-1, 3))
         if not heading_fixed and len([j for j in bc.gps_by_frame if j <= k]) >= 2:
             # once the heading is observable, later predictions start from the updated estimates
             heading_fixed = True
@@ -602,7 +616,8 @@ def solve(inp: PoseGraphInputs, cfg: PoseGraphConfig = PoseGraphConfig()) -> Pos
     counts["flagged_frames"] = int((flags != PG_OK).sum())
     return PoseGraphResult(body=body, camera=camera, body_causal=causal, camera_causal=camera_causal,
                            speed_mps=speed, yaw_rate=yaw_rate, flags=flags, scale=scale,
-                           origin_latlon=b.origin, counts=counts)
+                           origin_latlon=b.origin, counts=counts, causal_window_start=win_start,
+                           causal_window=windows)
 
 
 def kinematics(body: np.ndarray, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

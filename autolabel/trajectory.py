@@ -25,7 +25,7 @@ def _interp_positions(t: np.ndarray, P: np.ndarray, tq: np.ndarray) -> np.ndarra
     return np.stack([np.interp(tq, t, P[:, i]) for i in range(3)], -1)
 
 
-def _span_ok(t: np.ndarray, valid: np.ndarray, t_lo: float, t_hi: float, max_gap: float) -> bool:
+def span_ok(t: np.ndarray, valid: np.ndarray, t_lo: float, t_hi: float, max_gap: float) -> bool:
     if t_lo < t[0] - 1e-6 or t_hi > t[-1] + 1e-6:
         return False
     i0 = max(0, int(np.searchsorted(t, t_lo, side="right")) - 1)
@@ -51,12 +51,19 @@ def ego_path(positions: np.ndarray, t: np.ndarray, pose_now: np.ndarray, t_query
 
 def trajectories(body: np.ndarray, body_causal: np.ndarray, t_ns: np.ndarray, valid: np.ndarray,
                  valid_causal: np.ndarray | None = None, n_waypoints: int = 8, horizon_s: float = 4.0,
-                 max_gap_s: float = 0.35):
+                 max_gap_s: float = 0.35, causal_windows: tuple[np.ndarray, list] | None = None):
     """Future and past paths of every frame.
 
     ``body``/``body_causal``: (N, 4, 4) body-to-world, metres; ``t_ns`` (N,);
     ``valid`` (N,) bool. Returns ``(future (N, 2W) float32, future_valid (N,),
     past (N, 2W) float32, past_valid (N,))`` with W = ``n_waypoints``.
+
+    ``causal_windows`` = ``(start (N,) int, positions: N arrays (k - start[k] + 1, 3))``:
+    the causal estimate of frames start[k]..k as seen at frame k
+    (:attr:`autolabel.pose_graph.PoseGraphResult.causal_window`). When given, the past
+    path of frame k is read from that window, i.e. from the estimate available at t
+    (DESIGN.md), rather than from each past frame's own filtered pose; a window too short
+    for the horizon leaves the path invalid.
     """
     n = len(t_ns)
     t = t_ns.astype(np.float64) / 1e9
@@ -71,9 +78,16 @@ def trajectories(body: np.ndarray, body_causal: np.ndarray, t_ns: np.ndarray, va
     for k in range(n):
         for poses, offs, out, flags, vmask in ((body, offs_f, fut, fv, valid), (body_causal, offs_p, past, pv, valid_causal)):
             lo, hi = t[k] + min(offs.min(), 0.0), t[k] + max(offs.max(), 0.0)
-            if not _span_ok(t, vmask, lo, hi, max_gap_s):
+            if not span_ok(t, vmask, lo, hi, max_gap_s):
                 continue
-            out[k] = ego_path(poses[:, :3, 3], t, poses[k], t[k] + offs).reshape(-1)
+            if out is past and causal_windows is not None:
+                a = int(causal_windows[0][k])
+                win = np.asarray(causal_windows[1][k], np.float64)
+                if len(win) != k - a + 1 or t[a] > lo + 1e-6:
+                    continue
+                out[k] = ego_path(win, t[a:k + 1], poses[k], t[k] + offs).reshape(-1)
+            else:
+                out[k] = ego_path(poses[:, :3, 3], t, poses[k], t[k] + offs).reshape(-1)
             flags[k] = True
     return fut, fv, past, pv
 

@@ -507,7 +507,8 @@ def drive(
     Example: d3nav drive kitti:../shared/data/kitti06 --gpt work/gpt-synth/finetune/best.pt --max-frames 200
     """
     _setup_logging(False)
-    from models.agent import AgentConfig, drive as run_drive, load_models
+    from models.agent import AgentConfig, load_models
+    from models.agent import drive as run_drive
     from pipelines.errors import D3navError
     from pipelines.sources.spec import open_recording
 

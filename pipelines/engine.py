@@ -25,6 +25,7 @@ import hashlib
 import json
 from collections.abc import Iterable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, ClassVar
 
 from pipelines.config import to_plain
@@ -84,6 +85,12 @@ class Stage(abc.ABC):
     @abc.abstractmethod
     def run(self, ctx) -> StageResult | dict | None:
         """Compute the outputs into ``ctx.output(name)``; return counts, metrics, model hashes."""
+
+    def key_material(self, config, base_dir: Path) -> Any:
+        """Cache-key content that lives outside the config, e.g. the sha256 of a model file a
+        config path points to (so replacing the file re-runs the stage); None = nothing.
+        ``config``: this stage's config section; ``base_dir``: where relative paths resolve."""
+        return None
 
     def __repr__(self) -> str:
         return f"<Stage {self.name} v{self.version} {self.scope}>"
@@ -216,10 +223,11 @@ class Task:
 class Planner:
     """Computes cache keys of every task from the config and the registry."""
 
-    def __init__(self, pipeline: Pipeline, config, registry):
+    def __init__(self, pipeline: Pipeline, config, registry, base_dir: Path | None = None):
         self.pipeline = pipeline
         self.config = config
         self.registry = registry
+        self.base_dir = Path(base_dir) if base_dir is not None else Path.cwd()
         self._keys: dict[tuple[str, str | None], str] = {}
 
     def recordings_for(self, stage: Stage, producer: Stage) -> list[str]:
@@ -238,6 +246,9 @@ class Planner:
         ]
         if RAW in stage.inputs:
             parts.append(["fingerprint", self.registry.get(recording).fingerprint])
+        extra = stage.key_material(self.config.stages[stage.name], self.base_dir)
+        if extra is not None:
+            parts.append(["extra", extra])
         for p in self.pipeline.upstream(stage):
             if p.scope == "global":
                 parts.append([p.name, self.key(p, None, exclude)])

@@ -22,6 +22,7 @@ import fcntl
 import logging
 import os
 import random
+import sys
 import time
 import traceback
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -180,7 +181,23 @@ def run_task(stage: Stage, task: Task, config: Config, registry: Registry,
                            traceback=traceback.format_exc())
 
 
+def _die_with_parent() -> None:
+    """Linux: SIGKILL this worker when the build process dies (a killed build must not leave
+    workers writing into the cache after its workdir lock is gone)."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+        import signal
+
+        try:
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG
+        except OSError:  # no glibc: workers outlive a killed parent until their task ends
+            pass
+        if os.getppid() == 1:  # the parent died before prctl took effect
+            os._exit(1)
+
+
 def _worker_init(threads: int) -> None:
+    _die_with_parent()
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[var] = str(threads)
     logging.basicConfig(level=logging.WARNING)
@@ -275,7 +292,7 @@ def plan(pipeline: Pipeline, config: Config, registry: Registry | None = None,
     base_dir = Path(base_dir or Path.cwd())
     config = absolute_workdir(config, base_dir)
     registry = registry or build_registry(config, base_dir)
-    planner = Planner(pipeline, config, registry)
+    planner = Planner(pipeline, config, registry, base_dir)
     cache = Cache(Path(config.build.workdir) / "cache")
     stages, forced = select_stages(pipeline, only, from_, force)
     out = []
@@ -322,7 +339,7 @@ def build(pipeline: Pipeline, config: Config, *, base_dir: Path | None = None,
         cache = Cache(workdir / "cache")
         cache.clean_stale()
         registry = build_registry(config, base_dir)
-        planner = Planner(pipeline, config, registry)
+        planner = Planner(pipeline, config, registry, base_dir)
         stages, forced = select_stages(pipeline, only, from_, force)
         if executor == "ray":
             from pipelines.ray_executor import RayPool

@@ -15,13 +15,14 @@ def default_stages() -> list:
     from pipelines.stages.depth import Depth
     from pipelines.stages.ingest import Ingest
     from pipelines.stages.pose_graph import PoseGraph, Trajectories
-    from pipelines.stages.tokenizer import ImageTokens, Importance, Tokenizer
+    from pipelines.stages.segmentation import Segmentation
+    from pipelines.stages.tokenizer import ImageTokens, ImportanceFromLabels, Tokenizer
     from pipelines.stages.tracks import Tracks
     from pipelines.stages.vo import VisualOdometry
 
-    return [Ingest(), Tracks(), VisualOdometry(), PoseGraph(), Depth(), Trajectories(),
-            TrajectoryQuantizerStage(), TrajectoryTokens(), Importance(), Tokenizer(), ImageTokens(),
-            Shards(labels=("depth", "importance"))]
+    return [Ingest(), Tracks(), VisualOdometry(), PoseGraph(), Depth(), Segmentation(), Trajectories(),
+            TrajectoryQuantizerStage(), TrajectoryTokens(), ImportanceFromLabels(), Tokenizer(), ImageTokens(),
+            Shards(labels=("depth", "segmentation", "importance"))]
 
 
 def default_pipeline() -> Pipeline:

@@ -7,7 +7,9 @@
                    smoothed / causal), ``body`` / ``body_causal`` (12 float64, body-to-world),
                    ``speed_mps``, ``yaw_rate`` (rad/s) float64, ``flag`` int8, ``valid`` bool,
                    ``vo_scale`` (m per VO unit), ``gps_lat`` / ``gps_lon`` (the raw fix nearest
-                   in time within one frame period, NaN where none)
+                   in time within one frame period, NaN where none),
+                   ``causal_window_start`` int32 + ``causal_window_xyz`` (list of float64: the body
+                   positions, metres, of frames start..k as the causal estimate saw them at k)
 ``poses.txt`` / ``causal_poses.txt``  camera poses, KITTI format
 ``graph.json``     factor counts, scale source, GPS origin
 
@@ -95,7 +97,7 @@ def nearest_gps(gps, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 class PoseGraph(Stage):
     name = "pose_graph"
-    version = "1"
+    version = "2"  # 2: causal windows (past paths from the estimate available at t)
     inputs = ("vo", "tracks", "frames", "streams")
     outputs = ("pose_graph",)
     Config = PoseGraphConfig
@@ -137,6 +139,8 @@ class PoseGraph(Stage):
             "speed_mps": pa.array(res.speed_mps), "yaw_rate": pa.array(res.yaw_rate),
             "flag": pa.array(res.flags), "valid": pa.array(res.valid),
             "vo_scale": pa.array(res.scale), "gps_lat": pa.array(lat), "gps_lon": pa.array(lon),
+            "causal_window_start": pa.array(res.causal_window_start.astype(np.int32)),
+            "causal_window_xyz": pa.array([w.reshape(-1) for w in res.causal_window], type=pa.list_(pa.float64())),
         }), out / "poses.parquet")
         write_kitti_poses(out / "poses.txt", res.camera)
         write_kitti_poses(out / "causal_poses.txt", res.camera_causal)
@@ -174,13 +178,18 @@ def read_poses(folder) -> dict:
         A[:, :3, :] = np.stack(t.column(col).to_numpy(zero_copy_only=False)).reshape(n, 3, 4) if n else A[:, :3, :]
         return A
 
+    windows = None
+    if "causal_window_xyz" in t.column_names:
+        windows = (t.column("causal_window_start").to_numpy(),
+                   [np.asarray(w, np.float64).reshape(-1, 3) for w in t.column("causal_window_xyz").to_pylist()])
     return {"t_ns": t.column("timestamp_ns").to_numpy(), "body": m("body"), "body_causal": m("body_causal"),
-            "camera": m("pose"), "valid": t.column("valid").to_numpy(zero_copy_only=False), "table": t}
+            "camera": m("pose"), "valid": t.column("valid").to_numpy(zero_copy_only=False), "table": t,
+            "causal_windows": windows}
 
 
 class Trajectories(Stage):
     name = "trajectories"
-    version = "1"
+    version = "2"  # 2: past paths from the pose graph's causal windows
     inputs = ("pose_graph",)
     outputs = ("trajectories",)
     Config = TrajectoryConfig
@@ -195,7 +204,8 @@ class Trajectories(Stage):
         c: TrajectoryConfig = ctx.config
         p = read_poses(ctx.input("pose_graph"))
         fut, fv, past, pv = trajectories(p["body"], p["body_causal"], p["t_ns"], p["valid"],
-                                         n_waypoints=c.waypoints, horizon_s=c.horizon_s, max_gap_s=c.max_gap_s)
+                                         n_waypoints=c.waypoints, horizon_s=c.horizon_s, max_gap_s=c.max_gap_s,
+                                         causal_windows=p["causal_windows"])
         n = len(p["t_ns"])
         w = 2 * c.waypoints
         pq.write_table(pa.table({

@@ -26,8 +26,9 @@ checkpoint; ``source`` always uses the recording's labels. With neither a checkp
 source labels the stage fails with a message that says how to provide weights.
 ``StageResult.provenance`` says which labeller made ``semantic`` and ``instances``.
 
-Caching: the cache key covers this config, not the checkpoint's bytes; pin
-``checkpoint_sha256`` (or re-run with ``--force segmentation``) after retraining.
+Caching: the cache key covers this config and the identity of the checkpoint in use
+(:meth:`Segmentation.key_material`: the pinned sha256, else the ``.sha256`` sidecar, else
+the file's hash), so retraining the segmenter re-runs the stage and what depends on it.
 Sizes: 300 frames at 512x256 → 9.8 MB of semantic_128x256.npy, ~1 MB of PNGs.
 """
 
@@ -182,6 +183,29 @@ class Segmentation(Stage):
     Config = SegmentationConfig
     uses_torch = True
     description = "Mask R-CNN + PointRend instances and semantic maps (or the source's labels)"
+
+    def key_material(self, cfg: SegmentationConfig, base_dir: Path):
+        """The identity of the weights the stage would use: a replaced checkpoint re-runs it.
+
+        The pinned sha256 when the config has one, else the checkpoint's ``.sha256`` sidecar,
+        else the file's own sha256; None when no checkpoint applies (source labels)."""
+        from autolabel.segmentation.maskrcnn import read_sidecar, sha256_file
+
+        if cfg.mode == "source":
+            return None
+        if cfg.checkpoint:
+            path, pinned = _resolve(cfg.checkpoint, base_dir), cfg.checkpoint_sha256
+        elif cfg.coco_checkpoint:
+            path, pinned = _resolve(cfg.coco_checkpoint, base_dir), cfg.coco_sha256
+        else:
+            path, pinned = _resolve(cfg.default_checkpoint, base_dir), None
+            if not path.is_file():
+                return None
+        if pinned:
+            return {"checkpoint_sha256": pinned.strip().lower()}
+        if not path.is_file():
+            return {"checkpoint_missing": str(path)}  # run() reports it
+        return {"checkpoint_sha256": read_sidecar(path) or sha256_file(path)}
 
     def run(self, ctx) -> StageResult:
         import pyarrow.parquet as pq

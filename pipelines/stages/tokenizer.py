@@ -186,14 +186,19 @@ class ImportanceFromLabels(Stage):
     """Importance maps from the ``depth`` and ``segmentation`` stages' 128x256 labels."""
 
     name = "importance"
-    version = "1-labels"
+    version = "2-labels"  # 2: road from depth + camera height where the semantic map has no road
     inputs = ("frames", "depth", "segmentation")
     outputs = ("importance",)
-    Config = ImportanceParams
+    Config = ImportanceConfig
     description = "importance maps (class weights x depth fall-off) from the depth and segmentation stages"
 
     def run(self, ctx) -> StageResult:
-        params: ImportanceParams = ctx.config
+        cfg: ImportanceConfig = ctx.config
+        params = ImportanceParams(**{f.name: getattr(cfg, f.name) for f in dataclasses.fields(ImportanceParams)})
+        cam = json.loads((ctx.input("frames") / "camera.json").read_text())
+        k128 = cam["camera_128x256"]
+        height, pitch = cam.get("camera_height_m"), cam.get("camera_pitch_rad") or 0.0
+        ground_ok = cfg.ground_from_depth and height is not None
         frames = np.load(ctx.input("frames") / "frames.npy", mmap_mode="r")
         dpath = ctx.input("depth") / "depth_128x256.npy"
         spath = ctx.input("segmentation") / "semantic_128x256.npy"
@@ -203,10 +208,26 @@ class ImportanceFromLabels(Stage):
         for p, a in ((dpath, depth), (spath, sem)):
             if a.shape != (n, 128, 256):
                 raise D3navError(f"{p} has shape {a.shape}: expected ({n}, 128, 256), one map per frame")
-        maps = (importance_map(np.asarray(sem[k]), np.asarray(depth[k], np.float32), params) for k in range(n))
-        metrics = _write_importance(ctx, maps, n, params, frames)
-        return StageResult(counts={"frames": n}, metrics=metrics,
-                           provenance={"importance": "derived from the depth and segmentation stages"})
+        road = [0]
+
+        def maps():
+            for k in range(n):
+                s_k, d_k = np.asarray(sem[k]), np.asarray(depth[k], np.float32)
+                if ground_ok and not (s_k == CLASS_ID["road"]).any():
+                    g = ground_mask(d_k, k128["fx"], k128["fy"], k128["cx"], k128["cy"], height, pitch,
+                                    cfg.ground_tol_m)
+                    s_k = with_ground(s_k, g)
+                    road[0] += 1
+                yield importance_map(s_k, d_k, params)
+
+        labels = {"ground_from_depth": cfg.ground_from_depth, "ground_tol_m": cfg.ground_tol_m,
+                  "rule": "frames whose mask has no road pixel: background pixels on the road plane "
+                          "(from the estimated depth, camera height and pitch) are road"}
+        metrics = _write_importance(ctx, maps(), n, params, frames, labels)
+        prov = {"importance": "derived from the depth and segmentation stages"}
+        if road[0]:
+            prov["importance.road"] = "ground plane from the depth stage and camera height (weights-free)"
+        return StageResult(counts={"frames": n, "road_from_depth": road[0]}, metrics=metrics, provenance=prov)
 
 
 # ---------------------------------------------------------------- tokenizer

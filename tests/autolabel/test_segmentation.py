@@ -570,3 +570,20 @@ def test_mobilenet_backbone_trains_and_predicts(tiny_rec):
     assert set(losses) >= {"loss_mask", "loss_point", "loss_classifier"}
     sum(losses.values()).backward()
     assert model.predict([tiny_rec.frame(0)], TINY_INF)[0].masks.shape[1:] == (128, 256)
+
+
+def test_segmentation_stage_key_covers_the_checkpoint(tmp_path):
+    """Replacing the segmenter file (its sha256 sidecar) changes the stage's cache key."""
+    from pipelines.stages.segmentation import Segmentation, SegmentationConfig
+
+    st = Segmentation()
+    cfg = SegmentationConfig(default_checkpoint="seg.pt")
+    assert st.key_material(cfg, tmp_path) is None  # no checkpoint: source labels, key unchanged
+    (tmp_path / "seg.pt").write_bytes(b"weights")
+    (tmp_path / "seg.pt.sha256").write_text("ab" * 32 + "  seg.pt\n")
+    a = st.key_material(cfg, tmp_path)
+    (tmp_path / "seg.pt.sha256").write_text("cd" * 32 + "  seg.pt\n")
+    assert a == {"checkpoint_sha256": "ab" * 32} != st.key_material(cfg, tmp_path)
+    assert st.key_material(SegmentationConfig(mode="source", default_checkpoint="seg.pt"), tmp_path) is None
+    pinned = SegmentationConfig(checkpoint="other.pt", checkpoint_sha256="EF" * 32)
+    assert st.key_material(pinned, tmp_path) == {"checkpoint_sha256": "ef" * 32}

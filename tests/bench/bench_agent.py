@@ -49,8 +49,6 @@ def _gt_past(recording, fps_t_ns: np.ndarray, horizon_s: float, n: int = 8):
 
 @register("agent")
 def bench_agent(quick: bool) -> list[Figure]:
-    import csv
-
     import pyarrow.parquet as pq
     import torch
 
@@ -99,8 +97,6 @@ def bench_agent(quick: bool) -> list[Figure]:
     with tempfile.TemporaryDirectory() as d:
         rec = open_recording(spec, cache_dir=work / "sources")
         s = drive(rec, g, tok, q, fps, horizon, Path(d) / "drive", cfg, video=False)
-        with open(Path(d) / "drive" / "controls.csv", newline="") as fh:
-            r = list(csv.DictReader(fh))
     share = ", ".join(f"{k} {100 * v:.1f} %" for k, v in s["part_share"].items())
     ms = ", ".join(f"{k} {v / max(s['frames'], 1):.1f}" for k, v in s["part_ms_total"].items())
     note = (f"{spec}, {s['frames']} frames, {s['predictions']} with controls; {which}; shares: {share}; "

@@ -263,3 +263,59 @@ def test_toy_stage_classes_are_importable_by_workers():
     # spawned workers unpickle stages by reference: they must be module-level classes
     for cls in (Gen, Double, Fit, Apply):
         assert cls.__module__ == "tests.engine.toy"
+
+
+class _WeightsFit(Fit):
+    """Fit whose key also covers a weights file outside the config (Stage.key_material)."""
+
+    def key_material(self, config, base_dir):
+        p = Path(base_dir) / "weights.bin"
+        return hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() else None
+
+
+def test_key_material_outside_the_config_invalidates_downstream(tmp_path):
+    from pipelines.engine import Pipeline
+
+    pipe = Pipeline([Gen(), Double(), _WeightsFit(), Apply()])
+    cfg = toy_config(tmp_path / "w")
+    (tmp_path / "weights.bin").write_bytes(b"first")
+    assert build(pipe, cfg, base_dir=tmp_path).ok
+    st = {(t.stage, t.recording): s for t, s in plan(pipe, cfg, base_dir=tmp_path)}
+    assert set(st.values()) == {"cached"}
+    (tmp_path / "weights.bin").write_bytes(b"retrained")
+    st = {(t.stage, t.recording): s for t, s in plan(pipe, cfg, base_dir=tmp_path)}
+    assert st[("fit", None)] == "run" and all(s == "run" for (n, _), s in st.items() if n == "apply")
+    assert all(s == "cached" for (n, _), s in st.items() if n in ("gen", "double"))
+
+
+def test_workers_die_with_a_killed_build(tmp_path):
+    """SIGKILL of the build process alone (not its group) takes its pool workers with it."""
+    markers = tmp_path / "m"
+    env = dict(os.environ, PYTHONPATH=str(REPO), TOY_SLEEP_S="20")
+    proc = subprocess.Popen([sys.executable, "-m", "tests.engine.toy", str(tmp_path / "w"),
+                             f"gen.marker_dir={markers}", "build.workers=2"], cwd=REPO, env=env,
+                            start_new_session=True)
+    try:
+        deadline = time.time() + 90
+        while time.time() < deadline and not list(markers.glob("started-*")):
+            time.sleep(0.05)
+        started = list(markers.glob("started-*"))
+        assert started, "toy build did not start"
+        worker = int(started[0].read_text())
+        assert worker != proc.pid
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        deadline = time.time() + 10
+        while time.time() < deadline:
+            try:
+                os.kill(worker, 0)
+            except ProcessLookupError:
+                break
+            time.sleep(0.1)
+        else:
+            raise AssertionError(f"worker {worker} outlived the killed build")
+    finally:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
