@@ -15,20 +15,32 @@ output frames, ``EOS``, ``PAD`` to ``block_size``). Windows are cut from the run
 trajectory tokens): start frames ``start_frame, start_frame + hop, …`` while the last
 frame ``start + (n_in + n_out - 1)·step`` stays inside the run.
 
-Streaming: the shards are read one Parquet row group at a time (only the columns a
-window needs; the shards stage writes one recording per row group), one recording's
-rows at a time; a split is never loaded whole, the largest piece in memory is one
-recording's tokens (T · 2 bytes per frame, plus its (n, T + 2) int64 frame blocks).
-A worker thread decodes ``prefetch`` row groups ahead (pyarrow and numpy release the
-GIL), so with a free core the decoding overlaps the window assembly; order and
-content do not depend on it. Cost model: decoding the fixed-size list of T uint16 is
-~8 ns per token in pyarrow 26 whatever the codec or encoding (dictionary, plain,
-delta, byte-stream-split; snappy, zstd, none measured), i.e. ~1 µs per 128-token
-frame, about as much as assembling one 6 + 6-frame window (12.5 kB of int64).
+Streaming: each shard is read by one pyarrow batch iterator over its row groups,
+``batch_tokens // T`` rows at a time (512 frames of T = 128), only the columns a window
+needs. The shards stage writes one recording per row group, which the row groups'
+``recording_id`` statistics tell: then that column is not read at all, and the decoded
+batches are written straight into one (n, T + 2) frame-block array per recording,
+sized from the footer (a shard without such statistics is read batch by batch with its
+``recording_id`` column and regrouped). A split is never loaded whole: the largest
+piece in memory is one recording's frame blocks, uint16 (int64 when a vocabulary
+outgrows uint16), plus the ``prefetch`` recordings a worker thread decodes ahead
+(pyarrow releases the GIL while decoding), so that with a free core the decoding
+overlaps the window assembly; order and content do not depend on it.
+
+Cost model (pyarrow 26 on this project's 2-core machine, quiet): decoding the
+fixed-size list of T uint16 is ~5.5 ns per token (its repetition / definition levels
+cost more than the values: a flat column of the same uint16 decodes ~2.5x faster, a
+fixed_size_binary(2T) column ~8x), ~0.7 µs per 128-token frame; assembling one 6 +
+6-frame window (12.5 kB of int64) costs ~0.7 µs too, the same as from a flat uint16
+memmap, since it is the same code. Decoded inline, the reader thus runs at about
+memmap / (memmap + decoding), ~0.4x a memmap (less on a loaded machine, where the
+decoding slows more than the memory-bound gathering); only the decoding thread on a
+free core gets above that.
 
 Each window is gathered with vectorised numpy from per-frame blocks (``BOS_FRAME,
-past token, T image tokens``), which gives exactly the sequence ``build_sequence``
-gives (tested).
+past token, T image tokens``, kept in uint16, the frame blocks of a batch gathered by
+``np.take`` and widened to int64 once, into the batch array), which gives exactly the
+sequence ``build_sequence`` gives (tests/pipelines/test_reader_fast.py).
 """
 
 from __future__ import annotations
@@ -109,13 +121,16 @@ class DatasetReader:
 
     ``hop``: frames between consecutive start frames (default 1: every window);
     ``block_size``: pad to this length (default: the window's own length, no PAD).
-    ``prefetch``: row groups a worker thread decodes ahead (0: decode inline).
+    ``prefetch``: pieces (recordings, see the module docstring) a worker thread decodes
+    ahead (0: decode inline); ``batch_tokens``: image tokens pyarrow decodes per batch
+    (rows = batch_tokens // T; 64 Ki tokens = 512 frames of T = 128: batches of 200-600
+    frames decoded fastest).
     ``len()`` is the number of windows, known from ``meta/windows.parquet`` alone.
     """
 
     def __init__(self, root: str | Path, split: str = "train", n_in: int = 6, n_out: int = 6,
                  stride_s: float | None = None, hop: int = 1, block_size: int | None = None,
-                 prefetch: int = 2):
+                 prefetch: int = 2, batch_tokens: int = 1 << 16):
         self.root = Path(root)
         if split not in SPLITS:
             raise DatasetError(f"unknown split {split!r}; known: {list(SPLITS)}")
@@ -140,6 +155,10 @@ class DatasetReader:
             raise DatasetError(f"a window of {n_in}+{n_out} frames of T={self.T} is {own} tokens, longer than "
                                f"block_size={self.block_size}")
         self.prefetch = int(prefetch)
+        if batch_tokens < 1:
+            raise DatasetError(f"batch_tokens={batch_tokens}: must be >= 1")
+        self.batch_rows = max(1, int(batch_tokens) // self.T)
+        self._layout: list | None = None
         self.files = self._shard_files()
         self.runs = self._read_runs()
 
@@ -181,12 +200,16 @@ class DatasetReader:
         return self.block_size
 
     # ------------------------------------------------------------ streaming
-    def _row_groups(self) -> list[tuple]:
-        """``(path, ParquetFile, row group, rows, recording id or None)`` of every non-empty row group.
+    def _file_layout(self) -> list[tuple[Path, object, list[tuple[int, str | None]]]]:
+        """``(path, FileMetaData, [(rows, recording id or None) per non-empty row group])`` per shard.
 
-        The id is known without reading when the row group's ``recording_id`` statistics
-        say it holds one recording (the shards stage writes one recording per row group).
+        Read once per reader (footers only) and kept. The id is known without reading
+        when the row group's ``recording_id`` statistics say it holds one recording (the
+        shards stage writes one recording per row group). Image tokens are checked against
+        ``V_img`` here, from the column statistics.
         """
+        if self._layout is not None:
+            return self._layout
         import pyarrow.parquet as pq
 
         out = []
@@ -199,6 +222,7 @@ class DatasetReader:
             md = pf.metadata
             names = md.schema.names
             rid_leaf = names.index("recording_id") if "recording_id" in names else None
+            groups = []
             for g in range(md.num_row_groups):
                 n = md.row_group(g).num_rows
                 if not n:
@@ -207,66 +231,159 @@ class DatasetReader:
                 single = None
                 if st is not None and st.has_min_max and st.min == st.max:
                     single = st.min if isinstance(st.min, str) else st.min.decode()
-                out.append((path, pf, g, n, single))
+                groups.append((n, single))
+            out.append((path, md, groups))
+        self._layout = out
         return out
 
-    def _decode(self, task: tuple) -> tuple[np.ndarray, list[str], dict[str, np.ndarray]]:
-        """Read and decode one row group: (recording codes (n,), names, columns incl. frame blocks)."""
-        path, pf, g, n, single = task
-        try:
-            tab = pf.read_row_group(g, columns=list(READ_COLUMNS[1:] if single else READ_COLUMNS),
-                                    use_threads=False)
-        except Exception as e:  # noqa: BLE001
-            raise DatasetError(f"{path}: row group {g} cannot be read ({e}); run `d3nav validate`") from e
-        if single is not None:
-            codes, names = np.zeros(n, np.int64), [single]
-        else:
-            enc = tab.column("recording_id").combine_chunks().dictionary_encode()
-            codes, names = enc.indices.to_numpy(), enc.dictionary.to_pylist()
-        img = tab.column("image_tokens").combine_chunks().flatten().to_numpy(zero_copy_only=False)
-        if img.size != n * self.T:
-            raise DatasetError(f"{path}: image_tokens has {img.size // n} tokens per frame, "
-                               f"meta/info.json says T={self.T}")
-        img = img.reshape(n, self.T)
-        past = tab.column("traj_past_token").to_numpy()
-        cols = {
-            "frame_index": tab.column("frame_index").to_numpy().astype(np.int64),
-            "timestamp_ns": tab.column("timestamp_ns").to_numpy(),
-            "image_tokens": img,
-            "past": past,
-            "future": tab.column("traj_future_token").to_numpy(),
-            "blocks": self.frame_blocks(img, past),
-        }
-        return codes, names, cols
+    def _pieces(self) -> Iterator[tuple[Path, np.ndarray, list[str], dict[str, np.ndarray]]]:
+        """Decoded rows in file order: ``(path, recording codes (n,), names, columns)`` (columns:
+        ``frame_index``, ``timestamp_ns``, ``past``, ``future`` (n,), ``blocks`` (n, T + 2)).
 
-    def _decoded(self) -> Iterator[tuple[str, np.ndarray, list[str], dict[str, np.ndarray]]]:
-        """Decoded row groups in file order; with ``prefetch`` > 0 a worker thread decodes ahead
-        (pyarrow and numpy release the GIL, so decoding overlaps the window assembly)."""
-        tasks = self._row_groups()
-        if self.prefetch <= 0:
-            for t in tasks:
-                yield (t[0], *self._decode(t))
-            return
-        from collections import deque
-        from concurrent.futures import ThreadPoolExecutor
+        Each shard is read by one pyarrow batch iterator over all its row groups, ``batch_rows``
+        rows at a time (cheaper than one read per row group, which costs ~70 µs more each: ~15 %
+        of the decoding of a 600-row group). Where every row group's statistics name its one recording (the
+        shards stage's layout), the ``recording_id`` column is not read at all and the pieces
+        are whole recordings: the frame blocks of the batches are written straight into one
+        (n, T + 2) array per recording, sized from the footer. Otherwise a piece is one batch,
+        its rows coded by ``recording_id``.
+        """
+        import pyarrow as pa
+        import pyarrow.parquet as pq
 
-        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="d3nav-reader") as ex:
-            queue = deque((t, ex.submit(self._decode, t)) for t in tasks[: self.prefetch])
-            nxt = len(queue)
+        for path, md, groups in self._file_layout():
+            if not groups:
+                continue
+            singles = all(s is not None for _, s in groups)
+            columns = list(READ_COLUMNS[1:] if singles else READ_COLUMNS)
             try:
-                while queue:
-                    task, fut = queue.popleft()
-                    if nxt < len(tasks):
-                        queue.append((tasks[nxt], ex.submit(self._decode, tasks[nxt])))
-                        nxt += 1
-                    yield (task[0], *fut.result())
-            finally:
-                for _, f in queue:
-                    f.cancel()
+                src = pa.OSFile(str(path))
+                batches = pq.ParquetFile(src, metadata=md).iter_batches(
+                    batch_size=self.batch_rows, columns=columns, use_threads=False)
+            except Exception as e:  # noqa: BLE001 - pyarrow raises several types for a broken file
+                raise DatasetError(f"{path}: cannot be read as Parquet ({e}); run `d3nav validate`") from e
+            with src:
+                if singles:
+                    yield from self._recording_pieces(path, batches, groups)
+                else:
+                    yield from self._batch_pieces(path, batches, sum(n for n, _ in groups))
+
+    def _batches(self, path: Path, batches) -> Iterator:
+        """The shard's pyarrow RecordBatches, a broken page raised as :class:`DatasetError` naming the shard."""
+        off = 0
+        while True:
+            try:
+                rb = next(batches, None)
+            except Exception as e:  # noqa: BLE001 - pyarrow raises several types for a broken page
+                raise DatasetError(f"{path}: rows from {off} on cannot be read ({e}); run `d3nav validate`") from e
+            if rb is None:
+                return
+            yield rb
+            off += rb.num_rows
+
+    def _recording_pieces(self, path: Path, batches, groups: list[tuple[int, str]]):
+        """One piece per recording (consecutive row groups of one id), blocks written in place."""
+        spans: list[list] = []  # [recording id, rows]
+        for n, rid in groups:
+            if spans and spans[-1][0] == rid:
+                spans[-1][1] += n
+            else:
+                spans.append([rid, n])
+        it = iter(spans)
+        rid, rows = next(it)
+        blocks = np.empty((rows, self.T + 2), dtype=self.token_dtype)
+        small: list[dict[str, np.ndarray]] = []
+        pos = 0
+        for rb in self._batches(path, batches):
+            img, cols = self._columns(path, rb)
+            n, j = rb.num_rows, 0
+            while j < n:
+                if rid is None:
+                    raise DatasetError(f"{path}: more rows than its footer's row groups hold; run `d3nav validate`")
+                m = min(n - j, rows - pos)
+                self.frame_blocks(img[j:j + m], cols["past"][j:j + m], out=blocks[pos:pos + m])
+                small.append(cols if m == n else {k: v[j:j + m] for k, v in cols.items()})
+                pos, j = pos + m, j + m
+                if pos == rows:
+                    out = small[0] if len(small) == 1 else {k: np.concatenate([s[k] for s in small]) for k in small[0]}
+                    yield path, np.zeros(rows, np.int64), [rid], {**out, "blocks": blocks}
+                    rid, rows = next(it, (None, 0))
+                    blocks = np.empty((rows, self.T + 2), dtype=self.token_dtype)
+                    small, pos = [], 0
+        if rid is not None:
+            raise DatasetError(f"{path}: fewer rows than its footer's row groups hold; run `d3nav validate`")
+
+    def _batch_pieces(self, path: Path, batches, total: int):
+        """One piece per batch, its rows coded by the ``recording_id`` column."""
+        seen = 0
+        for rb in self._batches(path, batches):
+            img, cols = self._columns(path, rb)
+            enc = rb.column("recording_id").dictionary_encode()
+            cols["blocks"] = self.frame_blocks(img, cols["past"])
+            seen += rb.num_rows
+            yield path, enc.indices.to_numpy(), enc.dictionary.to_pylist(), cols
+        if seen != total:
+            raise DatasetError(f"{path}: {seen} rows read, its footer says {total}; run `d3nav validate`")
+
+    def _columns(self, path: Path, rb) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """``(image tokens (n, T) uint16, {frame_index, timestamp_ns (n,) int64, past, future (n,)})``
+        of a pyarrow RecordBatch of frame rows; the image tokens are a view of pyarrow's buffer."""
+        n = rb.num_rows
+        img = rb.column("image_tokens").flatten().to_numpy(zero_copy_only=False)
+        if img.size != n * self.T:
+            raise DatasetError(f"{path}: image_tokens has {img.size // max(n, 1)} tokens per frame, "
+                               f"meta/info.json says T={self.T}")
+        return img.reshape(n, self.T), {
+            "frame_index": rb.column("frame_index").to_numpy(zero_copy_only=False).astype(np.int64),
+            "timestamp_ns": rb.column("timestamp_ns").to_numpy(zero_copy_only=False),
+            "past": rb.column("traj_past_token").to_numpy(zero_copy_only=False),
+            "future": rb.column("traj_future_token").to_numpy(zero_copy_only=False),
+        }
+
+    def _decoded(self) -> Iterator[tuple[Path, np.ndarray, list[str], dict[str, np.ndarray]]]:
+        """:meth:`_pieces`, decoded ``prefetch`` pieces ahead by a worker thread when ``prefetch`` > 0
+        (pyarrow's decoding releases the GIL, so it overlaps the window assembly)."""
+        if self.prefetch <= 0:
+            yield from self._pieces()
+            return
+        import queue
+        import threading
+
+        q: queue.Queue = queue.Queue(maxsize=self.prefetch)
+        stop = threading.Event()
+        end = object()
+
+        def work() -> None:
+            try:
+                for piece in self._pieces():
+                    if stop.is_set():
+                        return
+                    q.put(piece)
+                q.put(end)
+            except BaseException as e:  # noqa: BLE001 - handed to the consumer, raised there
+                q.put(e)
+
+        th = threading.Thread(target=work, name="d3nav-reader", daemon=True)
+        th.start()
+        try:
+            while True:
+                item = q.get()
+                if item is end:
+                    return
+                if isinstance(item, BaseException):
+                    raise item
+                yield item
+        finally:
+            stop.set()
+            while th.is_alive():  # unblock a put waiting on a full queue
+                try:
+                    q.get_nowait()
+                except queue.Empty:
+                    th.join(0.01)
 
     def recordings(self) -> Iterator[tuple[str, dict[str, np.ndarray]]]:
         """One recording at a time: ``(id, {frame_index, timestamp_ns, image_tokens (n, T), past, future,
-        blocks (n, T + 2)})``, rows sorted by frame index."""
+        blocks (n, T + 2)})``, rows sorted by frame index; ``image_tokens`` is a view of ``blocks``."""
         cur: str | None = None
         parts: list[dict[str, np.ndarray]] = []
         done: set[str] = set()
@@ -276,12 +393,16 @@ class DatasetReader:
             if len(cols["frame_index"]) > 1 and np.any(np.diff(cols["frame_index"]) <= 0):
                 order = np.argsort(cols["frame_index"], kind="stable")
                 cols = {k: v[order] for k, v in cols.items()}
-            return cur, cols
+            return cur, {**cols, "image_tokens": cols["blocks"][:, 2:]}
 
         for path, codes, names, cols in self._decoded():
             n = len(codes)
-            cuts = np.flatnonzero(codes[1:] != codes[:-1]) + 1
-            for a, b in zip(np.r_[0, cuts], np.r_[cuts, n], strict=True):
+            if len(names) == 1:
+                bounds = [(0, n)]
+            else:
+                cuts = (np.flatnonzero(codes[1:] != codes[:-1]) + 1).tolist()
+                bounds = list(zip([0, *cuts], [*cuts, n], strict=True))
+            for a, b in bounds:
                 rid = names[codes[a]]
                 if rid != cur:
                     if parts:
@@ -309,17 +430,23 @@ class DatasetReader:
             if hi >= self.vocab.image_vocab:
                 raise DatasetError(f"{path}: row group {g} holds image token {hi} >= V_img={self.vocab.image_vocab}")
 
-    def frame_blocks(self, image_tokens: np.ndarray, past: np.ndarray) -> np.ndarray:
-        """Per-frame blocks (n, T + 2) int64: ``BOS_FRAME, past trajectory token, T image tokens``.
+    @property
+    def token_dtype(self) -> np.dtype:
+        """dtype of the frame blocks: uint16 when every token id fits (V_img + K + 4 <= 65536), else int64."""
+        return np.dtype(np.uint16 if self.vocab.size <= 1 << 16 else np.int64)
 
-        Frames without a past token get ``traj_offset - 1`` there; windows never use them.
+    def frame_blocks(self, image_tokens: np.ndarray, past: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """Per-frame blocks (n, T + 2) of :attr:`token_dtype`: ``BOS_FRAME, past trajectory token, T image tokens``.
+
+        ``image_tokens``: (n, T) ints in [0, V_img); ``past``: (n,) template ids; ``out``: an
+        (n, T + 2) array to write them into (allocated when None). Frames without a past token
+        (-1) get ``traj_offset - 1`` there; windows never use them.
         """
         v = self.vocab
         n = len(image_tokens)
-        blocks = np.empty((n, self.T + 2), dtype=np.int64)
+        blocks = np.empty((n, self.T + 2), dtype=self.token_dtype) if out is None else out
         blocks[:, 0] = v.bos_frame
-        blocks[:, 1] = past
-        blocks[:, 1] += v.traj_offset
+        blocks[:, 1] = np.asarray(past, dtype=np.int64) + v.traj_offset
         blocks[:, 2:] = image_tokens
         return blocks
 
@@ -328,9 +455,10 @@ class DatasetReader:
         """Windows (W, F) of frame rows → (W, block_size) int64 sequences (DESIGN.md layout).
 
         ``blocks``: (n, T + 2) frame blocks (:meth:`frame_blocks`, or any integer array of
-        the same layout); ``future``: (n,) future template ids. The frame blocks are
-        gathered straight into ``out`` (allocated when None) through (W, frames, T + 2)
-        views of its two frame regions.
+        the same layout, e.g. a memmap); ``future``: (n,) future template ids. The frame
+        blocks of the input and the output frames are gathered (``np.take`` along the
+        rows, in the blocks' dtype) and widened to int64 into (W, frames, T + 2) views of
+        ``out`` (allocated when None).
         """
         v = self.vocab
         w, fb = len(rows), self.T + 2
@@ -338,17 +466,14 @@ class DatasetReader:
             out = np.empty((w, self.block_size), dtype=np.int64)
         a = self.n_in * fb
         b = a + 2 + self.n_out * fb
-        for lo, hi, sel in ((0, a, rows[:, : self.n_in]), (a + 2, b, rows[:, self.n_in:])):
-            view = out[:, lo:hi].reshape(w, -1, fb)
-            if blocks.dtype == np.int64:
-                np.take(blocks, sel, axis=0, out=view, mode="clip")
-            else:
-                view[...] = blocks[sel]
+        out[:, :a].reshape(w, self.n_in, fb)[...] = np.take(blocks, rows[:, : self.n_in], axis=0)
         out[:, a] = v.bos_traj
-        out[:, a + 1] = future[rows[:, self.n_in - 1]]
-        out[:, a + 1] += v.traj_offset
+        np.add(future[rows[:, self.n_in - 1]], np.int64(v.traj_offset), out=out[:, a + 1])
+        if self.n_out:
+            out[:, a + 2:b].reshape(w, self.n_out, fb)[...] = np.take(blocks, rows[:, self.n_in:], axis=0)
         out[:, b] = v.eos
-        out[:, b + 1:] = v.pad
+        if b + 1 < self.block_size:
+            out[:, b + 1:] = v.pad
         return out
 
     def _window_rows(self, rid: str, cols: dict[str, np.ndarray]) -> np.ndarray:
@@ -389,21 +514,21 @@ class DatasetReader:
         tss: list[np.ndarray] = []
         fill = 0
 
-        def emit(n: int):
-            return buf[:n], BatchMeta(self.split, ids, np.concatenate(fis), np.concatenate(tss))
+        def emit(n: int) -> tuple[np.ndarray, BatchMeta]:
+            cat = (lambda x: x[0]) if len(fis) == 1 else np.concatenate
+            return buf[:n], BatchMeta(self.split, ids, cat(fis), cat(tss))
 
         for rid, cols in self.recordings():
             rows = self._window_rows(rid, cols)
-            if not len(rows):
-                continue
-            j = 0
-            while j < len(rows):
-                take = min(batch_size - fill, len(rows) - j)
+            blocks, future, fi, ts = cols["blocks"], cols["future"], cols["frame_index"], cols["timestamp_ns"]
+            j, n = 0, len(rows)
+            while j < n:
+                take = min(batch_size - fill, n - j)
                 r = rows[j:j + take]
-                self._assemble(cols["blocks"], cols["future"], r, buf[fill:fill + take])
+                self._assemble(blocks, future, r, buf[fill:fill + take])
                 ids += [rid] * take
-                fis.append(cols["frame_index"][r])
-                tss.append(cols["timestamp_ns"][r])
+                fis.append(fi[r])
+                tss.append(ts[r])
                 fill += take
                 j += take
                 if fill == batch_size:

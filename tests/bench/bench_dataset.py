@@ -12,12 +12,22 @@ Reader (``dataset.reader_ratio_vs_memmap``, ``dataset.reader_vs_xs_model_ratio``
 dataset built through the engine (the ``shards`` stage on the test stand-in drives
 of ``tests/pipelines/test_dataset.py`` with T = 128, V_img = 1024, K = 256), every
 train window of 6 + 6 frames one frame apart (1563 tokens) delivered in batches of 32
-by :class:`pipelines.dataset_reader.DatasetReader`, against a flat uint16 memmap of
-the same tokens (nanoGPT style: the per-frame blocks ``BOS_FRAME, past token, T image
-tokens`` as one (N, T + 2) uint16 file, the future tokens in memory), windows gathered
-from it into the same int64 sequences by the same code; files in the page cache for
-both; best of ``reps`` passes each, interleaved. The world-model rate is one AdamW training step of
+by :class:`pipelines.dataset_reader.DatasetReader` (its defaults: a decoding thread
+``prefetch`` pieces ahead), against a flat uint16 memmap of the same tokens (nanoGPT
+style: the per-frame blocks ``BOS_FRAME, past token, T image tokens`` as one (N, T + 2)
+uint16 file, the future tokens in memory), windows gathered from it into the same
+int64 sequences by the same code (``DatasetReader._assemble``, vectorised over the
+batch); files in the page cache for both; best of ``reps`` passes each, interleaved.
+The note adds the reader with decoding inline (``prefetch=0``): the decoding thread
+only gains where a core is free. The world-model rate is one AdamW training step of
 the XS GPT (models/gpt.py: 6 layers x 384) on a batch of those windows, on this CPU.
+
+Build (group ``dataset_build``, apart so that ``--only dataset`` stays short):
+``dataset.build_fresh_s`` is ``d3nav build`` (the CLI, in a subprocess, as ``make
+dataset`` runs it) of the default config ``pipelines/configs/default.yaml`` into an
+empty temporary workdir and output; ``dataset.build_cached_ratio`` is the same command
+run again, nothing changed, over the fresh build's time. Quick mode runs the default
+config cut down to 2 recordings of 60 frames at 256x128 and a few tokenizer steps.
 """
 
 from __future__ import annotations
@@ -183,7 +193,7 @@ def _xs_windows_per_s(batch: np.ndarray, steps: int) -> tuple[float, str]:
 def _reader_figures(quick: bool) -> list[Figure]:
     from pipelines.dataset_reader import DatasetReader
 
-    reps, bs = (2, 32) if quick else (4, 32)
+    reps, bs = (3, 32) if quick else (10, 32)
     figs: list[Figure] = []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -191,6 +201,7 @@ def _reader_figures(quick: bool) -> list[Figure]:
         ds = _build_dataset(tmp / "w", quick)
         t_build = time.perf_counter() - t0
         reader = DatasetReader(ds, "train", n_in=6, n_out=6, stride_s=0.1)
+        inline = DatasetReader(ds, "train", n_in=6, n_out=6, stride_s=0.1, prefetch=0)
         n = len(reader)
         mm_run, n_mm = _memmap_windows(ds, reader, tmp)
         if n_mm != n:
@@ -198,10 +209,10 @@ def _reader_figures(quick: bool) -> list[Figure]:
         check_r = sum(int(b[:, -2].sum()) for b, _ in reader.batches(bs))
         if check_r != mm_run(bs):
             raise RuntimeError("memmap baseline and reader give different windows")
-        t_reader, t_mm, t_dec = [], [], []
+        t_reader, t_inline, t_mm, t_dec = [], [], [], []
         for _ in range(reps):
             t0 = time.perf_counter()
-            for _rec in reader.recordings():
+            for _rec in inline.recordings():
                 pass
             t_dec.append(time.perf_counter() - t0)
             t0 = time.perf_counter()
@@ -210,20 +221,26 @@ def _reader_figures(quick: bool) -> list[Figure]:
             t0 = time.perf_counter()
             mm_run(bs)
             t_mm.append(time.perf_counter() - t0)
-        assert got == n
-        r_rate, m_rate = n / min(t_reader), n / min(t_mm)
+            t0 = time.perf_counter()
+            got_inline = sum(len(b) for b, _ in inline.batches(bs))
+            t_inline.append(time.perf_counter() - t0)
+        assert got == got_inline == n
+        r_rate, m_rate, i_rate = n / min(t_reader), n / min(t_mm), n / min(t_inline)
         shards = json.loads((ds / "meta" / "info.json").read_text())["splits"]["train"]
         figs.append(Figure(
             "dataset.reader_ratio_vs_memmap", r_rate / m_rate, "x", target=0.5, target_op=">=",
             baseline_name="flat uint16 memmap of the same tokens, same assembly",
             note=f"{n} train windows (6+6 frames, stride 1 frame, {reader.block_size} tokens) of "
                  f"{shards['recordings']} recordings, {shards['rows']} rows in {shards['shards']} shard(s), batches "
-                 f"of {bs}: reader {r_rate:.0f} windows/s, memmap {m_rate:.0f} windows/s (best of {reps}); "
-                 f"reading + decoding the Parquet rows alone takes {1e3 * min(t_dec):.1f} ms of the reader's "
-                 f"{1e3 * min(t_reader):.1f} ms per pass ({1e6 * min(t_dec) / shards['rows']:.2f} µs per frame: "
-                 f"pyarrow's decoding of the fixed-size list of T uint16, whatever codec/encoding), the memmap "
-                 f"pass {1e3 * min(t_mm):.1f} ms; decoding runs in a prefetch thread, which only helps with a free "
-                 f"core (load average {_load():.1f} on {_cpus()} cores here); dataset built in {t_build:.1f} s"))
+                 f"of {bs}: reader {r_rate:.0f} windows/s, memmap {m_rate:.0f} windows/s (best of {reps}, "
+                 f"interleaved); reader with decoding inline (prefetch=0) {i_rate:.0f} windows/s "
+                 f"({i_rate / m_rate:.2f}x); reading + decoding the Parquet rows alone takes "
+                 f"{1e3 * min(t_dec):.1f} ms of the inline reader's {1e3 * min(t_inline):.1f} ms per pass "
+                 f"({1e6 * min(t_dec) / shards['rows']:.2f} µs per frame: pyarrow's decoding of the fixed-size "
+                 f"list of T uint16), the memmap pass {1e3 * min(t_mm):.1f} ms, i.e. inline the ratio is bounded "
+                 f"by memmap / (memmap + decoding); the default reader decodes in a thread, which gains only with "
+                 f"a free core (load average {_load():.1f} on {_cpus()} cores here); dataset built in "
+                 f"{t_build:.1f} s"))
         try:
             batch = next(reader.batches(2 if quick else 8))[0]
             xs_rate, xs_note = _xs_windows_per_s(batch, 1 if quick else 2)
@@ -248,6 +265,77 @@ def _cpus() -> int:
     return os.cpu_count() or 1
 
 
+def _quick_build_overrides() -> list[str]:
+    """The default config cut down to about a minute: 2 recordings of 60 frames at 256x128 (1 train,
+    1 validation), the world's own depth instead of plane sweeping, 4 tokenizer steps, K = 8."""
+    recs = [f"synthetic:seed={i},frames=60,width=256,height=128" for i in (1, 2)]
+    return [f"recordings={json.dumps(recs)}", 'splits.train=["synth-s0001"]', 'splits.validation=["synth-s0002"]',
+            "splits.test=[]", "splits.required=[train, validation]", "trajectory_quantizer.k=8",
+            "tokenizer.train.steps=4", "tokenizer.train.warmup_steps=1", "depth.backend=source"]
+
+
+def _timed_build(cmd: list[str], cwd: Path, log_path: Path) -> float:
+    """Seconds ``cmd`` takes (a ``d3nav build``); its output goes to ``log_path``; error naming the log on failure."""
+    import subprocess
+
+    t0 = time.perf_counter()
+    with open(log_path, "w") as logf:
+        rc = subprocess.run(cmd, cwd=cwd, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL).returncode
+    dt = time.perf_counter() - t0
+    if rc != 0:
+        tail = log_path.read_text()[-2000:]
+        raise RuntimeError(f"`{' '.join(cmd)}` exited with {rc} after {dt:.0f} s; its log ends:\n{tail}")
+    return dt
+
+
+def _build_figures(quick: bool) -> list[Figure]:
+    import sys
+
+    from pipelines.cli import default_config_path
+
+    with tempfile.TemporaryDirectory(prefix="d3nav-bench-build-") as tmp:
+        tmp = Path(tmp)
+        sets = [f"build.workdir={tmp / 'work'}", f"build.output={tmp / 'dataset'}"]
+        if quick:
+            sets += _quick_build_overrides()
+        cmd = [sys.executable, "-m", "pipelines.cli", "build", "--config", str(default_config_path()), "--quiet"]
+        for o in sets:
+            cmd += ["--set", o]
+        load0 = _load()
+        fresh = _timed_build(cmd, tmp, tmp / "fresh.log")
+        load1 = _load()
+        cached = _timed_build(cmd, tmp, tmp / "cached.log")
+        load2 = _load()
+        info = json.loads((tmp / "dataset" / "meta" / "info.json").read_text())
+        # the CLI's summary table: "stage ran cached failed skipped time", one line per stage
+        names = {s.name for s in _stages()}
+        rows_ = [ln.split() for ln in (tmp / "cached.log").read_text().splitlines()]
+        ran = [r[0] for r in rows_ if len(r) >= 2 and r[0] in names and r[1] != "0"]
+    what = ("the default config cut down (2 recordings x 60 frames at 256x128, source depth, tokenizer 4 steps)"
+            if quick else "the default config (pipelines/configs/default.yaml)")
+    rows = {sp: v.get("rows") for sp, v in info.get("splits", {}).items()}
+    loads = f"load average {load0:.1f} before, {load1:.1f} after the fresh build, {load2:.1f} after the cached one"
+    note = (f"`d3nav build` (CLI subprocess) of {what} into an empty temporary workdir: fresh {fresh:.1f} s, "
+            f"again with nothing changed {cached:.1f} s; rows per split {rows}; {loads}, on {_cpus()} cores"
+            + ("" if not ran else f"; stages that ran again in the second build: {ran}"))
+    return [
+        Figure("dataset.build_fresh_s", fresh, "s", target=1200.0, target_op="<=", note=note),
+        Figure("dataset.build_cached_ratio", cached / fresh, "x fresh build time", target=0.05, target_op="<=",
+               note=f"second identical build {cached:.1f} s over the fresh {fresh:.1f} s; see build_fresh_s"),
+    ]
+
+
+def _stages():
+    from pipelines.stages import default_stages
+
+    return default_stages()
+
+
 @register("dataset")
 def bench_dataset(quick: bool) -> list[Figure]:
     return _template_figures(quick) + _reader_figures(quick)
+
+
+@register("dataset_build")
+def bench_dataset_build(quick: bool) -> list[Figure]:
+    return _build_figures(quick)
