@@ -8,7 +8,7 @@ ARGS ?=
 BENCH ?=
 TORCH_PINS := torch==2.14.1 torchvision==0.29.1
 
-.PHONY: help install system-deps test test-slow dataset publish report train-gpt segmenter bench bench-quick lint format clean distclean
+.PHONY: help install system-deps test test-slow dataset publish report train-gpt eval-gpt drive segmenter bench bench-quick lint format clean distclean
 
 help:
 	@echo "make install      create $(VENV) from scratch (quick when nothing changed)"
@@ -16,6 +16,8 @@ help:
 	@echo "make test         run the tests"
 	@echo "make publish      publish the dataset (TO=hf://datasets/OWNER/NAME or a folder)"
 	@echo "make report       HTML report of the build + screenshot"
+	@echo "make train-gpt    train the world model on the dataset (GPU when present) -> work/gpt"
+	@echo "make drive        the driving agent on RECORDING=spec with GPT_CKPT -> work/drive"
 	@echo "make test-slow    run the slower tests too"
 	@echo "make bench        run the benchmarks (BENCH=name for a subset) -> tests/bench/RESULTS.md"
 	@echo "make bench-quick  the benchmarks with reduced budgets"
@@ -66,6 +68,16 @@ segmenter: install
 # the world model on the built dataset (GPU used when present)
 train-gpt: install
 	$(VENV)/bin/d3nav train-gpt --data $(DATASET) --out work/gpt $(ARGS)
+
+# the world model's metrics on the dataset's test split (GPT_CKPT=..., extra flags e.g. ARGS="--figure fig4.png")
+GPT_CKPT ?= work/gpt/finetune/best.pt
+eval-gpt: install
+	$(VENV)/bin/d3nav eval-gpt --ckpt $(GPT_CKPT) --data $(DATASET) --out work/gpt-eval.json $(ARGS)
+
+# the driving agent on one recording (RECORDING=spec; GPT_CKPT as above): controls.csv + drive.mp4 in work/drive
+RECORDING ?= synthetic:seed=9,frames=200
+drive: install
+	$(VENV)/bin/d3nav drive "$(RECORDING)" --gpt $(GPT_CKPT) --data $(DATASET) --out work/drive $(ARGS)
 
 report: install
 	$(VENV)/bin/d3nav report $(DATASET) --screenshot work/report.png

@@ -105,11 +105,13 @@ def bench_synthetic(quick: bool) -> list[Figure]:
     from autolabel.kiss import KissConfig, relative_poses
     from autolabel.pose_graph import PoseGraphConfig, PoseGraphInputs, solve
     from autolabel.scale import body_from_camera
+    from autolabel.trajectory import trajectories
     from autolabel.vo import textbook_vo
 
     runs = _synthetic_runs(quick)
     vo_pct, tb_pct, gps_pct, gpsimu_pct, mono_pct, speed_rms, gap = [], [], [], [], [], [], []
     kiss_with, kiss_without = [], []
+    past_err: dict[str, list[float]] = {"window": [], "per_frame": []}
     for r in runs:
         rec, res, gt = r["rec"], r["vo"], r["gt"]
         L = path_length(gt)
@@ -122,6 +124,17 @@ def bench_synthetic(quick: bool) -> list[Figure]:
         full = solve(inp, PoseGraphConfig())
         gps_pct.append(100 * ate(full.camera, gt, "se3") / L)
         gap.append(float(np.median(np.linalg.norm(full.camera[:, :3, 3] - full.camera_causal[:, :3, 3], axis=1))))
+        # the past paths (DESIGN.md traj_past) of the causal estimate against the exact motion
+        T_cb = np.linalg.inv(body_from_camera(rec.camera_height_m, rec.camera_pitch_rad))
+        gt_body = gt @ T_cb
+        ok = np.ones(len(gt), bool)
+        _, _, p_gt, v_gt_p = trajectories(gt_body, gt_body, rec.timestamps_ns, ok)
+        for key, win in (("window", (full.causal_window_start, full.causal_window)), ("per_frame", None)):
+            _, _, p_est, v_est = trajectories(full.body, full.body_causal, rec.timestamps_ns, full.valid,
+                                              causal_windows=win)
+            m = v_est & v_gt_p
+            e = np.linalg.norm((p_est[m] - p_gt[m]).reshape(-1, 8, 2), axis=-1).mean(1)
+            past_err[key].append(float(e.mean()))
         v_gt = np.linalg.norm(np.gradient(gt[:, :3, 3], axis=0), axis=1) * 10.0
         speed_rms.append(float(np.sqrt(np.mean((full.speed_mps - v_gt) ** 2))))
         gpsimu_pct.append(100 * ate(solve(inp, PoseGraphConfig(use_speed=False)).camera, gt, "se3") / L)
@@ -151,6 +164,12 @@ def bench_synthetic(quick: bool) -> list[Figure]:
                note=f"SE(3)-aligned, VO + camera-height scale only (no GPS, IMU, speed); per seed {np.round(mono_pct, 2).tolist()}"),
         Figure("odometry.speed_rms_mps", float(np.mean(speed_rms)), "m/s",
                note=f"fused speed vs ground truth; median causal-vs-smoothed position gap {np.mean(gap):.2f} m"),
+        Figure("odometry.causal_past_ade_m", float(np.mean(past_err["window"])), "m",
+               baseline=float(np.mean(past_err["per_frame"])),
+               baseline_name="past path from each frame's own filtered pose (the previous rule)",
+               note=f"traj_past (8 waypoints over 4 s) of the full graph's causal estimate vs the exact motion, mean "
+                    f"waypoint error; per seed {np.round(past_err['window'], 3).tolist()} m vs "
+                    f"{np.round(past_err['per_frame'], 3).tolist()} m"),
     ]
     if kiss_with:
         figs.append(Figure("odometry.kiss_icp_ate_ratio", float(np.mean(kiss_with) / np.mean(kiss_without)), "x",
