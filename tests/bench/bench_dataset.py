@@ -12,15 +12,22 @@ Reader (``dataset.reader_ratio_vs_memmap``, ``dataset.reader_vs_xs_model_ratio``
 dataset built through the engine (the ``shards`` stage on the test stand-in drives
 of ``tests/pipelines/test_dataset.py`` with T = 128, V_img = 1024, K = 256), every
 train window of 6 + 6 frames one frame apart (1563 tokens) delivered in batches of 32
-by :class:`pipelines.dataset_reader.DatasetReader` (its defaults: a decoding thread
-``prefetch`` pieces ahead), against a flat uint16 memmap of the same tokens (nanoGPT
-style: the per-frame blocks ``BOS_FRAME, past token, T image tokens`` as one (N, T + 2)
-uint16 file, the future tokens in memory), windows gathered from it into the same
-int64 sequences by the same code (``DatasetReader._assemble``, vectorised over the
-batch); files in the page cache for both; best of ``reps`` passes each, interleaved.
-The note adds the reader with decoding inline (``prefetch=0``): the decoding thread
-only gains where a core is free. The world-model rate is one AdamW training step of
-the XS GPT (models/gpt.py: 6 layers x 384) on a batch of those windows, on this CPU.
+by :class:`pipelines.dataset_reader.DatasetReader` as one trains with it: with its
+decoded-token cache (``cache_dir``), warm, i.e. after its first pass (which decodes
+the Parquet rows and writes the cache), the same reader's later passes memory-mapping
+the cache; against a flat uint16 memmap of the same tokens (nanoGPT style: the
+per-frame blocks ``BOS_FRAME, past token, T image tokens`` as one (N, T + 2) uint16
+file, the future tokens in memory), windows gathered from it into the same int64
+sequences by the same code (``DatasetReader._assemble``, vectorised over the batch).
+Both files are written in this run and read on every pass, so both are in the page
+cache; best of ``reps`` passes each, interleaved. The cached reader's windows are
+checked equal to the uncached reader's. The note adds the cold first pass (decode +
+cache write), a new reader's first pass over the warm cache (it checks the files'
+sha256), and the reader without cache: its default (a decoding thread ``prefetch``
+pieces ahead, which only gains where a core is free) and decoding inline
+(``prefetch=0``), whose ratio is bounded by memmap / (memmap + decoding). The
+world-model rate is one AdamW training step of the XS GPT (models/gpt.py: 6 layers x
+384) on a batch of those windows, on this CPU.
 
 Build (group ``dataset_build``, apart so that ``--only dataset`` stays short):
 ``dataset.build_fresh_s`` is ``d3nav build`` (the CLI, in a subprocess, as ``make
@@ -200,54 +207,78 @@ def _reader_figures(quick: bool) -> list[Figure]:
         t0 = time.perf_counter()
         ds = _build_dataset(tmp / "w", quick)
         t_build = time.perf_counter() - t0
-        reader = DatasetReader(ds, "train", n_in=6, n_out=6, stride_s=0.1)
-        inline = DatasetReader(ds, "train", n_in=6, n_out=6, stride_s=0.1, prefetch=0)
+        kw = dict(n_in=6, n_out=6, stride_s=0.1)
+        reader = DatasetReader(ds, "train", **kw)  # no cache, a decoding thread (the defaults)
+        inline = DatasetReader(ds, "train", prefetch=0, **kw)
+        cache = tmp / "token_cache"
+        cached = DatasetReader(ds, "train", cache_dir=cache, **kw)
         n = len(reader)
         mm_run, n_mm = _memmap_windows(ds, reader, tmp)
         if n_mm != n:
             raise RuntimeError(f"memmap baseline has {n_mm} windows, the reader {n}")
-        check_r = sum(int(b[:, -2].sum()) for b, _ in reader.batches(bs))
+        t0 = time.perf_counter()
+        got_cold = sum(len(b) for b, _ in cached.batches(bs))  # first pass: decode + write the cache
+        t_cold = time.perf_counter() - t0
+        cache_mb = sum(f.stat().st_size for f in cache.rglob("*") if f.is_file()) / 2**20
+        for (a, ma), (b, mb) in zip(cached.batches(bs), reader.batches(bs), strict=True):
+            if not (np.array_equal(a, b) and ma.recording_id == mb.recording_id
+                    and np.array_equal(ma.frame_index, mb.frame_index)):
+                raise RuntimeError("the cached reader's windows differ from the uncached reader's")
+        check_r = sum(int(b[:, -2].sum()) for b, _ in cached.batches(bs))
         if check_r != mm_run(bs):
             raise RuntimeError("memmap baseline and reader give different windows")
-        t_reader, t_inline, t_mm, t_dec = [], [], [], []
+        t0 = time.perf_counter()
+        got_fresh = sum(len(b) for b, _ in DatasetReader(ds, "train", cache_dir=cache, **kw).batches(bs))
+        t_fresh = time.perf_counter() - t0
+        t_cached, t_reader, t_inline, t_mm, t_dec = [], [], [], [], []
         for _ in range(reps):
+            t0 = time.perf_counter()
+            got = sum(len(b) for b, _ in cached.batches(bs))
+            t_cached.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            mm_run(bs)
+            t_mm.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            got_reader = sum(len(b) for b, _ in reader.batches(bs))
+            t_reader.append(time.perf_counter() - t0)
             t0 = time.perf_counter()
             for _rec in inline.recordings():
                 pass
             t_dec.append(time.perf_counter() - t0)
             t0 = time.perf_counter()
-            got = sum(len(b) for b, _ in reader.batches(bs))
-            t_reader.append(time.perf_counter() - t0)
-            t0 = time.perf_counter()
-            mm_run(bs)
-            t_mm.append(time.perf_counter() - t0)
-            t0 = time.perf_counter()
             got_inline = sum(len(b) for b, _ in inline.batches(bs))
             t_inline.append(time.perf_counter() - t0)
-        assert got == got_inline == n
-        r_rate, m_rate, i_rate = n / min(t_reader), n / min(t_mm), n / min(t_inline)
+        assert got == got_cold == got_fresh == got_reader == got_inline == n
+        c_rate, m_rate = n / min(t_cached), n / min(t_mm)
+        r_rate, i_rate = n / min(t_reader), n / min(t_inline)
         shards = json.loads((ds / "meta" / "info.json").read_text())["splits"]["train"]
         figs.append(Figure(
-            "dataset.reader_ratio_vs_memmap", r_rate / m_rate, "x", target=0.5, target_op=">=",
+            "dataset.reader_ratio_vs_memmap", c_rate / m_rate, "x", target=0.5, target_op=">=",
             baseline_name="flat uint16 memmap of the same tokens, same assembly",
-            note=f"{n} train windows (6+6 frames, stride 1 frame, {reader.block_size} tokens) of "
-                 f"{shards['recordings']} recordings, {shards['rows']} rows in {shards['shards']} shard(s), batches "
-                 f"of {bs}: reader {r_rate:.0f} windows/s, memmap {m_rate:.0f} windows/s (best of {reps}, "
-                 f"interleaved); reader with decoding inline (prefetch=0) {i_rate:.0f} windows/s "
-                 f"({i_rate / m_rate:.2f}x); reading + decoding the Parquet rows alone takes "
-                 f"{1e3 * min(t_dec):.1f} ms of the inline reader's {1e3 * min(t_inline):.1f} ms per pass "
-                 f"({1e6 * min(t_dec) / shards['rows']:.2f} µs per frame: pyarrow's decoding of the fixed-size "
-                 f"list of T uint16), the memmap pass {1e3 * min(t_mm):.1f} ms, i.e. inline the ratio is bounded "
-                 f"by memmap / (memmap + decoding); the default reader decodes in a thread, which gains only with "
-                 f"a free core (load average {_load():.1f} on {_cpus()} cores here); dataset built in "
-                 f"{t_build:.1f} s"))
+            note=f"the reader WITH ITS DECODED-TOKEN CACHE (cache_dir), warm: {n} train windows (6+6 frames, "
+                 f"stride 1 frame, {reader.block_size} tokens) of {shards['recordings']} recordings, "
+                 f"{shards['rows']} rows in {shards['shards']} shard(s), batches of {bs}: cached reader "
+                 f"{c_rate:.0f} windows/s ({1e3 * min(t_cached):.1f} ms per pass, memory-mapping the cache's "
+                 f"{cache_mb:.1f} MB of .npy files), memmap {m_rate:.0f} windows/s ({1e3 * min(t_mm):.1f} ms), best "
+                 f"of {reps} interleaved passes, both files written in this run and read every pass (page cache "
+                 f"warm for both); cold first pass (decode the Parquet rows + write the cache) "
+                 f"{1e3 * t_cold:.1f} ms; a new reader's first pass over the warm cache (checks its sha256) "
+                 f"{1e3 * t_fresh:.1f} ms. Without the cache (decoding the Parquet rows every pass): default "
+                 f"reader (decoding thread) {r_rate:.0f} windows/s ({r_rate / m_rate:.2f}x memmap), decoding "
+                 f"inline (prefetch=0) {i_rate:.0f} windows/s ({i_rate / m_rate:.2f}x); reading + decoding the "
+                 f"Parquet rows alone takes {1e3 * min(t_dec):.1f} ms of the inline reader's "
+                 f"{1e3 * min(t_inline):.1f} ms per pass ({1e6 * min(t_dec) / shards['rows']:.2f} µs per frame: "
+                 f"pyarrow's decoding of the fixed-size list of T uint16), so uncached and inline the ratio is "
+                 f"bounded by memmap / (memmap + decoding); load average {_load():.1f} on {_cpus()} cores; "
+                 f"dataset built in {t_build:.1f} s"))
         try:
-            batch = next(reader.batches(2 if quick else 8))[0]
+            batch = next(cached.batches(2 if quick else 8))[0]
             xs_rate, xs_note = _xs_windows_per_s(batch, 1 if quick else 2)
             figs.append(Figure(
-                "dataset.reader_vs_xs_model_ratio", r_rate / xs_rate, "x", target=10.0, target_op=">=",
+                "dataset.reader_vs_xs_model_ratio", c_rate / xs_rate, "x", target=10.0, target_op=">=",
                 baseline_name="XS world model training consumption",
-                note=f"reader {r_rate:.0f} windows/s vs XS model {xs_rate:.2f} windows/s; {xs_note}"))
+                note=f"reader with its decoded-token cache (warm) {c_rate:.0f} windows/s (without the cache "
+                     f"{r_rate:.0f}: {r_rate / xs_rate:.3g}x) vs XS model {xs_rate:.2f} windows/s; {xs_note}"))
         except Exception as e:  # noqa: BLE001 - models/gpt.py is another issue's; report, don't fail
             log.warning("XS world-model comparison skipped: %s", e)
     return figs

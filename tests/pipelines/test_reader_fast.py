@@ -236,3 +236,199 @@ def test_abandoned_iteration_and_errors_in_the_decoding_thread(dataset, tmp_path
             for _ in DatasetReader(bad, "train", prefetch=prefetch).batches(16):
                 pass
     assert not any(t.name == "d3nav-reader" for t in threading.enumerate())
+
+
+# ------------------------------------------------------------ decoded-token cache
+
+def _windows(rd, bs: int = 5):
+    """Every window of a reader: (sequences (W, L), recording ids, frame indices (W, F), timestamps (W, F))."""
+    seqs, ids, fis, tss = [], [], [], []
+    for s, m in rd.batches(bs):
+        seqs.append(s)
+        ids += m.recording_id
+        fis.append(m.frame_index)
+        tss.append(m.timestamp_ns)
+    return np.concatenate(seqs), ids, np.concatenate(fis), np.concatenate(tss)
+
+
+def _assert_same(got, want) -> None:
+    assert np.array_equal(got[0], want[0]) and got[0].dtype == want[0].dtype == np.int64
+    assert got[1] == want[1]
+    assert np.array_equal(got[2], want[2]) and np.array_equal(got[3], want[3])
+
+
+def _no_parquet_decoding(mp) -> None:
+    import pyarrow.parquet as pq
+
+    def boom(*a, **k):
+        raise AssertionError("Parquet rows decoded although the cache is warm")
+
+    mp.setattr(pq.ParquetFile, "iter_batches", boom)
+
+
+@pytest.mark.parametrize("n_in,n_out,stride_s,hop,block_size", WINDOWS[:2])
+def test_cached_reader_gives_the_uncached_windows_cold_and_warm(dataset, tmp_path, monkeypatch, n_in, n_out,
+                                                                stride_s, hop, block_size):
+    import threading
+
+    from pipelines.dataset_reader import DatasetReader
+
+    root, v_img = dataset
+    kw = dict(n_in=n_in, n_out=n_out, stride_s=stride_s, hop=hop, block_size=block_size)
+    want = _windows(DatasetReader(root, "train", **kw))
+    want_1000 = _windows(DatasetReader(root, "train", **kw), 1000)
+    assert len(want[0]) > 40
+    plain = {rid: cols for rid, cols in DatasetReader(root, "train").recordings()}
+    for prefetch in (0, 2):
+        cache = tmp_path / f"cache-{prefetch}"
+        # cold: decoded (shard 1 in batches of 3 rows, its rows coded by recording_id) and written
+        rd = DatasetReader(root, "train", prefetch=prefetch, batch_tokens=3 * T, cache_dir=cache, **kw)
+        _assert_same(_windows(rd), want)
+        folders = sorted(cache.iterdir())
+        assert [f.name[:20] for f in folders] == ["train-00000-of-00002", "train-00001-of-00002"]
+        for f, recs in zip(folders, (["rec-a", "rec-b"], ["rec-c", "rec-d", "rec-e"]), strict=True):
+            assert sorted(p.name for p in f.iterdir()) == ["blocks.npy", "manifest.json", "rows.npy"]
+            manifest = json.loads((f / "manifest.json").read_text())
+            assert manifest["names"] == recs
+            # the file holds the frame blocks in file order (rec-e's rows reversed, as written)
+            blocks = np.load(f / "blocks.npy")
+            want_blocks = np.concatenate([plain[r]["blocks"][::-1 if r == "rec-e" else 1] for r in recs])
+            assert blocks.dtype == rd.token_dtype and np.array_equal(blocks, want_blocks)
+        # warm: the same reader again, and a new one (which checks the files' sha256), without decoding
+        with monkeypatch.context() as mp:
+            _no_parquet_decoding(mp)
+            it = rd.batches(5)
+            next(it)
+            assert not any(t.name == "d3nav-reader" for t in threading.enumerate())  # nothing to decode ahead
+            it.close()
+            _assert_same(_windows(rd), want)
+            fresh = DatasetReader(root, "train", prefetch=prefetch, cache_dir=cache, **kw)
+            _assert_same(_windows(fresh), want)
+            _assert_same(_windows(fresh, 1000), want_1000)
+            for rid, cols in fresh.recordings():
+                for k, v in plain[rid].items():
+                    assert np.array_equal(cols[k], v) and cols[k].dtype == v.dtype, (rid, k)
+                # a read-only map of the cache file (rec-e's rows, out of order in its shard, are sorted copies)
+                assert cols["blocks"].flags.writeable == (rid == "rec-e")
+        assert sorted(cache.iterdir()) == folders  # nothing added on warm passes
+
+
+def _rewrite_image_tokens(f: Path, fn) -> None:
+    """Rewrite shard ``f`` with ``fn(image tokens (n, T))`` in place of its image tokens, row groups kept."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    pf = pq.ParquetFile(f)
+    tables = [pf.read_row_group(g) for g in range(pf.num_row_groups)]
+    schema = pf.schema_arrow
+    i = schema.get_field_index("image_tokens")
+    with pq.ParquetWriter(f, schema) as w:
+        for t in tables:
+            img = t.column(i).combine_chunks().flatten().to_numpy().reshape(t.num_rows, T)
+            new = pa.FixedSizeListArray.from_arrays(pa.array(fn(img).ravel().astype(np.uint16)), T)
+            w.write_table(t.set_column(i, schema.field(i), new), row_group_size=t.num_rows)
+
+
+def test_stale_cache_after_the_shard_is_rewritten_is_rebuilt(tmp_path, caplog):
+    import logging
+
+    from pipelines.dataset_reader import DatasetReader
+
+    root = write_dataset(tmp_path / "ds", 64)
+    cache = tmp_path / "cache"
+    rd = DatasetReader(root, "train", n_in=2, n_out=2, cache_dir=cache)
+    before = _windows(rd)
+    _rewrite_image_tokens(root / "data/train-00000-of-00002.parquet", lambda x: 5 + x % 50)
+    want = reference(root, "train", 2, 2, 1, 1, None)
+    assert not np.array_equal(np.stack([w[3] for w in want]), before[0])
+    for reader in (rd, DatasetReader(root, "train", n_in=2, n_out=2, cache_dir=cache)):
+        caplog.clear()
+        with caplog.at_level(logging.WARNING, logger="pipelines.dataset_reader"):
+            got = _windows(reader)
+        assert np.array_equal(got[0], np.stack([w[3] for w in want]))
+        if reader is rd:  # the first reader to see the rewritten shard rebuilds its cache
+            assert "train-00000-of-00002" in caplog.text and "stale" in caplog.text
+        else:
+            assert not caplog.records
+    assert len(list(cache.iterdir())) == 2  # rebuilt in place, the old folder gone
+
+
+@pytest.mark.parametrize("damage", ["truncated", "same-size-corrupt", "manifest-missing"])
+def test_damaged_cache_is_detected_and_rebuilt_with_a_warning(tmp_path, caplog, damage):
+    import logging
+
+    from pipelines.dataset_reader import DatasetReader
+
+    root = write_dataset(tmp_path / "ds", 64)
+    cache = tmp_path / "cache"
+    want = _windows(DatasetReader(root, "train", n_in=3, n_out=1))
+    rd = DatasetReader(root, "train", n_in=3, n_out=1, cache_dir=cache)
+    _assert_same(_windows(rd), want)  # cold: cache written
+    folder = next(cache.glob("train-00001-of-00002-*"))
+    blocks = folder / "blocks.npy"
+    good = blocks.read_bytes()
+    if damage == "truncated":
+        with open(blocks, "r+b") as f:
+            f.truncate(len(good) - 2 * (T + 2) - 1)
+        expect = "truncated"
+    elif damage == "same-size-corrupt":
+        blocks.write_bytes(good[:-6] + bytes(6))
+        expect = "sha256"
+    else:
+        (folder / "manifest.json").unlink()
+        expect = "no manifest.json"
+    # a new reader, and the reader that wrote the cache (which sees its files changed), both rebuild it
+    for reader in (DatasetReader(root, "train", n_in=3, n_out=1, cache_dir=cache), rd):
+        caplog.clear()
+        with caplog.at_level(logging.WARNING, logger="pipelines.dataset_reader"):
+            _assert_same(_windows(reader), want)
+        if reader is not rd:
+            assert expect in caplog.text and "train-00001-of-00002" in caplog.text, caplog.text
+            assert blocks.read_bytes() == good  # rebuilt, byte for byte
+            if damage == "truncated":  # damage it again for the first reader
+                with open(blocks, "r+b") as f:
+                    f.truncate(len(good) - 1)
+        else:
+            assert damage != "truncated" or "truncated" in caplog.text
+    assert blocks.read_bytes() == good
+    assert sorted(p.name for p in cache.iterdir() if p.name.startswith(".")) == []
+
+
+@pytest.mark.parametrize("prefetch", [0, 2])
+def test_unwritable_cache_dir_falls_back_to_decoding_with_one_warning(tmp_path, caplog, prefetch):
+    import logging
+
+    from pipelines.dataset_reader import DatasetReader
+
+    root = write_dataset(tmp_path / "ds", 64)
+    want = _windows(DatasetReader(root, "train", n_in=2, n_out=3))
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a folder")  # (tests run as root here, so permissions would not stop a write)
+    rd = DatasetReader(root, "train", n_in=2, n_out=3, prefetch=prefetch, cache_dir=blocker / "cache")
+    with caplog.at_level(logging.WARNING, logger="pipelines.dataset_reader"):
+        _assert_same(_windows(rd), want)
+        _assert_same(_windows(rd), want)
+    warnings = [r for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warnings) == 1 and "cache off" in warnings[0].getMessage()
+    assert str(blocker / "cache") in warnings[0].getMessage()
+
+
+def test_abandoned_cold_pass_leaves_no_partial_cache(tmp_path):
+    from pipelines.dataset_reader import DatasetReader
+
+    root = write_dataset(tmp_path / "ds", 64)
+    want = _windows(DatasetReader(root, "train", n_in=2, n_out=2))
+    for prefetch in (0, 2):
+        cache = tmp_path / f"cache-{prefetch}"
+        rd = DatasetReader(root, "train", n_in=2, n_out=2, prefetch=prefetch, batch_tokens=2 * T, cache_dir=cache)
+        it = rd.batches(3)
+        next(it)
+        it.close()
+        left = sorted(p.name for p in cache.iterdir())
+        assert not [n for n in left if n.startswith(".")], left  # no temporary folder stays
+        if prefetch == 0:  # stopped inside the first shard: nothing committed
+            assert left == []
+        # whatever was committed is complete and valid: the next passes equal the uncached reader
+        _assert_same(_windows(rd), want)
+        _assert_same(_windows(DatasetReader(root, "train", n_in=2, n_out=2, cache_dir=cache)), want)
+        assert len(list(cache.iterdir())) == 2
