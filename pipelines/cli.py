@@ -394,6 +394,22 @@ def train_gpt(ctx: typer.Context):
     raise typer.Exit(code=gpt_main(list(ctx.args)) or 0)
 
 
+@app.command("eval-gpt", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+def eval_gpt(ctx: typer.Context):
+    """Evaluate a GPT checkpoint on a dataset split (test by default); options: python -m models.gpt_eval --help.
+
+    Trajectory macro F1 / DTW against the most-frequent template and constant-velocity /
+    yaw-rate extrapolation, next-frame PSNR against copying the last frame, CE, frames/s.
+
+    Example: d3nav eval-gpt --ckpt work/gpt-synth/finetune/best.pt --data work/dataset
+    Example: d3nav eval-gpt --ckpt CKPT --data DIR --tokenizer tok.pt --figure fig4.png --out metrics.json
+    """
+    _setup_logging(False)
+    from models.gpt_eval import main as eval_main
+
+    raise typer.Exit(code=eval_main(list(ctx.args)) or 0)
+
+
 @app.command()
 def sources():
     """List the recording sources and their spec syntax."""

@@ -15,10 +15,32 @@ Figures, each against a baseline measured in the same run:
   FLOP/s (a 1024 x 1024 torch matmul timed in the same run).
 
 Quick mode (CI) trains a few dozen steps, so its CE is far from the target.
-The synthetic-dataset figures (trajectory macro F1, DTW against the most-frequent and
-constant-velocity baselines, next-frame PSNR) need the dataset and the tokenizer's
-decoder, which do not exist yet; their functions are in ``models/gpt_train.py`` and
-tested on small inputs.
+
+Group ``gpt_synth`` (``make bench BENCH=gpt_synth``): the synthetic dataset's test split
+(``work/dataset``, made by ``make dataset``; skipped when absent), through
+:func:`models.gpt_eval.evaluate_dataset`, every baseline measured in the same run:
+
+- ``gpt.traj_f1``: trajectory-token macro F1 of the greedy prediction; baseline = the
+  most frequent training template; target: above it (ratio > 1).
+- ``gpt.traj_f1_mostfreq_baseline``: that baseline's F1, against the F1 of the constant-
+  velocity extrapolation's nearest template.
+- ``gpt.traj_dtw``: mean DTW (metres, summed along the alignment) of the decoded predicted
+  template vs the true ``traj_future``; baseline = most frequent template; target: below it.
+- ``gpt.traj_dtw_mostfreq_baseline``: that baseline's DTW, against constant velocity.
+- ``gpt.traj_dtw_cv_baseline``: constant-velocity extrapolation of ``traj_past``, against
+  the model (ratio > 1: the model is better); the note has the yaw-rate variant, the
+  past-token count table, the mean path, the quantization floor and the turning /
+  stopping subsets.
+- ``gpt.next_frame_psnr``: PSNR (dB) of the decoded greedy next frame (0.5 s ahead) vs the
+  decoded ground-truth tokens; baseline = copying the last input frame (no target in the
+  issue; the paper's Table 3 has the model above it).
+- ``gpt.copy_last_frame_psnr``: that baseline, against copying the first input frame (1.5 s old).
+
+The model: ``work/gpt-synth/finetune/best.pt`` when it exists, has the dataset's
+vocabulary and is newer than the dataset (``d3nav train-gpt`` with
+:func:`models.gpt_eval.synthetic_recipe`, see there); otherwise the bench trains that
+recipe itself (<= 30 min). The note says which. Quick mode trains a ``tiny`` model for a
+few steps and scores 12 windows: a smoke run, not a result.
 """
 
 from __future__ import annotations
@@ -27,6 +49,7 @@ import dataclasses
 import logging
 import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -37,6 +60,10 @@ from models.gpt_train import CommaVQRecipe, load_model, run_commavq
 from pipelines.schema import Vocab
 from tests.bench.harness import Figure, register
 from tests.conftest import SHARED_DATA
+
+REPO = Path(__file__).resolve().parents[2]
+SYNTH_DATA = REPO / "work" / "dataset"
+SYNTH_RUN = REPO / "work" / "gpt-synth"
 
 log = logging.getLogger(__name__)
 
@@ -138,4 +165,112 @@ def bench_gpt(quick: bool) -> list[Figure]:
                        note=f"{tps:.0f} training tokens/s x {fpt / 1e6:.2f} MFLOP/token = {tps * fpt / 1e9:.1f} GFLOP/s "
                             f"vs a 1024x1024 matmul's {peak / 1e9:.0f} GFLOP/s (batch 16 x {batch.shape[1] - 1} "
                             f"tokens, fp32, 2 threads)"))
+    return figs
+
+
+def _reusable_checkpoint(ckpt: Path, data: Path) -> str | None:
+    """Why ``ckpt`` cannot be reused for ``data`` (None = it can): it must exist, be a
+    fine-tuned model with the dataset's vocabulary and be newer than the dataset."""
+    from models.gpt import GPTConfig, WorldModelError
+    from models.gpt_data import check_vocab, read_info
+    from models.gpt_train import load_checkpoint
+
+    if not ckpt.is_file():
+        return f"{ckpt} does not exist"
+    info = read_info(data)
+    try:
+        cfg = GPTConfig.from_dict(load_checkpoint(ckpt)["model_config"])
+        check_vocab(info.vocab, info.tokens_per_frame, cfg, str(data), str(ckpt))
+    except WorldModelError as e:
+        return str(e)
+    if not cfg.traj_slots:
+        return f"{ckpt} is a pre-training checkpoint"
+    if ckpt.stat().st_mtime < (data / "meta" / "info.json").stat().st_mtime:
+        return f"{ckpt} is older than {data}/meta/info.json (trained on another build)"
+    return None
+
+
+@register("gpt_synth")
+def bench_gpt_synth(quick: bool) -> list[Figure]:
+    from models.gpt_eval import evaluate_dataset, synthetic_recipe
+    from models.gpt_train import train_gpt
+
+    if not (SYNTH_DATA / "meta" / "info.json").is_file():
+        log.warning("gpt_synth benchmark skipped: %s is absent (make dataset)", SYNTH_DATA)
+        return []
+    torch.set_num_threads(2)
+    recipe = synthetic_recipe(quick)
+    ckpt = SYNTH_RUN / "finetune" / "best.pt"
+    why = "quick mode" if quick else _reusable_checkpoint(ckpt, SYNTH_DATA)
+    with tempfile.TemporaryDirectory(prefix="bench_gpt_synth_") as tmp:
+        if why is None:
+            source = f"reused {ckpt.relative_to(REPO)} (dataset vocabulary, newer than the dataset)"
+            train_s = None
+        else:
+            log.info("gpt_synth: training the recipe (%s)", why)
+            t0 = time.perf_counter()
+            summary = train_gpt(SYNTH_DATA, tmp, recipe)
+            train_s = time.perf_counter() - t0
+            ckpt = Path(tmp) / "finetune" / "best.pt"
+            if not ckpt.is_file():
+                raise RuntimeError(f"gpt_synth training wrote no fine-tuned checkpoint: status {summary.get('status')}")
+            source = (f"trained in this run ({why}): {summary['pretrain']['step']} + {summary['finetune']['step']} "
+                      f"steps, {train_s:.0f} s")
+        res = evaluate_dataset(ckpt, SYNTH_DATA, None, "test", recipe.n_in, recipe.n_out, recipe.stride_s,
+                               max_windows=12 if quick else None, speed_repeats=1 if quick else 3, threads=2)
+    tr, sub, nf, sp = res["traj"], res["subsets"], res["next_frame"], res["speed"]
+    mc = res["model_config"]
+    head = (f"test split ({', '.join(res['recordings'])}; {res['windows']} windows of {recipe.n_in}+{recipe.n_out} "
+            f"frames {recipe.stride_s} s apart), model '{recipe.size}' ({mc['n_layer']} layers x {mc['n_embd']}), "
+            f"{source}{'; QUICK mode: a smoke run' if quick else ''}")
+
+    def dtw_line(name: str) -> str:
+        s = sub[name]
+        return (f"{name} (n={s['n']}): model {s['model']:.1f}, mostfreq {s['mostfreq']:.1f}, cv {s['cv']:.1f}, "
+                f"ctrv {s['ctrv']:.1f}, past-table {s['past_table']:.1f}, mean path {s['mean_path']:.1f} m"
+                if s["n"] else f"{name}: none")
+
+    subsets_note = (f"DTW on subsets ({sub['definition']}): " + "; ".join(dtw_line(k) for k in
+                    ("turning", "stopping", "turning_or_stopping")))
+    others = (f"other baselines: constant turn rate {tr['ctrv']['dtw_m']:.1f} m, past-token table "
+              f"{tr['past_table']['dtw_m']:.1f} m (F1 {tr['past_table']['f1']:.3f}), training mean path "
+              f"{tr['mean_path']['dtw_m']:.1f} m, ground-truth template (quantization floor) "
+              f"{tr['oracle_template']['dtw_m']:.1f} m; ADE / FDE model {tr['model']['ade_m']:.2f} / "
+              f"{tr['model']['fde_m']:.2f} m, mostfreq {tr['mostfreq']['ade_m']:.2f} / {tr['mostfreq']['fde_m']:.2f} m")
+    speed = (f"{sp['traj_per_s_batch1']:.1f} trajectory predictions/s at batch 1 ({sp['traj_per_s_batched']:.0f}/s "
+             f"batched)" + (f", {sp['frames_per_s_batch1']:.2f} next frames/s at batch 1 "
+                            f"({sp['frames_per_s_batched']:.1f}/s batched)" if "frames_per_s_batch1" in sp else "")
+             + f" (batch 1 on {sp['threads_batch1']} torch thread(s), batched on {sp['threads_batched']})")
+    figs = [
+        Figure("gpt.traj_f1", tr["model"]["f1"], "macro F1", baseline=tr["mostfreq"]["f1"],
+               baseline_name="most frequent template", target=1.0, target_op=">", target_on="ratio",
+               note=f"{head}; accuracy {tr['model']['accuracy']:.3f} vs {tr['mostfreq']['accuracy']:.3f}; "
+                    f"greedy template after one KV-cached pass over the input frames; {speed}"),
+        Figure("gpt.traj_f1_mostfreq_baseline", tr["mostfreq"]["f1"], "macro F1",
+               baseline=tr["cv"]["f1_nearest_template"], baseline_name="constant velocity's nearest template",
+               note=f"template {tr['mostfreq']['template']}, the most frequent future template of the training windows"),
+        Figure("gpt.traj_dtw", tr["model"]["dtw_m"], "m", baseline=tr["mostfreq"]["dtw_m"],
+               baseline_name="most frequent template", target=1.0, target_op="<", target_on="ratio",
+               note=f"{head}; decoded template vs the row's traj_future (8 waypoints, 4 s); {others}"),
+        Figure("gpt.traj_dtw_mostfreq_baseline", tr["mostfreq"]["dtw_m"], "m", baseline=tr["cv"]["dtw_m"],
+               baseline_name="constant velocity"),
+        Figure("gpt.traj_dtw_cv_baseline", tr["cv"]["dtw_m"], "m", baseline=tr["model"]["dtw_m"],
+               baseline_name="model",
+               note=f"last step of the row's traj_past (the causal odometry's past path) repeated; {subsets_note}"),
+    ]
+    if nf.get("skipped") is None:
+        m, c = nf["model"], nf["copy_last"]
+        figs.append(Figure("gpt.next_frame_psnr", m["psnr_db"], "dB", baseline=c["psnr_db"],
+                           baseline_name="copy last input frame",
+                           note=f"{nf['sampling']} first output frame ({nf['horizon_s']:.1f} s after the last input "
+                                f"frame) decoded by the dataset's tokenizer vs its decoded ground-truth tokens (RMSE "
+                                f"{m['rmse']:.4f} vs {c['rmse']:.4f}; token accuracy {m['token_accuracy']:.3f} vs "
+                                f"{c['token_accuracy']:.3f}); {speed}"))
+        cf = nf.get("copy_first")
+        figs.append(Figure("gpt.copy_last_frame_psnr", c["psnr_db"], "dB",
+                           baseline=cf["psnr_db"] if cf else None,
+                           baseline_name=f"copy first input frame ({cf['age_s']:.1f} s old)" if cf else None,
+                           note="decoded last input frame vs the decoded ground-truth tokens of the next frame"))
+    else:
+        log.warning("gpt_synth: next-frame figures skipped: %s", nf["skipped"])
     return figs
