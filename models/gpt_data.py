@@ -341,30 +341,35 @@ class ShardWindows(torch.utils.data.IterableDataset):
         cuts = np.flatnonzero(np.diff(frames) != 1) + 1
         return [(int(frames[a]), int(b - a)) for a, b in zip(np.r_[0, cuts], np.r_[cuts, len(frames)], strict=True)]
 
-    def __iter__(self) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    def window_rows(self, rid: str, frames: np.ndarray) -> Iterator[np.ndarray]:
+        """Row indices (into ``frames``: the recording's ``frame_index``, sorted) of every window
+        whose frames are all present, in order; (F_in + F_out,) int each. A window that
+        ``meta/windows.parquet`` lists but the shards lack is a :class:`DatasetError`."""
         f_total = self.n_in + self.n_out
         span = (f_total - 1) * self.step
+        where = {int(f): i for i, f in enumerate(frames)}
+        for start, n in self._runs_of(rid, frames):
+            for s in range(start, start + n - span, self.window_stride):
+                idx = [where.get(s + k * self.step) for k in range(f_total)]
+                if any(i is None for i in idx):
+                    if self.runs is not None:
+                        raise DatasetError(f"meta/windows.parquet lists frames {start}..{start + n - 1} of "
+                                           f"recording {rid!r}, but the {self.split} shards lack frame "
+                                           f"{s + idx.index(None) * self.step}")
+                    continue
+                yield np.asarray(idx)
+
+    def __iter__(self) -> Iterator[tuple[np.ndarray, np.ndarray]]:
         skipped = 0
         for rid, cols in self._recordings():
-            fi = cols["frame_index"]
-            where = {int(f): i for i, f in enumerate(fi)}
-            for start, n in self._runs_of(rid, fi):
-                for s in range(start, start + n - span, self.window_stride):
-                    idx = [where.get(s + k * self.step) for k in range(f_total)]
-                    if any(i is None for i in idx):
-                        if self.runs is not None:
-                            raise DatasetError(f"meta/windows.parquet lists frames {start}..{start + n - 1} of "
-                                               f"recording {rid!r}, but the {self.split} shards lack frame "
-                                               f"{s + idx.index(None) * self.step}")
-                        skipped += 1
-                        continue
-                    item = self._window(rid, cols, np.asarray(idx))
-                    if item is None:
-                        skipped += 1
-                        continue
-                    yield item
+            for idx in self.window_rows(rid, cols["frame_index"]):
+                item = self._window(rid, cols, idx)
+                if item is None:
+                    skipped += 1
+                    continue
+                yield item
         if skipped:
-            log.debug("%s: skipped %d windows with invalid trajectory tokens or gaps", self.split, skipped)
+            log.debug("%s: skipped %d windows with invalid trajectory tokens", self.split, skipped)
 
     def _window(self, rid: str, cols: dict[str, np.ndarray], idx: np.ndarray):
         img = cols["image_tokens"][idx]

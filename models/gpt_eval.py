@@ -197,47 +197,31 @@ def load_windows(data_dir: str | Path, split: str = "test", n_in: int = 3, n_out
         "traj_future_valid": np.asarray(table.column("traj_future_valid").to_numpy(zero_copy_only=False), bool),
     }
 
-    f_total, span = n_in + n_out, (n_in + n_out - 1) * sw.step
     out: dict[str, list] = {k: [] for k in ("tokens", "components", "image_tokens", "past_tokens", "future_token",
                                             "future_path", "past_path", "recording", "frame")}
     order = list(dict.fromkeys(rid.tolist()))  # recordings in shard order, as ShardWindows streams them
     for r in order:
         rows = np.flatnonzero(rid == r)
         rows = rows[np.argsort(cols["frame_index"][rows], kind="stable")]
-        fi = cols["frame_index"][rows]
-        where = {int(f): int(i) for f, i in zip(fi, rows, strict=True)}
-        if sw.runs is not None:
-            runs = sw.runs.get(r, [])
-        else:
-            cuts = np.flatnonzero(np.diff(fi) != 1) + 1
-            runs = [(int(fi[a]), int(b - a)) for a, b in zip(np.r_[0, cuts], np.r_[cuts, len(fi)], strict=True)]
-        for start, n in runs:
-            for s in range(start, start + n - span, window_stride):
-                idx = [where.get(s + k * sw.step) for k in range(f_total)]
-                if any(i is None for i in idx):
-                    if sw.runs is not None:
-                        raise DatasetError(f"meta/windows.parquet lists frames {start}..{start + n - 1} of recording "
-                                           f"{r!r}, but the {split} shards lack frame "
-                                           f"{s + idx.index(None) * sw.step}")
-                    continue
-                idx = np.asarray(idx)
-                past, last = cols["traj_past_token"][idx], idx[n_in - 1]
-                fut = int(cols["traj_future_token"][last])
-                if past.min() < 0 or fut < 0 or not cols["traj_future_valid"][last]:
-                    if sw.runs is not None:
-                        raise DatasetError(f"meta/windows.parquet lists frame {s} of recording {r!r} as valid, but a "
-                                           f"trajectory of the window is invalid")
-                    continue
-                img = cols["image_tokens"][idx]
-                if img.min() < 0 or img.max() >= vocab.image_vocab:
-                    raise DatasetError(f"recording {r!r}: image tokens in [{img.min()}, {img.max()}] outside "
-                                       f"[0, V_img={vocab.image_vocab})")
-                seq, comp = full_sequence(vocab, img, past, fut, n_in, None)
-                for k, v in (("tokens", seq), ("components", comp), ("image_tokens", img), ("past_tokens", past),
-                             ("future_token", fut), ("future_path", cols["traj_future"][last]),
-                             ("past_path", cols["traj_past"][last]), ("recording", r),
-                             ("frame", int(cols["frame_index"][last]))):
-                    out[k].append(v)
+        for loc in sw.window_rows(r, cols["frame_index"][rows]):
+            idx = rows[loc]
+            past, last = cols["traj_past_token"][idx], idx[n_in - 1]
+            fut = int(cols["traj_future_token"][last])
+            if past.min() < 0 or fut < 0 or not cols["traj_future_valid"][last]:
+                if sw.runs is not None:
+                    raise DatasetError(f"meta/windows.parquet lists frame {int(cols['frame_index'][idx[0]])} of "
+                                       f"recording {r!r} as valid, but a trajectory of the window is invalid")
+                continue
+            img = cols["image_tokens"][idx]
+            if img.min() < 0 or img.max() >= vocab.image_vocab:
+                raise DatasetError(f"recording {r!r}: image tokens in [{img.min()}, {img.max()}] outside "
+                                   f"[0, V_img={vocab.image_vocab})")
+            seq, comp = full_sequence(vocab, img, past, fut, n_in, None)
+            for k, v in (("tokens", seq), ("components", comp), ("image_tokens", img), ("past_tokens", past),
+                         ("future_token", fut), ("future_path", cols["traj_future"][last]),
+                         ("past_path", cols["traj_past"][last]), ("recording", r),
+                         ("frame", int(cols["frame_index"][last]))):
+                out[k].append(v)
     if not out["tokens"]:
         raise DatasetError(f"{sw.info.root}: the {split} split has no window of {n_in}+{n_out} frames "
                            f"{stride_s} s apart with valid trajectories")

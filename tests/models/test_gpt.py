@@ -67,14 +67,6 @@ REPO = Path(__file__).resolve().parents[2]
 V_IMG, K, T, GRID = 16, 4, 8, (2, 4)  # a small vocabulary and a 2 x 4 token grid
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny models on a shared 2-core machine: one intra-op thread is several times faster."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
 
 def tiny_cfg(**kw) -> GPTConfig:
     base = dict(image_vocab=V_IMG, traj_vocab=K, tokens_per_frame=T, grid_h=GRID[0], grid_w=GRID[1], block_size=128,

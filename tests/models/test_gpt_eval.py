@@ -40,13 +40,6 @@ from pipelines.schema import Vocab
 N_WP, DT = 8, 0.5  # waypoints, seconds between them (H = 4 s)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
 
 # ---------------------------------------------------------------- a small dataset with paths
 
