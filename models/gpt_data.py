@@ -238,7 +238,9 @@ def check_vocab(data_vocab: Vocab, tokens_per_frame: int, model_cfg, data_name: 
 
 
 class ShardWindows(torch.utils.data.IterableDataset):
-    """Windows of one split of a dataset folder, streamed row group by row group.
+    """Windows of one split of a dataset folder, streamed one recording at a time through the
+    dataset's reader (:class:`pipelines.dataset_reader.DatasetReader`; ``cache_dir`` = its
+    decoded-token cache, which ``train_gpt`` keeps in ``<out>/token_cache``).
 
     Iterating yields ``(tokens (L,), components (L,))`` in shard order (recordings in
     the order the shards hold them, windows by start frame). ``layout='full'`` pads to
@@ -246,8 +248,10 @@ class ShardWindows(torch.utils.data.IterableDataset):
     """
 
     def __init__(self, data_dir: str | Path, split: str, n_in: int, n_out: int, stride_s: float,
-                 layout: str = "full", block_size: int | None = None, window_stride: int = 1):
+                 layout: str = "full", block_size: int | None = None, window_stride: int = 1,
+                 cache_dir: str | Path | None = None):
         self.info = read_info(data_dir)
+        self.cache_dir = cache_dir  # the reader's decoded-token cache (None: decode the shards on every pass)
         check_window_shape(n_in, n_out)
         self.split, self.n_in, self.n_out, self.layout = split, n_in, n_out, layout
         self.step = frame_step(stride_s, self.info.fps)
@@ -299,41 +303,25 @@ class ShardWindows(torch.utils.data.IterableDataset):
         return runs
 
     def _recordings(self) -> Iterator[tuple[str, dict[str, np.ndarray]]]:
-        """One recording at a time: (id, {column: array sorted by frame_index})."""
-        import pyarrow.parquet as pq
+        """One recording at a time: (id, {column: array sorted by frame_index}), decoded by the
+        dataset's reader (:class:`pipelines.dataset_reader.DatasetReader`, with its
+        decoded-token cache when ``cache_dir`` is set)."""
+        from pipelines.dataset_reader import DatasetReader
+        from pipelines.errors import DatasetError as ReaderError
 
-        cur, parts = None, []
-
-        def flush():
-            cols = {c: np.concatenate([p[c] for p in parts]) for c in parts[0]}
-            order = np.argsort(cols["frame_index"], kind="stable")
-            return cur, {c: a[order] for c, a in cols.items()}
-
-        for path in self.files:
-            pf = pq.ParquetFile(path)
-            for g in range(pf.num_row_groups):
-                tab = pf.read_row_group(g, columns=list(SHARD_COLUMNS))
-                rid = np.asarray(tab.column("recording_id").to_pylist(), dtype=object)
-                cols = {
-                    "frame_index": tab.column("frame_index").to_numpy().astype(np.int64),
-                    "image_tokens": np.asarray(tab.column("image_tokens").combine_chunks().flatten()
-                                               .to_numpy(), dtype=np.int64).reshape(len(rid), -1),
-                    "traj_past_token": tab.column("traj_past_token").to_numpy().astype(np.int64),
-                    "traj_future_token": tab.column("traj_future_token").to_numpy().astype(np.int64),
-                }
+        reader = DatasetReader(self.info.root, self.split, n_in=1, n_out=0, prefetch=0, cache_dir=self.cache_dir)
+        try:
+            for rid, cols in reader.recordings():
                 if cols["image_tokens"].shape[1] != self.info.tokens_per_frame:
-                    raise ShardSchemaError(f"{path}: image_tokens has {cols['image_tokens'].shape[1]} tokens per "
-                                           f"frame, meta/info.json says T={self.info.tokens_per_frame}")
-                # split the row group where the recording changes
-                cuts = np.flatnonzero(rid[1:] != rid[:-1]) + 1
-                for a, b in zip(np.r_[0, cuts], np.r_[cuts, len(rid)], strict=True):
-                    if rid[a] != cur and parts:
-                        yield flush()
-                        parts = []
-                    cur = rid[a]
-                    parts.append({c: v[a:b] for c, v in cols.items()})
-        if parts:
-            yield flush()
+                    raise ShardSchemaError(f"{self.info.root / 'data'}: recording {rid!r} has "
+                                           f"{cols['image_tokens'].shape[1]} tokens per frame, meta/info.json says "
+                                           f"T={self.info.tokens_per_frame}")
+                yield rid, {"frame_index": np.asarray(cols["frame_index"], np.int64),
+                            "image_tokens": cols["image_tokens"],
+                            "traj_past_token": np.asarray(cols["past"], np.int64),
+                            "traj_future_token": np.asarray(cols["future"], np.int64)}
+        except ReaderError as e:
+            raise DatasetError(str(e)) from e
 
     def _runs_of(self, rid: str, frames: np.ndarray) -> list[tuple[int, int]]:
         if self.runs is not None:

@@ -493,7 +493,7 @@ def train_gpt(data_dir: str | Path, out_dir: str | Path, cfg: GPTTrainConfig | N
     def windows(split: str, layout: str):
         try:
             return ShardWindows(data_dir, split, cfg.n_in, cfg.n_out, cfg.stride_s, layout,
-                                block_size=need if layout == "full" else None)
+                                block_size=need if layout == "full" else None, cache_dir=out_dir / "token_cache")
         except WorldModelError as e:
             if split == cfg.val_split and "no shards named" in str(e):
                 log.warning("%s: no %s split, training without held-out evaluation", data_dir, split)

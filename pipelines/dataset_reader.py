@@ -310,7 +310,15 @@ class DatasetReader:
         self._folders: dict[Path, Path] = {}  # shard -> its cache folder
         self._opened: OrderedDict[Path, tuple] = OrderedDict()  # shard -> (key, cache file signatures, piece)
         self.files = self._shard_files()
-        self.runs = self._read_runs()
+        self._runs: dict[str, list[tuple[int, int]]] | None = None
+
+    @property
+    def runs(self) -> dict[str, list[tuple[int, int]]]:
+        """Valid runs of the split from ``meta/windows.parquet`` (read when first needed:
+        :meth:`recordings` works without the file)."""
+        if self._runs is None:
+            self._runs = self._read_runs()
+        return self._runs
 
     # ------------------------------------------------------------ files
     def _shard_files(self) -> list[Path]:
