@@ -5,11 +5,12 @@ fps by the ingest rule), :meth:`DrivingAgent.step`:
 
 1. **Causal odometry** (:class:`CausalOdometry`): KLT tracks on the source frame →
    :class:`autolabel.vo.MonoVO`'s *causal* pose (what is known at this frame, never the
-   smoothed labels) → metric scale, causally (the median of the last
-   ``2 * scale_half_window`` ratios of wheel-speed distance to VO step when the
-   recording has wheel speed, else of camera height to the road-plane height of the VO
-   map) → the body pose, integrated from the scaled relative VO motions in the
-   gravity-aligned frame of the first body pose. Its ``traj_past`` (DESIGN.md: 8
+   smoothed labels) → the body pose, integrated from the relative VO motions in the
+   gravity-aligned frame of the first body pose, each step metric: with wheel speed its
+   length is the mean wheel speed over the step times its duration (VO gives the
+   direction and the rotation); without, the VO step times a causal scale, the median of
+   the last ``2 * scale_half_window`` ratios of camera height to the road-plane height of
+   the VO map. Its ``traj_past`` (DESIGN.md: 8
    waypoints at t − 4 s … t − 0.5 s in the ego frame) is quantised with the dataset's
    templates (mirrored, one codebook) into the past-trajectory token the world model was
    trained with.
@@ -122,6 +123,7 @@ class CausalOdometry:
         self.last_causal: np.ndarray | None = None
         self.last_valid_k: int | None = None  # last frame with a metric pose
         self.last_vo_k: int | None = None  # last frame with a valid VO pose
+        self.last_wheel_speed: float | None = None  # m/s at the previous frame (when the scale is from it)
 
     def _scale(self, vo_step: float, dt: float, flag_ok: bool, wheel_speed: float | None) -> tuple[float, str]:
         cfg = self.cfg
@@ -162,11 +164,19 @@ class CausalOdometry:
         metric = ok and math.isfinite(scale)
         if metric and self.last_valid_k == self.k - 1:  # chain from the previous valid frame
             r = rel.copy()
-            r[:3, 3] *= scale
+            v_prev = self.last_wheel_speed
+            if src == "speed" and v_prev is not None and step > 1e-9:
+                # wheel speed measures the step length directly; VO gives its direction
+                r[:3, 3] *= 0.5 * (wheel_speed + v_prev) * (t - prev_t) / step
+            elif src == "speed" and flag == STATIONARY:
+                r[:3, 3] = 0.0
+            else:
+                r[:3, 3] *= scale
             pose = pose @ (self.B @ r @ self.B_inv)
         elif metric and self.last_valid_k is not None:  # after a gap: the VO map changed, restart the chain here
             log.debug("odometry gap before frame %d: chain restarted", self.k)
         self.last_causal = C.copy()
+        self.last_wheel_speed = wheel_speed if src == "speed" else None
         if ok:
             self.last_vo_k = self.k
         if metric:
