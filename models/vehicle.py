@@ -443,6 +443,7 @@ def reference_from_waypoints(
     dt: float = 0.02,
     stop_decel_mps2: float = 2.0,
     min_move_m: float = 0.2,
+    min_curve_m: float = 1.5,
 ) -> ReferencePath:
     """Dense reference implied by timed waypoints (e.g. DESIGN.md's 8 at t+0.5 … t+4 s).
 
@@ -465,6 +466,10 @@ def reference_from_waypoints(
         dt: time spacing of the dense speed profile, s.
         stop_decel_mps2: deceleration of the extension past the last waypoint, m/s².
         min_move_m: smallest move that adds a point to the geometry, m.
+        min_curve_m: a path shorter than this (chord length, m) is taken as straight, from
+            the start to its last point: the curvature of a spline through points a few
+            centimetres apart (a car creeping or standing) is noise, and following it would
+            wind the steering up while the car cannot move.
 
     Raises:
         ValueError: on empty, mis-shaped or non-finite input, or times not increasing.
@@ -490,6 +495,8 @@ def reference_from_waypoints(
     for i in range(1, len(pts)):
         if math.hypot(*(pts[i] - pts[keep[-1]])) >= min_move_m:
             keep.append(i)
+    if len(keep) > 2 and sk[keep[-1]] < min_curve_m:
+        keep = [0, keep[-1]]
     gp, gs = pts[keep], sk[keep]
     if len(gp) >= 2:
         gs = gs - gs[0]

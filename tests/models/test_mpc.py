@@ -126,6 +126,23 @@ def test_short_path_is_extended_by_holding_heading_and_braking():
 # --------------------------------------------------------------------------- closed loop
 
 
+def test_creeping_path_does_not_wind_up_the_steering():
+    """A standing car given a path of a few centimetres (a 'stay' template): the spline's curvature
+    is noise, so the path is taken as straight and the wheel stays near centre (it reached
+    ~410 deg before)."""
+    creep = np.array([[0.096, -0.004], [0.108, -0.007], [0.113, -0.004], [0.117, 0.002], [0.123, 0.008],
+                      [0.140, 0.004], [0.234, 0.004], [0.535, 0.010]])
+    ref = reference_from_waypoints(creep, 0.5 * np.arange(1, 9))
+    assert np.abs(ref.kappa[ref.s <= ref.end_s]).max() < 1e-9
+    mpc = MPC()
+    for _ in range(40):
+        cmd = mpc.step(np.array([0.0, 0.0, 0.0, 0.0]), ref, 0.0)
+    assert cmd.ok and abs(cmd.steering_wheel_deg) < 5.0
+    # a real curve of a few metres keeps its curvature
+    arc = reference_from_waypoints(np.c_[np.sin(np.linspace(0.1, 0.8, 8)) * 5, (1 - np.cos(np.linspace(0.1, 0.8, 8))) * 5],
+                                   0.5 * np.arange(1, 9))
+    assert np.abs(arc.kappa[arc.s <= arc.end_s]).max() > 0.15
+
 @pytest.mark.parametrize("speed", [5.0, 10.0, 15.0])
 def test_closed_loop_tracks_and_beats_pure_pursuit(speed):
     ref = fixed_speed_path(speed)
