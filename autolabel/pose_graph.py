@@ -9,7 +9,9 @@ Factors (each switchable in :class:`PoseGraphConfig`; a missing stream drops its
 factors and the graph keeps what is left):
 
 - **VO**: between consecutive valid frames, the VO relative pose moved to the body
-  frame, its translation multiplied by the metric scale of that frame;
+  frame, its translation multiplied by the metric scale of that frame; with an IMU, a
+  step whose rotation disagrees with the gyro is an outlier (rotation left to the gyro,
+  translation loosened, counted as ``vo_gyro_outliers``);
 - **scale** of the monocular VO: from wheel speed (distance per frame) when present,
   else from the camera height over the road plane fitted to the VO map
   (:mod:`autolabel.scale`), else from GPS displacement; robustly smoothed over time;
@@ -22,6 +24,9 @@ factors and the graph keeps what is left):
 - **speed**: relative translation (v dt forward, ~0 sideways and up: the vehicle does
   not slide);
 - **upright**: without an IMU, a weak road-plane prior on roll/pitch;
+- **bridge**: a frame step nothing measures gets a weak constant-velocity prior (wheel
+  speed, else the nearest usable VO steps: the last one before, and in the batch solve
+  also the first one after);
 - **extra**: relative body poses from other sources (KISS-ICP on point clouds from
   VO-independent depth), with their own noise.
 
@@ -70,6 +75,12 @@ class PoseGraphConfig:
     # instead, and when the scale comes from the camera height alone.
     vo_forward_sigma_rel_aided: float = 0.5
     vo_forward_sigma_rel_height: float = 0.1
+    # With an IMU: a VO step whose rotation differs from the gyro's by more than this
+    # (deg per frame step; 0 = off) is an outlier (a moving object or a corrupted map
+    # turns it): its rotation is left to the gyro and its translation sigmas grow by
+    # ``vo_outlier_sigma_factor`` (a wrong rotation also bends the translation). Counted.
+    vo_gyro_gate_deg: float = 0.5
+    vo_outlier_sigma_factor: float = 5.0
     # GPS: 1-sigma horizontal (m) when the stream has no accuracy; vertical multiplier;
     # Huber kernel width (in sigmas: the influence of a bad fix stays bounded without
     # letting a drifting VO explain GPS away); fixes further than gate_m + 25 m/s * dt
@@ -338,6 +349,8 @@ class _Builder:
                 self.extra_by_frame.setdefault(max(k, k2), []).append((k, k2, T, sig))
         self.informed = np.zeros(n, bool)
         self.informed[0] = True
+        self._gyro_cache: dict[int, np.ndarray | None] = {}
+        self._vo_steps: np.ndarray | None = None  # frames k whose VO step k-1 → k is usable
 
     def X(self, k):
         return self.g.symbol("x", k)
@@ -400,13 +413,19 @@ class _Builder:
                 fwd_rel = cfg.vo_forward_sigma_rel_aided if aided else cfg.vo_forward_sigma_rel_height
                 tf = max(cfg.vo_trans_sigma_min_m, fwd_rel * step)
                 rs = np.radians(cfg.vo_rot_sigma_deg)
+                dR = self._gyro(k)
+                if dR is not None and cfg.vo_gyro_gate_deg > 0:
+                    ang = np.degrees(np.arccos(np.clip((np.trace(dR.T @ rel[:3, :3]) - 1) / 2, -1, 1)))
+                    if ang > cfg.vo_gyro_gate_deg:
+                        rs, ts, tf = 1e2, ts * cfg.vo_outlier_sigma_factor, tf * cfg.vo_outlier_sigma_factor
+                        self.counts["vo_gyro_outliers"] = self.counts.get("vo_gyro_outliers", 0) + 1
                 # body x is the direction of travel: loose along it, tight across it
                 fs.append(g.BetweenFactorPose3(self.X(k - 1), self.X(k), g.Pose3(rel),
                                                g.noiseModel.Diagonal.Sigmas(np.array([rs, rs, rs, tf, ts, ts]))))
                 motion = True
                 self.counts["vo_factors"] = self.counts.get("vo_factors", 0) + 1
             if self.imu is not None:
-                dR, nsamp = integrate_gyro(self.imu, int(inp.t_ns[k - 1]), int(inp.t_ns[k]))
+                dR = self._gyro(k)
                 if dR is not None:
                     rs = cfg.gyro_noise * np.sqrt(max(dt, 1e-3)) + cfg.gyro_bias_sigma * dt
                     T = np.eye(4)
@@ -465,6 +484,14 @@ class _Builder:
             self.informed[k] = True
         return fs
 
+    def _gyro(self, k: int) -> np.ndarray | None:
+        """Gyro rotation body(k-1) → body(k) (3x3), None without IMU samples (cached)."""
+        if self.imu is None:
+            return None
+        if k not in self._gyro_cache:
+            self._gyro_cache[k] = integrate_gyro(self.imu, int(self.inp.t_ns[k - 1]), int(self.inp.t_ns[k]))[0]
+        return self._gyro_cache[k]
+
     def _gravity_tilt(self, k: int) -> np.ndarray:
         """Roll/pitch rotation from the mean accelerometer around frame k (identity if moving hard)."""
         t = self.imu.t_ns
@@ -484,11 +511,32 @@ class _Builder:
         return Ry @ Rx
 
     def _last_motion(self, k: int) -> np.ndarray:
+        """Best guess of the body motion k-1 → k (4x4) when no sensor measures it.
+
+        Wheel speed when known (straight ahead); else constant velocity from the
+        nearest usable VO steps: the last one before k (causal), averaged with the first
+        one after k in the batch solve; else no motion.
+        """
         v = self.v[k - 1] if self.v is not None and np.isfinite(self.v[k - 1]) else None
         T = np.eye(4)
         if v is not None:
             T[0, 3] = v * (int(self.inp.t_ns[k]) - int(self.inp.t_ns[k - 1])) / 1e9
-        return T
+            return T
+        if not self.has_vo:
+            return T
+        if self._vo_steps is None:
+            self._vo_steps = np.flatnonzero([self.relative_vo(j) is not None for j in range(1, self.n)]) + 1
+        steps = self._vo_steps
+        i = np.searchsorted(steps, k)
+        near = [int(steps[i - 1])] if i > 0 else []
+        if not self.causal and i < len(steps):
+            near.append(int(steps[i]))
+        if not near:
+            return T
+        import gtsam
+
+        xi = np.mean([gtsam.Pose3.Logmap(gtsam.Pose3(self.relative_vo(j))) for j in near], axis=0)
+        return gtsam.Pose3.Expmap(xi).matrix()
 
     def initial(self, k: int, prev: np.ndarray | None) -> np.ndarray:
         """Initial guess of frame k from frame k-1's estimate and the best relative motion."""

@@ -134,3 +134,47 @@ def test_tiny_recordings(n):
                           vo_valid=inp.vo_valid[:n], camera_height_m=1.5, camera_pitch_rad=0.03)
     res = solve(sub)
     assert res.camera.shape == (n, 4, 4)
+
+
+def _over_rotate(vo: np.ndarray, frames: range, deg_per_step: float) -> np.ndarray:
+    """VO poses whose steps in ``frames`` turn an extra ``deg_per_step`` about the camera's vertical axis."""
+    from autolabel.geometry import inv
+
+    rel = [inv(vo[k - 1]) @ vo[k] for k in range(1, len(vo))]
+    a = np.radians(deg_per_step)
+    extra = np.eye(4)
+    extra[:3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
+    out = vo.copy()
+    for k in range(1, len(vo)):
+        step = rel[k - 1] @ extra if k in frames else rel[k - 1]
+        out[k] = out[k - 1] @ step
+    return out
+
+
+def test_vo_rotation_outliers_give_way_to_the_gyro():
+    # a moving object turns the VO: 25 steps over-rotate by 2 deg each (50 deg in all)
+    inp, cam = make_inputs()
+    bad_vo = _over_rotate(inp.vo_poses, range(80, 105), 2.0)
+    bad = dataclasses.replace(inp, vo_poses=bad_vo, vo_causal=bad_vo)
+    res = solve(bad)
+    assert 25 <= res.counts["vo_gyro_outliers"] <= 30
+    assert pct(res, cam) < 1.0
+    trusting = solve(bad, PoseGraphConfig(vo_gyro_gate_deg=0.0))
+    assert "vo_gyro_outliers" not in trusting.counts
+    assert pct(trusting, cam) > 2 * pct(res, cam)
+    # consistent VO is not gated
+    assert solve(inp).counts.get("vo_gyro_outliers", 0) == 0
+
+
+def test_vo_gap_is_bridged_at_the_vo_velocity():
+    # mono: 12 frames without VO in the middle; the bridge keeps the neighbouring VO motion
+    inp, cam = make_inputs()
+    valid = np.ones(len(inp.t_ns), bool)
+    valid[100:112] = False
+    res = solve(dataclasses.replace(inp, vo_valid=valid), PoseGraphConfig(use_gps=False, use_imu=False, use_speed=False))
+    assert res.counts["bridged_frames"] == 13
+    for body in (res.body, res.body_causal):
+        gap = np.linalg.norm(body[112, :3, 3] - body[99, :3, 3])
+        true = np.linalg.norm(cam[112, :3, 3] - cam[99, :3, 3])
+        assert abs(gap - true) < 0.1 * true
+    assert pct(res, cam) < 1.5
