@@ -703,6 +703,12 @@ class Shards(Stage):
         src = Path(stage_dir) / DATASET_FOLDER
         if Path(dest).is_dir() and _dataset_id(Path(dest)) == _dataset_id(src):
             return Path(dest)
+        old = _dataset_id(Path(dest)) if Path(dest).is_dir() else None
+        if not overwrite and old and (Path(stage_dir).parent / old / DATASET_FOLDER / "meta" / "info.json").is_file():
+            # an earlier build of this workdir: it stays in the cache, so replacing the copy loses nothing
+            log.info("%s: replacing the dataset of an earlier build of this workdir (still in the cache: %s)",
+                     dest, Path(stage_dir).parent / old / DATASET_FOLDER)
+            overwrite = True
         return export_dataset(src, dest, overwrite=overwrite)
 
     # ------------------------------------------------------------ reading one recording

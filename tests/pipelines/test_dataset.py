@@ -746,3 +746,27 @@ def test_real_stages_end_to_end(tmp_path):
     info = json.loads((ds / "meta/info.json").read_text())
     assert info["splits"]["train"]["rows"] == 100 and info["splits"]["validation"]["rows"] == 100
     assert info["splits"]["train"]["windows"] >= 1
+
+
+def test_rebuild_replaces_its_own_earlier_dataset_but_not_a_foreign_one(tmp_path):
+    """`make dataset` again after a change: the output held this workdir's earlier dataset (still in
+    the cache), so it is replaced; a dataset the cache does not hold is refused."""
+    from pipelines.stages.dataset import Shards
+
+    def fake(folder: Path, key: str) -> Path:
+        (folder / key / "dataset" / "meta").mkdir(parents=True)
+        (folder / key / "dataset" / "meta" / "info.json").write_text(json.dumps({"dataset_id": key}))
+        (folder / key / "dataset" / "README.md").write_text(key)
+        return folder / key
+
+    cache = tmp_path / "cache" / "shards"
+    old, new = fake(cache, "aaa"), fake(cache, "bbb")
+    dest = tmp_path / "dataset"
+    Shards().export(old, dest, overwrite=False)
+    Shards().export(new, dest, overwrite=False)
+    assert (dest / "README.md").read_text() == "bbb"
+    foreign = fake(tmp_path / "elsewhere", "ccc")
+    shutil.rmtree(new)  # not in this cache any more: refusing protects it
+    with pytest.raises(DatasetError, match="holds another dataset"):
+        Shards().export(foreign, dest, overwrite=False)
+    assert (dest / "README.md").read_text() == "bbb"
