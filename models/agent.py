@@ -75,6 +75,7 @@ class AgentConfig:
     max_gap_s: float = 0.35  # largest step between valid odometry frames inside a past path (as the dataset)
     speed_window_s: float = 0.5  # odometry speed: displacement over this span
     use_wheel_speed: bool = True  # wheel speed (when the recording has it) for scale and current speed
+    gyro_gate_deg: float = 0.5  # with an IMU: a VO step turning more than this away from the gyro takes the gyro's rotation (0 = off)
     threads: int = 1  # torch threads (one stream of batch-1 calls: 1 thread; 2 on a shared 2-core CPU measured 80x slower)
     seed: int = 0  # sampling and RANSAC seed
 
@@ -124,6 +125,7 @@ class CausalOdometry:
         self.last_valid_k: int | None = None  # last frame with a metric pose
         self.last_vo_k: int | None = None  # last frame with a valid VO pose
         self.last_wheel_speed: float | None = None  # m/s at the previous frame (when the scale is from it)
+        self.gyro_overrides = 0  # VO rotations replaced by the gyro's
 
     def _scale(self, vo_step: float, dt: float, flag_ok: bool, wheel_speed: float | None) -> tuple[float, str]:
         cfg = self.cfg
@@ -141,8 +143,14 @@ class CausalOdometry:
             return float("nan"), "none"
         return float(np.median(self.ratios[-2 * cfg.scale_half_window:])), src
 
-    def step(self, frame: np.ndarray, t_ns: int, wheel_speed: float | None = None) -> OdometryState:
-        """Process one source frame (H, W, 3) RGB uint8 at ``t_ns``; returns its causal state."""
+    def step(self, frame: np.ndarray, t_ns: int, wheel_speed: float | None = None,
+             gyro_rotation: np.ndarray | None = None) -> OdometryState:
+        """Process one source frame (H, W, 3) RGB uint8 at ``t_ns``; returns its causal state.
+
+        ``wheel_speed``: m/s at this frame (causal sample), None without a speed stream;
+        ``gyro_rotation``: 3x3 body rotation since the previous frame integrated from the
+        gyro (None without an IMU). A VO step whose rotation differs from it by more than
+        ``AgentConfig.gyro_gate_deg`` takes the gyro's rotation (as the pose graph does)."""
         from autolabel.geometry import inv
         from autolabel.vo import FLAG_NAMES, STATIONARY, VALID_FLAGS
 
@@ -172,7 +180,13 @@ class CausalOdometry:
                 r[:3, 3] = 0.0
             else:
                 r[:3, 3] *= scale
-            pose = pose @ (self.B @ r @ self.B_inv)
+            body_rel = self.B @ r @ self.B_inv
+            if gyro_rotation is not None and self.cfg.gyro_gate_deg > 0:
+                c = (np.trace(gyro_rotation.T @ body_rel[:3, :3]) - 1.0) / 2.0
+                if math.degrees(math.acos(min(1.0, max(-1.0, c)))) > self.cfg.gyro_gate_deg:
+                    body_rel[:3, :3] = gyro_rotation
+                    self.gyro_overrides += 1
+            pose = pose @ body_rel
         elif metric and self.last_valid_k is not None:  # after a gap: the VO map changed, restart the chain here
             log.debug("odometry gap before frame %d: chain restarted", self.k)
         self.last_causal = C.copy()
@@ -291,8 +305,10 @@ class DrivingAgent:
         n = self.quantizer.waypoints
         return self.horizon_s / n * np.arange(1, n + 1)
 
-    def step(self, frame: np.ndarray, t_ns: int, wheel_speed: float | None = None) -> AgentStep:
-        """One source frame (H, W, 3) RGB uint8 at ``t_ns`` ns → :class:`AgentStep`."""
+    def step(self, frame: np.ndarray, t_ns: int, wheel_speed: float | None = None,
+             gyro_rotation: np.ndarray | None = None) -> AgentStep:
+        """One source frame (H, W, 3) RGB uint8 at ``t_ns`` ns → :class:`AgentStep`
+        (``wheel_speed`` m/s and ``gyro_rotation`` 3x3 since the last frame: see :class:`CausalOdometry`)."""
         import torch
 
         from autolabel.frames import apply_crop
@@ -303,7 +319,7 @@ class DrivingAgent:
 
         tm: dict[str, float] = dict.fromkeys(PARTS, 0.0)
         t0 = time.perf_counter()
-        odo = self.odometry.step(frame, t_ns, wheel_speed)
+        odo = self.odometry.step(frame, t_ns, wheel_speed, gyro_rotation)
         past = self.odometry.past_path()
         past_tok = int(self.quantizer.encode_past(past[None])[0]) if past is not None else -1
         t1 = time.perf_counter()
@@ -502,6 +518,13 @@ def drive(recording, gpt, tokenizer, quantizer, fps: float, horizon_s: float, ou
                          f"{agent.min_frames} ({horizon_s:g} s of past trajectory + {cfg.n_in} frames "
                          f"{cfg.stride_s:g} s apart) before its first prediction")
     speed = recording.speed() if cfg.use_wheel_speed else None
+    imu = recording.imu() if cfg.gyro_gate_deg > 0 else None
+    if imu is not None and len(imu):
+        from autolabel.pose_graph import clean_imu
+
+        imu = clean_imu(imu, {})
+    else:
+        imu = None
     T_bc = body_from_camera(height, pitch or 0.0)
     n_wp = quantizer.waypoints
     fields = CSV_FIELDS + [f"path_{a}{i}" for i in range(1, n_wp + 1) for a in "xy"] + [f"t_{p}_ms" for p in PARTS]
@@ -523,7 +546,12 @@ def drive(recording, gpt, tokenizer, quantizer, fps: float, horizon_s: float, ou
         tr = time.perf_counter()
         for k, (_i, img) in enumerate(recording.frames([int(i) for i in src_idx])):
             t_read += time.perf_counter() - tr
-            st = agent.step(img, int(grid_t[k]), _speed_before(speed, int(grid_t[k])))
+            gyro = None
+            if imu is not None and k:
+                from autolabel.pose_graph import integrate_gyro
+
+                gyro = integrate_gyro(imu, int(grid_t[k - 1]), int(grid_t[k]))[0]
+            st = agent.step(img, int(grid_t[k]), _speed_before(speed, int(grid_t[k])), gyro)
             crops.append(st.crop)
             for p in PARTS:
                 totals[p] += st.timings_ms[p]
@@ -585,6 +613,7 @@ def drive(recording, gpt, tokenizer, quantizer, fps: float, horizon_s: float, ou
         "agent_fps_predicting": 1e3 * n_pred / pred_ms if pred_ms > 0 else None,
         "part_ms_total": totals, "part_share": {p: totals[p] / total_ms if total_ms else 0.0 for p in PARTS},
         "read_s": t_read, "draw_s": t_draw, "camera_height_m": height, "camera_pitch_rad": pitch,
+        "gyro_overrides": agent.odometry.gyro_overrides,
         "config": asdict(cfg), "outputs": sorted(p.name for p in out.iterdir()),
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
