@@ -686,11 +686,12 @@ def synthetic_recipe(quick: bool = False):
     a file: ``python -m models.gpt_train --data work/dataset --out work/gpt-synth --config
     recipe.json`` with these fields.
 
-    Measured (2026-12-12, 2-core machine shared with other jobs, ``nice -n 10``, the build
-    whose past paths come from the pose graph's causal windows): 7 min 14 s wall in all
-    (pre-training 150 steps in 192 s, held-out best 4.915 at step 100; fine-tuning 150 steps
-    in 233 s, held-out best 4.681 at step 100). Test-split figures: ``tests/bench/RESULTS.md``
-    (group ``gpt_synth``).
+    Measured (2026-12-12, 2-core machine shared with other jobs, ``nice -n 5``, the default
+    build at commit "Export: a rebuild replaces..."): 10 min 16 s wall in all (pre-training
+    150 steps in 416 s with the test suite running beside it, held-out best 4.882 at step
+    100; fine-tuning 150 steps in 191 s, held-out best 4.579 at step 150; an earlier build gave
+    7 min 14 s on a quieter machine). Test-split figures: ``tests/bench/RESULTS.md`` (group
+    ``gpt_synth``).
     """
     from models.gpt_train import GPTTrainConfig, TrainConfig
 

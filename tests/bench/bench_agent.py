@@ -128,5 +128,5 @@ def bench_agent(quick: bool) -> list[Figure]:
     figs.append(Figure("agent.past_path_ade_m", float(np.mean(err)), "m", baseline=base,
                        baseline_name="dataset traj_past (pose-graph causal estimate), same frames" if base else None,
                        note=f"{len(err)} frames with a past path; {horizon:g} s, {q.waypoints} waypoints; "
-                            f"agent: causal VO + wheel-speed scale, no GPS"))
+                            f"agent: causal VO, wheel-speed step lengths, gyro check on VO rotations; no GPS"))
     return figs
