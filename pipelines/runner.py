@@ -303,11 +303,29 @@ def plan(pipeline: Pipeline, config: Config, registry: Registry | None = None,
     return out
 
 
+def _export_dest(config: Config, base_dir: Path) -> Path:
+    dest = Path(config.build.output) if config.build.output else Path(config.build.workdir) / "dataset"
+    return dest if dest.is_absolute() else (base_dir / dest).resolve()
+
+
+def _check_export(stages, planner, config: Config, base_dir: Path, overwrite: bool) -> None:
+    """Before anything runs: refuse a build whose export would be refused at its end."""
+    if overwrite:
+        return
+    dest = _export_dest(config, base_dir)
+    for stage in stages:
+        fn = getattr(stage, "export_conflict", None)
+        if fn is None or stage.scope != "global":
+            continue
+        why = fn(dest, planner.tasks(stage)[0].key)
+        if why:
+            raise PipelineError(f"{why}: pass --overwrite (make dataset ARGS=--overwrite) to replace it, or set "
+                                f"build.output to another folder; nothing was run")
+
+
 def _export(stages, report, cache: Cache, config: Config, base_dir: Path, overwrite: bool) -> Path | None:
     """Global stages with an ``export`` method place their result at ``build.output``."""
-    dest = Path(config.build.output) if config.build.output else Path(config.build.workdir) / "dataset"
-    if not dest.is_absolute():
-        dest = (base_dir / dest).resolve()
+    dest = _export_dest(config, base_dir)
     out = None
     for stage in stages:
         fn = getattr(stage, "export", None)
@@ -341,6 +359,7 @@ def build(pipeline: Pipeline, config: Config, *, base_dir: Path | None = None,
         registry = build_registry(config, base_dir)
         planner = Planner(pipeline, config, registry, base_dir)
         stages, forced = select_stages(pipeline, only, from_, force)
+        _check_export(stages, planner, config, base_dir, overwrite)
         if executor == "ray":
             from pipelines.ray_executor import RayPool
 

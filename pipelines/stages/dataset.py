@@ -703,13 +703,26 @@ class Shards(Stage):
         src = Path(stage_dir) / DATASET_FOLDER
         if Path(dest).is_dir() and _dataset_id(Path(dest)) == _dataset_id(src):
             return Path(dest)
-        old = _dataset_id(Path(dest)) if Path(dest).is_dir() else None
-        if not overwrite and old and (Path(stage_dir).parent / old / DATASET_FOLDER / "meta" / "info.json").is_file():
-            # an earlier build of this workdir: it stays in the cache, so replacing the copy loses nothing
-            log.info("%s: replacing the dataset of an earlier build of this workdir (still in the cache: %s)",
-                     dest, Path(stage_dir).parent / old / DATASET_FOLDER)
-            overwrite = True
         return export_dataset(src, dest, overwrite=overwrite)
+
+    def export_conflict(self, dest: Path, key: str) -> str | None:
+        """Why exporting this build's dataset (``dataset_id`` = the task ``key``) to ``dest``
+        would be refused without ``--overwrite``; None when it would not. The runner asks
+        before running anything, so a build is not refused at its end."""
+        dest = Path(dest)
+        if not dest.exists():
+            return None
+        if not dest.is_dir():
+            return f"build.output {dest} exists and is not a folder"
+        if not any(dest.iterdir()):
+            return None
+        if not (dest / "meta" / "info.json").is_file():
+            return f"build.output {dest} is not empty and holds no d3nav dataset"
+        theirs = _dataset_id(dest)
+        if theirs == key:
+            return None
+        return (f"build.output {dest} holds the dataset of another build (dataset_id {theirs}; this build's "
+                f"will be {key})")
 
     # ------------------------------------------------------------ reading one recording
     def _recording_rows(self, ctx, rid: str, t_info: dict, q) -> dict:

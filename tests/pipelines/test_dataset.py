@@ -748,25 +748,23 @@ def test_real_stages_end_to_end(tmp_path):
     assert info["splits"]["train"]["windows"] >= 1
 
 
-def test_rebuild_replaces_its_own_earlier_dataset_but_not_a_foreign_one(tmp_path):
-    """`make dataset` again after a change: the output held this workdir's earlier dataset (still in
-    the cache), so it is replaced; a dataset the cache does not hold is refused."""
-    from pipelines.stages.dataset import Shards
 
-    def fake(folder: Path, key: str) -> Path:
-        (folder / key / "dataset" / "meta").mkdir(parents=True)
-        (folder / key / "dataset" / "meta" / "info.json").write_text(json.dumps({"dataset_id": key}))
-        (folder / key / "dataset" / "README.md").write_text(key)
-        return folder / key
+def test_build_into_another_builds_dataset_is_refused_before_anything_runs(tmp_path):
+    """A changed config building into the same build.output fails at once (not after the whole
+    build) and leaves the existing dataset as it was; --overwrite replaces it."""
+    from pipelines.errors import PipelineError
+    from pipelines.runner import build
 
-    cache = tmp_path / "cache" / "shards"
-    old, new = fake(cache, "aaa"), fake(cache, "bbb")
-    dest = tmp_path / "dataset"
-    Shards().export(old, dest, overwrite=False)
-    Shards().export(new, dest, overwrite=False)
-    assert (dest / "README.md").read_text() == "bbb"
-    foreign = fake(tmp_path / "elsewhere", "ccc")
-    shutil.rmtree(new)  # not in this cache any more: refusing protects it
-    with pytest.raises(DatasetError, match="holds another dataset"):
-        Shards().export(foreign, dest, overwrite=False)
-    assert (dest / "README.md").read_text() == "bbb"
+    p = dataset_pipeline(False)
+    dest = tmp_path / "out"
+    _, first = run_build(tmp_path / "w", [f"build.output={dest}"])
+    before = tree(dest)
+    cfg = dataset_config(tmp_path / "w", [f"build.output={dest}", "shards.window_frames=20"], p)
+    shards_before = sorted(p_.name for p_ in (tmp_path / "w" / "cache" / "shards").iterdir())
+    with pytest.raises(PipelineError, match="holds the dataset of another build.*nothing was run"):
+        build(p, cfg)
+    assert tree(dest) == before
+    assert sorted(p_.name for p_ in (tmp_path / "w" / "cache" / "shards").iterdir()) == shards_before
+    report = build(p, cfg, overwrite=True)
+    assert report.ok and tree(dest) == tree(report.output_dir("shards") / "dataset")
+    assert build(p, cfg).ok  # the same build again: no conflict
