@@ -21,6 +21,7 @@
 from __future__ import annotations
 
 import json
+import logging
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,6 +30,9 @@ from autolabel.geometry import write_kitti_poses
 from autolabel.pose_graph import PoseGraphConfig, PoseGraphInputs, solve
 from autolabel.scale import road_height
 from pipelines.engine import Stage, StageResult
+from pipelines.sources.base import CameraModel
+
+log = logging.getLogger(__name__)
 
 
 def load_streams(folder):
@@ -53,8 +57,20 @@ def load_streams(folder):
 
 
 def final_road_heights(poses: np.ndarray, lm_ids: np.ndarray, lm_xyz: np.ndarray, tracks: dict,
-                       pitch: float, seed: int) -> np.ndarray:
-    """Camera height over the road per frame from the final VO map (map units)."""
+                       pitch: float, seed: int, K: np.ndarray | None = None, dist=None,
+                       max_reproj_px: float = 4.0, iterations: int = 300) -> np.ndarray:
+    """Camera height over the road per frame from the final VO map (map units), (N,); NaN where unknown.
+
+    ``poses`` (N, 4, 4) final VO camera-to-world; ``lm_ids`` (M,) / ``lm_xyz`` (M, 3) the map;
+    ``tracks``: one row per (track, frame), sorted by frame: ``track_id``, ``frame`` and, for
+    the reprojection gate, ``u`` / ``v`` (pixels of the tracked point). With ``K`` (3x3, the
+    tracks' pixels; ``dist`` OpenCV distortion or None) and the pixels, a landmark counts for
+    frame k only where it reprojects within ``max_reproj_px`` of its track there (the VO's own
+    rule for a landmark that no longer fits): a track that slid along the road, or a landmark
+    the final bundle adjustment left where an early triangulation put it, would otherwise
+    form a false plane below the road. Without them every landmark counts.
+    ``iterations``: RANSAC samples per frame (offline: more than the VO's causal fit).
+    """
     from autolabel.geometry import inv
 
     rng = np.random.default_rng(seed)
@@ -64,6 +80,18 @@ def final_road_heights(poses: np.ndarray, lm_ids: np.ndarray, lm_xyz: np.ndarray
     bounds = np.searchsorted(f, np.arange(n + 1))
     order = np.argsort(lm_ids)
     sid = lm_ids[order]
+    gate = K is not None and "u" in tracks and "v" in tracks
+    if gate:
+        K = np.asarray(K, np.float64)
+        uv_all = np.stack([np.asarray(tracks["u"], np.float64), np.asarray(tracks["v"], np.float64)], 1)
+        if dist is not None and np.any(np.asarray(dist)) and len(uv_all):
+            import cv2
+
+            uv_all = cv2.undistortPoints(uv_all.reshape(-1, 1, 2), K, np.asarray(dist, np.float64),
+                                         P=K).reshape(-1, 2)
+    else:
+        log.info("final road heights: no pixels or intrinsics, landmarks are not checked against their tracks")
+    rejected = 0
     for k in range(n):
         ids = np.asarray(tracks["track_id"][bounds[k]:bounds[k + 1]])
         pos = np.searchsorted(sid, ids)
@@ -73,7 +101,19 @@ def final_road_heights(poses: np.ndarray, lm_ids: np.ndarray, lm_xyz: np.ndarray
         if len(X) < 15:
             continue
         Tcw = inv(poses[k])
-        out[k] = road_height(X @ Tcw[:3, :3].T + Tcw[:3, 3], pitch, rng)[0]
+        Xc = X @ Tcw[:3, :3].T + Tcw[:3, 3]
+        if gate:
+            z = Xc[:, 2]
+            proj = Xc[:, :2] / np.maximum(z, 1e-9)[:, None] * K[[0, 1], [0, 1]] + K[:2, 2]
+            ok = (z > 0) & (np.linalg.norm(proj - uv_all[bounds[k]:bounds[k + 1]][hit], axis=1) <= max_reproj_px)
+            rejected += int((~ok).sum())
+            Xc = Xc[ok]
+            if len(Xc) < 15:
+                continue
+        out[k] = road_height(Xc, pitch, rng, iterations=iterations)[0]
+    if gate:
+        log.debug("final road heights: %d landmark observations off their tracks by > %.1f px", rejected,
+                  max_reproj_px)
     return out
 
 
@@ -97,7 +137,9 @@ def nearest_gps(gps, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 class PoseGraph(Stage):
     name = "pose_graph"
-    version = "2"  # 2: causal windows (past paths from the estimate available at t)
+    # 2: causal windows (past paths from the estimate available at t);
+    # 3: final road heights only from landmarks that reproject onto their tracks
+    version = "3"
     inputs = ("vo", "tracks", "frames", "streams")
     outputs = ("pose_graph",)
     Config = PoseGraphConfig
@@ -118,11 +160,13 @@ class PoseGraph(Stage):
         cam = json.loads((ctx.input("frames") / "camera.json").read_text())
         height, pitch = cam.get("camera_height_m"), cam.get("camera_pitch_rad")
         lm = pq.read_table(ctx.input("vo") / "landmarks.parquet")
-        tr = pq.read_table(ctx.input("tracks") / "tracks.parquet", columns=["track_id", "frame"])
-        tracks = {"track_id": tr.column("track_id").to_numpy(), "frame": tr.column("frame").to_numpy()}
+        tr = pq.read_table(ctx.input("tracks") / "tracks.parquet", columns=["track_id", "frame", "u", "v"])
+        tracks = {c: tr.column(c).to_numpy() for c in ("track_id", "frame", "u", "v")}
+        track_cam = CameraModel.from_dict(json.loads((ctx.input("tracks") / "camera.json").read_text()))
         lm_xyz = np.stack([lm.column(c).to_numpy() for c in "xyz"], 1) if lm.num_rows else np.zeros((0, 3))
         heights = final_road_heights(P, lm.column("id").to_numpy(), lm_xyz, tracks,
-                                     0.0 if pitch is None else pitch, ctx.seed)
+                                     0.0 if pitch is None else pitch, ctx.seed,
+                                     K=track_cam.K, dist=np.asarray(track_cam.dist))
         gps, imu, speed = load_streams(ctx.input("streams"))
         inp = PoseGraphInputs(t_ns=t_ns, vo_poses=P, vo_causal=Pc, vo_valid=valid, road_height=heights,
                               road_height_causal=vo.column("road_height_causal").to_numpy(),

@@ -178,3 +178,47 @@ def test_vo_gap_is_bridged_at_the_vo_velocity():
         true = np.linalg.norm(cam[112, :3, 3] - cam[99, :3, 3])
         assert abs(gap - true) < 0.1 * true
     assert pct(res, cam) < 1.5
+
+
+def test_final_road_heights_skip_landmarks_off_their_tracks():
+    # a VO map (scale 0.4 map units per metre) whose road landmarks are right for 30 tracks;
+    # 45 other tracks see the road too, but their landmarks lie on a false plane 0.9 m
+    # lower (slid tracks / stale triangulations), so they project far from their pixels
+    from autolabel.geometry import inv
+    from pipelines.stages.pose_graph import final_road_heights
+
+    rng = np.random.default_rng(3)
+    s, h, pitch = 0.4, 1.5, 0.03
+    K = np.array([[256.0, 0, 255.5], [0, 256.0, 127.5], [0, 0, 1]])
+    T_bc = body_from_camera(h, pitch)
+    poses = np.stack([T_bc.copy() for _ in range(3)])
+    for k in range(3):
+        poses[k, 0, 3] = 2.0 * k  # driving forward (body x), metres
+    poses[:, :3, 3] *= s
+
+    def road(m, z=0.0):
+        return np.c_[rng.uniform(4, 20, m), rng.uniform(-3, 3, m), np.full(m, z)]
+
+    good, bad = road(30), road(45, z=-0.9)
+    lm_xyz = np.r_[good, bad] * s
+    lm_xyz[:30] += rng.normal(0, 0.003, (30, 3))
+    lm_ids = np.arange(75, dtype=np.int64)
+    seen_road = np.r_[good, road(45)]  # what the 75 tracks really look at (metres, body of frame 0)
+    cols = {"track_id": [], "frame": [], "u": [], "v": []}
+    for k in range(3):
+        Xc = (seen_road * s) @ inv(poses[k])[:3, :3].T + inv(poses[k])[:3, 3]
+        uv = Xc[:, :2] / Xc[:, 2:3] * 256.0 + [255.5, 127.5]
+        cols["track_id"].append(lm_ids)
+        cols["frame"].append(np.full(75, k))
+        cols["u"].append(uv[:, 0])
+        cols["v"].append(uv[:, 1])
+    tracks = {c: np.concatenate(v) for c, v in cols.items()}
+    gated = final_road_heights(poses, lm_ids, lm_xyz, tracks, pitch, seed=0, K=K)
+    assert np.all(np.abs(gated / s - h) < 0.05 * h)
+    # without pixels or intrinsics every landmark counts and the false plane wins
+    ungated = final_road_heights(poses, lm_ids, lm_xyz, {"track_id": tracks["track_id"], "frame": tracks["frame"]},
+                                 pitch, seed=0)
+    assert np.all(ungated / s > h + 0.6)
+    # too few landmarks on their tracks: no height
+    few = final_road_heights(poses, lm_ids[30:], lm_xyz[30:], tracks, pitch, seed=0, K=K)
+    assert np.isnan(few).all()

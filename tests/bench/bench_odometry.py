@@ -90,8 +90,10 @@ def _synthetic_runs(quick: bool):
         res = vo.finish()
         tid = np.concatenate([i for i, _ in seq])
         fr = np.concatenate([np.full(len(i), k) for k, (i, _) in enumerate(seq)])
+        uv = np.concatenate([p for _, p in seq])
         heights = final_road_heights(res.poses, res.landmark_ids, res.landmarks,
-                                     {"track_id": tid, "frame": fr}, rec.camera_pitch_rad, seed)
+                                     {"track_id": tid, "frame": fr, "u": uv[:, 0], "v": uv[:, 1]},
+                                     rec.camera_pitch_rad, seed, K=rec.camera.K)
         runs.append({"rec": rec, "seq": seq, "vo": res, "heights": heights,
                      "gt": to44(rec.ground_truth.poses())})
     return runs
