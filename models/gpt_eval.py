@@ -686,11 +686,10 @@ def synthetic_recipe(quick: bool = False):
     a file: ``python -m models.gpt_train --data work/dataset --out work/gpt-synth --config
     recipe.json`` with these fields.
 
-    Measured (2026-12-12, 2-core machine shared with other jobs, ``nice -n 5``, the default
-    build at commit "Export: a rebuild replaces..."): 10 min 16 s wall in all (pre-training
-    150 steps in 416 s with the test suite running beside it, held-out best 4.882 at step
-    100; fine-tuning 150 steps in 191 s, held-out best 4.579 at step 150; an earlier build gave
-    7 min 14 s on a quieter machine). Test-split figures: ``tests/bench/RESULTS.md`` (group
+    Measured (2026-12-12, 2-core machine, ``nice -n 5``, the default build of this commit's
+    stages): 5 min 35 s wall in all (pre-training 150 steps in 146 s, held-out best 4.882 at
+    step 100; fine-tuning 150 steps in 179 s, held-out best 4.579 at step 150; 10 min 16 s with
+    the test suite running beside it). Test-split figures: ``tests/bench/RESULTS.md`` (group
     ``gpt_synth``).
     """
     from models.gpt_train import GPTTrainConfig, TrainConfig
