@@ -63,6 +63,7 @@ from models.tokenizer_train import (
     VQVAEConfig,
     preset,
 )
+from pipelines.fsutil import sha256_file
 from pipelines.schema import FRAME_CHANNELS, FRAME_HEIGHT, FRAME_WIDTH
 
 __all__ = [
@@ -429,14 +430,6 @@ def reconstruction_loss(x: torch.Tensor, x_hat: torch.Tensor, weights: torch.Ten
 
 
 # ---------------------------------------------------------------- checkpoints
-
-
-def sha256_file(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def checkpoint_bytes(model: VQVAE, meta: dict | None = None) -> bytes:

@@ -60,6 +60,7 @@ from pipelines.card import (
 )
 from pipelines.errors import DatasetError
 from pipelines.fsutil import fsync_tree, replace_dir
+from pipelines.fsutil import sha256_file as _sha256_file
 
 log = logging.getLogger(__name__)
 
@@ -121,14 +122,6 @@ class PlannedFile:
 
     def row(self) -> dict:
         return {"path": self.path, "bytes": self.size, "sha256": self.sha256}
-
-
-def _sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def git_blob_id(data: bytes) -> str:

@@ -40,6 +40,7 @@ import numpy as np
 
 from autolabel.depth.base import FLAG_OK, METRIC, RELATIVE_INVERSE, DepthEstimator, Prediction, View
 from pipelines.errors import D3navError, MissingFileError
+from pipelines.fsutil import sha256_file as _sha256_file
 
 log = logging.getLogger(__name__)
 
@@ -52,14 +53,6 @@ DEFAULT_NORM = {"dpt": ((0.5, 0.5, 0.5), (0.5, 0.5, 0.5)),
 
 class DepthCheckpointError(D3navError):
     """A depth checkpoint folder is missing, has the wrong sha256 or the wrong architecture."""
-
-
-def _sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def weight_files(folder: Path) -> list[Path]:

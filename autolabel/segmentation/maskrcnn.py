@@ -35,7 +35,6 @@ matches the architecture stored in the file.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import logging
 import math
 import os
@@ -51,6 +50,7 @@ from torch import Tensor, nn
 from autolabel.segmentation.classmap import D3NAV_THING_CLASSES, ClassMap, coco_labels
 from autolabel.segmentation.pointrend import PointHead, PointHeadConfig, subdivide
 from pipelines.errors import CorruptFileError, D3navError, MissingFileError
+from pipelines.fsutil import sha256_file
 
 log = logging.getLogger(__name__)
 
@@ -514,18 +514,6 @@ class Segmenter(nn.Module):
 
 
 # ----------------------------------------------------------------------------- checkpoints
-
-
-def sha256_file(path: Path | str, chunk: int = 1 << 20) -> str:
-    """Hex sha256 of a file's bytes."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while True:
-            b = f.read(chunk)
-            if not b:
-                break
-            h.update(b)
-    return h.hexdigest()
 
 
 def sidecar(path: Path | str) -> Path:

@@ -63,7 +63,6 @@ atomically and refuses to replace another dataset unless ``overwrite=True``.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import os
@@ -76,7 +75,7 @@ import numpy as np
 
 from pipelines.engine import Stage, StageResult
 from pipelines.errors import ConfigError, DatasetError, PipelineError
-from pipelines.fsutil import fsync_tree, replace_dir
+from pipelines.fsutil import fsync_tree, replace_dir, sha256_file
 from pipelines.schema import (
     SPLITS,
     TRAJ_HORIZON_S,
@@ -130,14 +129,6 @@ def _json_default(o):
     if isinstance(o, Path):
         return str(o)
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
-
-
-def sha256_file(path: Path, block: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(block), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def _fixed_list(values: np.ndarray, typ):
