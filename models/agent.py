@@ -496,6 +496,7 @@ def drive(recording, gpt, tokenizer, quantizer, fps: float, horizon_s: float, ou
     import cv2
 
     from autolabel.frames import crop_plan
+    from autolabel.pose_graph import clean_imu, integrate_gyro
     from autolabel.scale import body_from_camera
     from pipelines.stages.ingest import resample_indices
 
@@ -520,8 +521,6 @@ def drive(recording, gpt, tokenizer, quantizer, fps: float, horizon_s: float, ou
     speed = recording.speed() if cfg.use_wheel_speed else None
     imu = recording.imu() if cfg.gyro_gate_deg > 0 else None
     if imu is not None and len(imu):
-        from autolabel.pose_graph import clean_imu
-
         imu = clean_imu(imu, {})
     else:
         imu = None
@@ -546,11 +545,7 @@ def drive(recording, gpt, tokenizer, quantizer, fps: float, horizon_s: float, ou
         tr = time.perf_counter()
         for k, (_i, img) in enumerate(recording.frames([int(i) for i in src_idx])):
             t_read += time.perf_counter() - tr
-            gyro = None
-            if imu is not None and k:
-                from autolabel.pose_graph import integrate_gyro
-
-                gyro = integrate_gyro(imu, int(grid_t[k - 1]), int(grid_t[k]))[0]
+            gyro = integrate_gyro(imu, int(grid_t[k - 1]), int(grid_t[k]))[0] if imu is not None and k else None
             st = agent.step(img, int(grid_t[k]), _speed_before(speed, int(grid_t[k])), gyro)
             crops.append(st.crop)
             for p in PARTS:
@@ -640,8 +635,8 @@ def load_models(gpt_ckpt: str | Path, data_dir: str | Path, tokenizer_ckpt: str 
 
     ``data_dir``: the dataset the GPT was trained on (its ``meta/info.json`` gives the
     vocabulary, fps, horizon and the tokenizer's sha256; its templates decode the
-    trajectory token). ``tokenizer_ckpt`` defaults to the tokenizer of the build that made
-    the dataset (``<data_dir>/../`` as a build workdir, :func:`pipelines.manifest.built_output`).
+    trajectory token). ``tokenizer_ckpt`` defaults to the checkpoint in the dataset's build
+    cache whose sha256 the dataset names (:func:`models.gpt_eval.default_tokenizer`).
     """
     from models.gpt_data import check_vocab, read_info
     from models.gpt_train import load_model
@@ -657,12 +652,12 @@ def load_models(gpt_ckpt: str | Path, data_dir: str | Path, tokenizer_ckpt: str 
                 f"checkpoint {gpt_ckpt}")
     want = (info.info.get("tokenizer") or {}).get("sha256")
     if tokenizer_ckpt is None:
-        from pipelines.manifest import built_output
+        from models.gpt_eval import default_tokenizer
 
-        try:
-            tokenizer_ckpt = built_output(Path(data_dir).resolve().parent, "tokenizer") / "checkpoint.pt"
-        except FileNotFoundError as e:
-            raise AgentError(f"no --tokenizer given and none found next to {data_dir}: {e}") from e
+        tokenizer_ckpt = default_tokenizer(data_dir)
+        if tokenizer_ckpt is None:
+            raise AgentError(f"no --tokenizer given and no checkpoint with {data_dir}'s tokenizer sha256 {want} "
+                             f"in its build's cache")
     tokenizer, _ = load_checkpoint(tokenizer_ckpt, want)
     quantizer = TrajectoryQuantizer.from_dataset(data_dir)
     horizon = float(info.info.get("horizon_s", 4.0))
