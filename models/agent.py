@@ -38,6 +38,7 @@ drawing the video are timed separately and not counted in the agent's rate.
 
 from __future__ import annotations
 
+import bisect
 import csv
 import json
 import logging
@@ -224,12 +225,14 @@ class CausalOdometry:
 
         if not self.t or not self.valid[-1]:
             return None
-        t = np.asarray(self.t)
+        # only the frames the horizon can reach (one before it for the interpolation): O(window) per frame
+        a = max(0, bisect.bisect_left(self.t, self.t[-1] - self.horizon_s - 1e-6) - 1)
+        t = np.asarray(self.t[a:])
         step = self.horizon_s / self.n_waypoints
         offs = -self.horizon_s + step * np.arange(self.n_waypoints)
-        if not span_ok(t, np.asarray(self.valid), t[-1] + offs.min(), t[-1], self.cfg.max_gap_s):
+        if not span_ok(t, np.asarray(self.valid[a:]), t[-1] + offs.min(), t[-1], self.cfg.max_gap_s):
             return None
-        return ego_path(np.asarray(self.P), t, self.poses[-1], t[-1] + offs).reshape(-1)
+        return ego_path(np.asarray(self.P[a:]), t, self.poses[-1], t[-1] + offs).reshape(-1)
 
 
 @dataclass
