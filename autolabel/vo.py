@@ -89,6 +89,34 @@ class VOConfig:
     # A frame whose tracks disagree with its pose (Sampson error > 2 px) beyond this
     # fraction is flagged DYNAMIC.
     dynamic_fraction: float = 0.3
+    # Ground-plane scale: with the camera pitch known, the camera's height over the road is
+    # constant, so the map's scale drift shows as a changing road height. At each keyframe
+    # the window (poses and landmarks) is rescaled towards the height measured at the start
+    # (median of the first ``road_scale_init`` keyframe heights) by ``road_scale_gain`` of the
+    # log-ratio of it to the median of the last ``road_scale_history`` heights, when that
+    # ratio is off by more than ``road_scale_deadband``.
+    road_scale: bool = True
+    road_scale_init: int = 3
+    road_scale_history: int = 5
+    road_scale_gain: float = 0.5
+    road_scale_deadband: float = 0.01
+    # With the scale held by the road, the final bundle adjustment keeps each keyframe-to-
+    # keyframe distance of the windowed estimate within this relative sigma (soft range
+    # factors): reprojections alone leave the scale free to drift back.
+    final_range_sigma: float = 0.02
+    # road-height landmarks must reproject within this many pixels of their track
+    road_reproj_px: float = 4.0
+    # Moving objects: a new landmark must also reproject within ``max_reproj_px`` in every
+    # other window keyframe that saw its track (a point on an independently moving object
+    # is triangulated consistently from two views, rarely from three); a landmark that is
+    # off its track by more than ``strike_px`` in ``strikes`` tracked frames in a row is
+    # removed, and its track is never triangulated again.
+    multiview_check: bool = True
+    strike_px: float = 3.0
+    strikes: int = 2
+    # Also a keyframe when fewer than this many landmarks remain tracked (open terrain in a
+    # sharp turn: the median parallax stays small while the map runs out of view).
+    kf_min_landmarks: int = 150
 
 
 @dataclass
@@ -141,6 +169,11 @@ class MonoVO:
         self.pitch = pitch_rad
         self.road_heights: list[float] = []
         self._rng = np.random.default_rng(0)
+        self._kf_height: tuple[int, float] | None = None  # (keyframe, road height measured after its BA)
+        self._height_ref: float | None = None  # road height the map's scale is held to (map units)
+        self._height_hist: list[float] = []  # recent keyframe road heights, in the current map scale
+        self._strikes: dict[int, int] = {}  # landmark -> frames in a row off its track
+        self._banned: set[int] = set()  # tracks whose landmark proved inconsistent (moving objects)
 
     # ------------------------------------------------------------------ helpers
     def _undistort(self, pts: np.ndarray) -> np.ndarray:
@@ -171,15 +204,52 @@ class MonoVO:
         return float(np.median(np.linalg.norm(a - b, axis=1))) / self.px_scale, len(a)
 
     def _road_height(self, k: int, pose: np.ndarray) -> float:
+        """Camera height over the road plane of the map's landmarks tracked in frame k (map units; NaN if unknown).
+
+        Only landmarks that reproject within ``road_reproj_px`` of their track count: a
+        stray landmark below the road would otherwise make a false plane.
+        """
         from autolabel.scale import road_height
 
-        ids, _ = self.obs[k]
-        X = np.array([self.landmarks[int(i)] for i in ids if int(i) in self.landmarks], np.float64).reshape(-1, 3)
-        if len(X) < 15:
+        ids, pts = self.obs[k]
+        have = np.array([int(i) in self.landmarks for i in ids], bool)
+        if have.sum() < 15:
+            return float("nan")
+        X = np.array([self.landmarks[int(i)] for i in ids[have]], np.float64)
+        uv, z = self._project(pose, X)
+        ok = (z > 0) & (np.linalg.norm(uv - pts[have], axis=1) <= self.cfg.road_reproj_px)
+        if ok.sum() < 15:
             return float("nan")
         Tcw = inv(pose)
-        Xc = X @ Tcw[:3, :3].T + Tcw[:3, 3]
+        Xc = X[ok] @ Tcw[:3, :3].T + Tcw[:3, 3]
         return road_height(Xc, self.pitch, self._rng)[0]
+
+    def _hold_scale(self, k: int) -> None:
+        """Keyframe k was just bundle-adjusted: measure the road height and rescale the window towards the reference."""
+        cfg = self.cfg
+        h = self._road_height(k, self.poses[k])
+        self._kf_height = (k, h)
+        if not np.isfinite(h):
+            return
+        self._height_hist = (self._height_hist + [h])[-max(cfg.road_scale_history, cfg.road_scale_init):]
+        if self._height_ref is None:
+            if len(self._height_hist) >= cfg.road_scale_init:
+                self._height_ref = float(np.median(self._height_hist[-cfg.road_scale_init:]))
+            return
+        ratio = self._height_ref / float(np.median(self._height_hist[-cfg.road_scale_history:]))
+        if abs(np.log(ratio)) < np.log1p(cfg.road_scale_deadband):
+            return
+        c = float(ratio ** cfg.road_scale_gain)
+        win = self._window()
+        pivot = self.poses[win[0]][:3, 3].copy()
+        for kf in win[1:]:
+            self.poses[kf][:3, 3] = pivot + c * (self.poses[kf][:3, 3] - pivot)
+        seen = {int(i) for kf in win for i in self.kf_obs[kf][0]}
+        for lid in seen & self.landmarks.keys():
+            self.landmarks[lid] = pivot + c * (self.landmarks[lid] - pivot)
+        self._height_hist = [x * c for x in self._height_hist]
+        self._kf_height = (k, h * c)
+        self.counts["scale_corrections"] = self.counts.get("scale_corrections", 0) + 1
 
     def _record(self, k: int, flag: int, pose: np.ndarray, n_tracked: int = 0, n_inliers: int = 0):
         self.frames.append({"flag": flag, "causal": pose.copy(), "n_tracked": n_tracked, "n_inliers": n_inliers})
@@ -187,7 +257,7 @@ class MonoVO:
         # the road height is measured at keyframes, right after the map was refined
         is_kf = bool(self.kfs) and self.kfs[-1] == k
         if self.pitch is not None and self.initialised and flag in VALID_FLAGS and k in self.obs and is_kf:
-            h = self._road_height(k, pose)
+            h = self._kf_height[1] if self._kf_height and self._kf_height[0] == k else self._road_height(k, pose)
         self.road_heights.append(h)
         if len(self.frames) >= 2 and flag in VALID_FLAGS:
             step = float(np.linalg.norm(pose[:3, 3] - self.last_pose[:3, 3]))
@@ -434,12 +504,15 @@ class MonoVO:
             self._record(k, LOST, self.last_pose, n_tracked)
             self._reset(k)
             return LOST
+        if cfg.strikes > 0:
+            self._cull(T, ids, pts)
         n_kf_tracked = sum(1 for i in self.obs[last_kf][0] if int(i) in self.landmarks)
         # keyframes need parallax from translation: flow explained by the rotation since the
         # last keyframe gives no baseline (sharp turns would otherwise spawn keyframes
         # with tiny baselines and poorly triangulated landmarks)
         trans_flow = self._translation_parallax(last_kf, T, ids, pts)
-        make_kf = trans_flow >= cfg.kf_parallax_px or n_tracked < cfg.kf_min_tracked * max(n_kf_tracked, 1)
+        make_kf = (trans_flow >= cfg.kf_parallax_px or n_tracked < cfg.kf_min_tracked * max(n_kf_tracked, 1)
+                   or n_tracked < cfg.kf_min_landmarks)
         if make_kf:
             self.poses[k] = T
             self.kfs.append(k)
@@ -447,6 +520,8 @@ class MonoVO:
             self.kf_obs[k] = self.obs[k]
             self._add_landmarks(k)
             self._bundle_adjust()
+            if cfg.road_scale and self.pitch is not None:
+                self._hold_scale(k)
             T = self.poses[k]
             self.counts["keyframes"] = len(self.kfs)
         else:
@@ -456,17 +531,44 @@ class MonoVO:
         self._record(k, flag, T, n_tracked, len(inl_ids))
         return flag
 
+    def _cull(self, T: np.ndarray, ids: np.ndarray, pts: np.ndarray) -> None:
+        """Strike landmarks tracked in this frame that project more than ``strike_px`` off their track under pose T."""
+        cfg = self.cfg
+        have = np.array([int(i) in self.landmarks for i in ids], bool)
+        if not have.any():
+            return
+        hid = ids[have]
+        X = np.array([self.landmarks[int(i)] for i in hid], np.float64)
+        uv, z = self._project(T, X)
+        off = (z <= 0) | (np.linalg.norm(uv - pts[have], axis=1) > cfg.strike_px)
+        # a pose that most landmarks disagree with says more about the pose than the landmarks
+        if off.mean() > 0.5:
+            return
+        for lid, o in zip(hid.tolist(), off.tolist(), strict=True):
+            if not o:
+                self._strikes.pop(lid, None)
+                continue
+            n = self._strikes.get(lid, 0) + 1
+            if n >= cfg.strikes:
+                del self.landmarks[lid]
+                self._strikes.pop(lid, None)
+                self._banned.add(lid)
+                self.counts["landmarks_struck"] = self.counts.get("landmarks_struck", 0) + 1
+            else:
+                self._strikes[lid] = n
+
     def _window(self) -> list[int]:
         return self.segments[-1][-self.cfg.window:] if self.segments else []
 
     def _add_landmarks(self, k: int) -> None:
         ids, pts = self.obs[k]
-        new = np.array([int(i) not in self.landmarks for i in ids], bool)
+        new = np.array([int(i) not in self.landmarks and int(i) not in self._banned for i in ids], bool)
         if not new.any():
             return
         todo_ids, todo_pts = ids[new], pts[new]
         done = np.zeros(len(todo_ids), bool)
-        for kf in self._window()[:-1]:  # oldest first: the widest baseline
+        win = self._window()[:-1]
+        for kf in win:  # oldest first: the widest baseline
             if kf not in self.obs:
                 continue
             i0, p0 = self.obs[kf]
@@ -476,6 +578,17 @@ class MonoVO:
             if len(ia) == 0:
                 continue
             X, ok = self._triangulate(self.poses[kf], self.poses[k], p0[ia], todo_pts[ib])
+            if self.cfg.multiview_check:
+                for other in win:
+                    if other == kf or other not in self.kf_obs:
+                        continue
+                    oi, op = self.kf_obs[other]
+                    _, ja, jb = np.intersect1d(oi, todo_ids[ib], assume_unique=True, return_indices=True)
+                    if len(ja) == 0:
+                        continue
+                    uv, z = self._project(self.poses[other], X[jb])
+                    bad = (z <= 0) | (np.linalg.norm(uv - op[ja], axis=1) > self.cfg.max_reproj_px)
+                    ok[jb[bad]] = False
             for lid, x in zip(todo_ids[ib][ok], X[ok], strict=True):
                 self.landmarks[int(lid)] = x
             done[ib[ok]] = True
@@ -486,8 +599,12 @@ class MonoVO:
             self.counts["ba_runs"] += 1
 
     def _optimise(self, kfs: list[int], landmarks: dict[int, np.ndarray], max_landmarks: int,
-                  iterations: int) -> bool:
-        """Bundle-adjust keyframes ``kfs`` (the first two held) and their landmarks, in place."""
+                  iterations: int, ranges: list[tuple[int, int, float, float]] = ()) -> bool:
+        """Bundle-adjust keyframes ``kfs`` (the first two held) and their landmarks, in place.
+
+        ``ranges``: optional ``(kf_a, kf_b, distance, sigma)`` soft constraints on the
+        distance between two keyframe centres (map units).
+        """
         import gtsam
 
         cfg = self.cfg
@@ -514,6 +631,8 @@ class MonoVO:
             v.insert(X(kf), gtsam.Pose3(self.poses[kf]))
             if j < 2:
                 g.add(gtsam.PriorFactorPose3(X(kf), gtsam.Pose3(self.poses[kf]), tight))
+        for a, b, dist, sigma in ranges:
+            g.add(gtsam.RangeFactorPose3(X(a), X(b), float(dist), gtsam.noiseModel.Isotropic.Sigma(1, float(sigma))))
         for lid in cand:
             v.insert(L(lid), landmarks[lid])
             for kf, p in seen[lid]:
@@ -557,7 +676,14 @@ class MonoVO:
         if self.cfg.final_ba:
             for seg in self.segments:
                 budget = max(self.cfg.final_max_landmarks, self.cfg.final_landmarks_per_kf * len(seg))
-                if len(seg) >= 3 and self._optimise(seg, self.all_landmarks, budget, self.cfg.final_ba_iterations):
+                ranges = []
+                if self._height_ref is not None and self.cfg.final_range_sigma > 0:
+                    for a, b in zip(seg[:-1], seg[1:], strict=True):
+                        dist = float(np.linalg.norm(self.poses[b][:3, 3] - self.poses[a][:3, 3]))
+                        if dist > 1e-6:
+                            ranges.append((a, b, dist, self.cfg.final_range_sigma * dist))
+                if len(seg) >= 3 and self._optimise(seg, self.all_landmarks, budget, self.cfg.final_ba_iterations,
+                                                    ranges):
                     self.counts["final_ba_runs"] = self.counts.get("final_ba_runs", 0) + 1
         self.landmarks = self.all_landmarks
         n = len(self.frames)

@@ -108,12 +108,13 @@ class CausalOdometry:
         from autolabel.scale import body_from_camera
         from autolabel.tracking import KLTTracker, TrackerConfig
         from autolabel.vo import MonoVO, VOConfig
+        from pipelines.stages.vo import vo_settings
 
         cv2.setRNGSeed(cfg.seed)
         self.cfg, self.horizon_s, self.n_waypoints = cfg, horizon_s, n_waypoints
         self.height_m, self.pitch = float(height_m), float(pitch_rad or 0.0)
         self.tracker = KLTTracker(TrackerConfig())
-        self.vo = MonoVO(camera.K, np.asarray(camera.dist), VOConfig(), pitch_rad=self.pitch)
+        self.vo = MonoVO(camera.K, np.asarray(camera.dist), *vo_settings(VOConfig(), pitch_rad))
         self.B = body_from_camera(self.height_m, self.pitch)
         self.B_inv = np.linalg.inv(self.B)
         self.k = 0

@@ -53,7 +53,7 @@ def run_odometry(rec, out: Path, tracker: TrackerConfig = TrackerConfig(), vo: V
     t0 = time.perf_counter()
     table = track_recording(rec, np.arange(n), tracker, bar=bar)
     t1 = time.perf_counter()
-    res = vo_from_tracks(table, n, rec.camera, vo, bar=bar)
+    res = vo_from_tracks(table, n, rec.camera, vo, bar=bar, pitch_rad=rec.camera_pitch_rad)
     t2 = time.perf_counter()
     write_vo(out, res, rec.timestamps_ns)
     summary = {"frames": n, "tracking_s": t1 - t0, "vo_s": t2 - t1, "counts": res.counts}

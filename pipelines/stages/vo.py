@@ -20,6 +20,7 @@ Scale is arbitrary (first baseline = 1); the pose graph makes it metric.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -31,9 +32,24 @@ from pipelines.sources.base import CameraModel
 from pipelines.stages.tracks import per_frame
 
 
+def vo_settings(cfg: VOConfig, pitch_rad: float | None) -> tuple[VOConfig, float]:
+    """The VO configuration and pitch (rad) to run with for a camera whose pitch may be unknown (None).
+
+    The road heights are always measured (at pitch 0 when unknown: the pose graph's scale
+    needs them), but the ground-plane scale hold (``VOConfig.road_scale``) needs the real
+    pitch: on KITTI06 (pitch not published) holding the scale at an assumed pitch of 0 gave a
+    Sim(3) ATE of 0.40 m against 0.040 m without the hold.
+    """
+    if pitch_rad is None:
+        return (dataclasses.replace(cfg, road_scale=False) if cfg.road_scale else cfg), 0.0
+    return cfg, float(pitch_rad)
+
+
 def vo_from_tracks(table: dict, n_frames: int, camera: CameraModel, cfg: VOConfig, bar=lambda it, **kw: it,
                    pitch_rad: float | None = None) -> VOResult:
-    vo = MonoVO(camera.K, np.asarray(camera.dist), cfg, pitch_rad=pitch_rad)
+    """VO over a track table; ``pitch_rad`` the camera pitch (rad, positive down) or None when unknown."""
+    cfg, pitch = vo_settings(cfg, pitch_rad)
+    vo = MonoVO(camera.K, np.asarray(camera.dist), cfg, pitch_rad=pitch)
     for k, (ids, pts) in enumerate(bar(per_frame(table, n_frames), total=n_frames, desc="vo")):
         vo.process(k, ids, pts)
     return vo.finish()
@@ -82,7 +98,7 @@ class VisualOdometry(Stage):
         cam_info = json.loads((ctx.input("frames") / "camera.json").read_text())
         pitch = cam_info.get("camera_pitch_rad")
         res = vo_from_tracks(table, len(ts), camera, ctx.config, bar=ctx.bar,
-                             pitch_rad=0.0 if pitch is None else float(pitch))
+                             pitch_rad=None if pitch is None else float(pitch))
         write_vo(ctx.output("vo"), res, ts)
         warnings = []
         bad = int((~res.valid).sum())
