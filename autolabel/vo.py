@@ -79,10 +79,10 @@ class VOConfig:
     # Final smoothing: one batch bundle adjustment over all keyframes of each map
     # (the causal estimate never sees it).
     final_ba: bool = True
-    final_ba_iterations: int = 10
-    final_max_landmarks: int = 4000
+    final_ba_iterations: int = 4
+    final_max_landmarks: int = 2000
     # ... and at least this many per keyframe (long recordings need more to hold the scale).
-    final_landmarks_per_kf: int = 40
+    final_landmarks_per_kf: int = 20
     # Initialisation when one motion does not explain most tracks (a big moving object):
     # fit a second essential matrix to the outliers and keep the more forward motion.
     forward_prior: bool = True
@@ -609,11 +609,12 @@ class MonoVO:
 
         cfg = self.cfg
         seen: dict[int, list[tuple[int, np.ndarray]]] = {}
+        have = np.fromiter(landmarks.keys(), np.int64, len(landmarks))
         for kf in kfs:
             ids, pts = self.kf_obs[kf]
-            for lid, p in zip(ids.tolist(), pts, strict=True):
-                if lid in landmarks:
-                    seen.setdefault(lid, []).append((kf, p))
+            m = np.isin(ids, have)
+            for lid, p in zip(ids[m].tolist(), pts[m], strict=True):
+                seen.setdefault(lid, []).append((kf, p))
         cand = [lid for lid, o in seen.items() if len(o) >= 2]
         if len(cand) < cfg.min_pnp_inliers:
             return False
@@ -624,8 +625,9 @@ class MonoVO:
                                                gtsam.noiseModel.Isotropic.Sigma(2, cfg.pixel_sigma))
         g = gtsam.NonlinearFactorGraph()
         v = gtsam.Values()
-        X = lambda i: gtsam.symbol("x", i)  # noqa: E731
+        xk = {kf: gtsam.symbol("x", kf) for kf in kfs}
         L = lambda i: gtsam.symbol("l", i)  # noqa: E731
+        X = xk.__getitem__
         tight = gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)
         for j, kf in enumerate(kfs):
             v.insert(X(kf), gtsam.Pose3(self.poses[kf]))
@@ -633,10 +635,12 @@ class MonoVO:
                 g.add(gtsam.PriorFactorPose3(X(kf), gtsam.Pose3(self.poses[kf]), tight))
         for a, b, dist, sigma in ranges:
             g.add(gtsam.RangeFactorPose3(X(a), X(b), float(dist), gtsam.noiseModel.Isotropic.Sigma(1, float(sigma))))
+        Factor = gtsam.GenericProjectionFactorCal3_S2
         for lid in cand:
-            v.insert(L(lid), landmarks[lid])
+            lk = L(lid)
+            v.insert(lk, landmarks[lid])
             for kf, p in seen[lid]:
-                g.add(gtsam.GenericProjectionFactorCal3_S2(np.asarray(p, np.float64), noise, X(kf), L(lid), K))
+                g.add(Factor(p, noise, xk[kf], lk, K))
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(iterations)
         try:
@@ -650,14 +654,14 @@ class MonoVO:
             landmarks[lid] = np.asarray(res.atPoint3(L(lid)))
         # drop landmarks that no longer fit (all observations checked at once)
         obs_l = np.array([lid for lid in cand for _ in seen[lid]], np.int64)
-        obs_k = [kf for lid in cand for kf, _ in seen[lid]]
+        obs_k = np.array([kf for lid in cand for kf, _ in seen[lid]], np.int64)
         obs_p = np.array([p for lid in cand for _, p in seen[lid]], np.float64)
+        X_obs = np.array([landmarks[lid] for lid in cand for _ in seen[lid]], np.float64)
         bad = np.zeros(len(obs_l), bool)
         for kf in kfs:
-            sel = np.array([k == kf for k in obs_k], bool)
+            sel = obs_k == kf
             if sel.any():
-                Xs = np.array([landmarks[int(lid)] for lid in obs_l[sel]])
-                uv, z = self._project(self.poses[kf], Xs)
+                uv, z = self._project(self.poses[kf], X_obs[sel])
                 bad[sel] = (z <= 0) | (np.linalg.norm(uv - obs_p[sel], axis=1) > 2 * cfg.max_reproj_px)
         for lid in set(obs_l[bad].tolist()):
             del landmarks[lid]
