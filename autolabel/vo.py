@@ -10,11 +10,21 @@ Pipeline per frame (``MonoVO.process``), on undistorted track points:
 3. **Keyframes** when the median track displacement since the last keyframe exceeds
    ``kf_parallax_px`` (or too few landmarks remain): new landmarks are triangulated
    between the oldest window keyframe that saw the track and the new one (minimum
-   triangulation angle), then the last ``window`` keyframes and their landmarks are
-   optimised jointly in gtsam (``GenericProjectionFactorCal3_S2`` with a Huber
-   robust model; the two oldest window poses are held by tight priors, which fixes the
-   gauge and the scale), so poses are not chained frame to frame.
-4. **Stationary** frames (median flow below ``stationary_px``) keep the previous pose;
+   triangulation angle) and must reproject in every other window keyframe that saw the
+   track (a point on a moving object rarely fits three views), then the last ``window``
+   keyframes and their landmarks are optimised jointly in gtsam
+   (``GenericProjectionFactorCal3_S2`` with a Huber robust model; the two oldest window
+   poses are held by tight priors, which fixes the gauge and the scale), so poses are not
+   chained frame to frame.
+4. **Moving objects**: after each PnP, a landmark that projects more than ``strike_px``
+   off its track in ``strikes`` frames in a row is removed and its track is never
+   triangulated again.
+5. **Scale** (when the camera pitch is known): the camera's height over the road plane
+   of the map is measured at each keyframe; the window is rescaled towards the height of
+   the first keyframes, so the map's scale does not drift through turns and stops. The
+   final bundle adjustment keeps the keyframe-to-keyframe distances so held as soft range
+   factors.
+6. **Stationary** frames (median flow below ``stationary_px``) keep the previous pose;
    frames with too few features or a failed PnP are flagged and the map is
    re-initialised, its scale carried over from the recent step length.
 

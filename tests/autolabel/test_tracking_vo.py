@@ -161,3 +161,41 @@ def test_kitti_pose_file_round_trip(tmp_path, kitti06):
     gt = read_kitti_poses(kitti06 / "poses.txt")
     write_kitti_poses(tmp_path / "p.txt", gt)
     assert np.allclose(read_kitti_poses(tmp_path / "p.txt"), gt, atol=1e-8)
+
+
+@pytest.fixture(scope="module")
+def truck_turn(tmp_path_factory):
+    """Synthetic seed 1, 200 frames: sharp turns, a stop, and a textured truck turning ahead in view (frames 150-195)."""
+    from pipelines.sources.synthetic import open_synthetic
+
+    rec = open_synthetic({"seed": 1, "frames": 200}, tmp_path_factory.mktemp("sources"))
+    tr = KLTTracker()
+    return rec, [tr.step(img) for _, img in rec.frames()], to44(rec.ground_truth.poses())
+
+
+def _vo_ate_pct(rec, seq, gt, **changes) -> float:
+    from autolabel.vo import MonoVO
+
+    vo = MonoVO(rec.camera.K, None, VOConfig(**changes), pitch_rad=rec.camera_pitch_rad)
+    for k, (ids, pts) in enumerate(seq):
+        vo.process(k, ids, pts)
+    res = vo.finish()
+    assert np.all(np.isfinite(res.poses)) and np.all(np.isfinite(res.causal))
+    return evaluate(res.poses, gt).ate_sim3_pct
+
+
+def test_vo_keeps_a_moving_truck_out_of_its_map(truck_turn):
+    """Points on the truck triangulate consistently from two views; the three-view check and the strikes drop them."""
+    rec, seq, gt = truck_turn
+    ours = _vo_ate_pct(rec, seq, gt)
+    without = _vo_ate_pct(rec, seq, gt, multiview_check=False, strikes=0)
+    assert ours <= 1.0, ours  # the issue's target: Sim(3) ATE <= 1 % of the path
+    assert ours < 0.5 * without, (ours, without)  # measured: 0.68 % vs 3.97 %
+
+
+def test_vo_holds_its_scale_by_the_road(truck_turn):
+    """With the pitch known, the camera height over the road holds the map's scale through the turns."""
+    rec, seq, gt = truck_turn
+    ours = _vo_ate_pct(rec, seq, gt)
+    without = _vo_ate_pct(rec, seq, gt, road_scale=False)
+    assert ours < 0.6 * without, (ours, without)  # measured: 0.68 % vs 1.84 %
