@@ -242,7 +242,7 @@ def lr_at(step: int, cfg: TrainConfig) -> float:
 
 def train(model_cfg: GPTConfig, cfg: TrainConfig, train_source, val_source, out_dir: str | Path,
           init_from: str | Path | None = None, resume: bool = True,
-          callback: Callable[[int, GPT, dict], None] | None = None) -> TrainResult:
+          callback: Callable[[int, GPT, dict], None] | None = None, data_id: str | None = None) -> TrainResult:
     """Train one phase; ``out_dir`` receives ``last.pt`` and ``best.pt``.
 
     ``train_source`` / ``val_source``: window sources of :mod:`models.gpt_data` whose
@@ -250,6 +250,8 @@ def train(model_cfg: GPTConfig, cfg: TrainConfig, train_source, val_source, out_
     ``best.pt`` = last). ``init_from``: a checkpoint whose weights start this phase (its
     architecture must match) when ``out_dir`` holds no ``last.pt`` to resume.
     ``callback(step, model, metrics)`` runs after every step (progress hooks, tests).
+    ``data_id``: identity of the training data (the dataset's ``dataset_id``), kept in the
+    checkpoints; resuming a checkpoint written for other data is refused.
     """
     out_dir = Path(out_dir)
     rank, local_rank, world = _dist()
@@ -286,6 +288,11 @@ def train(model_cfg: GPTConfig, cfg: TrainConfig, train_source, val_source, out_
     if resume and last_path.is_file():
         ck = load_checkpoint(last_path, map_location=dev)
         check_arch(model_cfg, ck["model_config"], last_path)
+        if data_id is not None and ck.get("data_id") not in (None, data_id):
+            raise WorldModelError(f"{last_path} was trained on dataset {ck['data_id']}, not on this one ({data_id}): "
+                                  f"train into a new --out folder (or remove {out_dir}) to start over")
+        if data_id is not None and ck.get("data_id") is None:
+            log.warning("%s does not record the dataset it was trained on; resuming without checking", last_path)
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
         if "scaler" in ck and scaler.is_enabled():
@@ -319,7 +326,8 @@ def train(model_cfg: GPTConfig, cfg: TrainConfig, train_source, val_source, out_
     def state(status: str, finished: bool) -> dict:
         d = {"model_config": model_cfg.to_dict(), "train_config": dataclasses.asdict(cfg), "model": raw.state_dict(),
              "optimizer": opt.state_dict(), "step": step, "best_val": best_val, "best_step": best_step,
-             "since_best": since_best, "history": history, "status": status, "finished": finished}
+             "since_best": since_best, "history": history, "status": status, "finished": finished,
+             "data_id": data_id}
         if scaler.is_enabled():
             d["scaler"] = scaler.state_dict()
         return d
@@ -507,8 +515,9 @@ def train_gpt(data_dir: str | Path, out_dir: str | Path, cfg: GPTTrainConfig | N
             ck_cfg = GPTConfig.from_dict(load_checkpoint(p)["model_config"])
             check_vocab(info.vocab, info.tokens_per_frame, ck_cfg, f"dataset {info.root}/meta/info.json",
                         f"checkpoint {p}")
+    data_id = info.info.get("dataset_id")
     r1 = train(pre_cfg, cfg.pretrain, windows(cfg.train_split, "frames"), windows(cfg.val_split, "frames"),
-               out_dir / "pretrain")
+               out_dir / "pretrain", data_id=data_id)
     summary["pretrain"] = dataclasses.asdict(r1)
     if r1.status == "nan" or r1.status == "time_budget":
         summary["status"] = r1.status
@@ -518,7 +527,7 @@ def train_gpt(data_dir: str | Path, out_dir: str | Path, cfg: GPTTrainConfig | N
     fine_cfg = dataclasses.replace(base, traj_slots=True)
     val = windows(cfg.val_split, "full")
     r2 = train(fine_cfg, cfg.finetune, windows(cfg.train_split, "full"), val, out_dir / "finetune",
-               init_from=r1.best_checkpoint)
+               init_from=r1.best_checkpoint, data_id=data_id)
     summary["finetune"] = dataclasses.asdict(r2)
     summary["status"] = r2.status
     if val is not None and r2.best_checkpoint:

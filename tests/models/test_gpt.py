@@ -363,6 +363,15 @@ def test_resume_gives_identical_training(tmp_path):
     assert again.step == 6 and again.message == "already finished"
 
 
+def test_resume_on_another_dataset_is_refused(tmp_path):
+    tr, va = _array_sources()
+    train(_frames_cfg(), tcfg(max_steps=1), tr, None, tmp_path, data_id="dataset-a")
+    with pytest.raises(WorldModelError, match=r"trained on dataset dataset-a, not on this one \(dataset-b\)"):
+        train(_frames_cfg(), tcfg(max_steps=2), tr, None, tmp_path, data_id="dataset-b")
+    same = train(_frames_cfg(), tcfg(max_steps=2), tr, None, tmp_path, data_id="dataset-a")
+    assert same.step == 1 and same.message == "already finished"  # the same data resumes
+
+
 def test_resume_from_another_size_is_refused(tmp_path):
     tr, va = _array_sources()
     train(_frames_cfg(), tcfg(max_steps=1), tr, None, tmp_path)
