@@ -153,6 +153,25 @@ def track(frames: Iterable[np.ndarray], cfg: TrackerConfig = TrackerConfig(),
     return {k: np.concatenate(v) for k, v in cols.items()}
 
 
+def drop_tracks(seq: list[tuple[np.ndarray, np.ndarray]], fraction: float, seed: int
+                ) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The per-frame ``(ids (M,), pts (M, 2))`` with a seeded random ``fraction`` of the track ids removed.
+
+    Seed 0 returns the tracks unchanged. For robustness figures: a VO result that changes a
+    lot when 2 % of its tracks are missing is luck, so benchmarks report the median over
+    such runs (the practice of reporting the median of several runs of a SLAM system).
+    """
+    if seed == 0 or fraction <= 0 or not seq:
+        return list(seq)
+    ids = np.unique(np.concatenate([np.asarray(i) for i, _ in seq]))
+    drop = np.random.default_rng(seed).choice(ids, int(round(fraction * len(ids))), replace=False)
+    out = []
+    for i, p in seq:
+        keep = ~np.isin(i, drop)
+        out.append((i[keep], p[keep]))
+    return out
+
+
 def draw_tracks(frame: np.ndarray, table: dict[str, np.ndarray], frame_index: int,
                 tail: int = 10) -> np.ndarray:
     """Picture: the tracks alive at ``frame_index`` with their last ``tail`` positions."""

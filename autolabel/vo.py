@@ -16,9 +16,9 @@ Pipeline per frame (``MonoVO.process``), on undistorted track points:
    (``GenericProjectionFactorCal3_S2`` with a Huber robust model; the two oldest window
    poses are held by tight priors, which fixes the gauge and the scale), so poses are not
    chained frame to frame.
-4. **Moving objects**: after each PnP, a landmark that projects more than ``strike_px``
-   off its track in ``strikes`` frames in a row is removed and its track is never
-   triangulated again.
+4. **Moving objects**: after each PnP, a landmark that projects far off its track
+   (``strike_px``, ``strike_rel``) in ``strikes`` frames in a row is removed and its track
+   is never triangulated again.
 5. **Scale** (when the camera pitch is known): the camera's height over the road plane
    of the map is measured at each keyframe; the window is rescaled towards the height of
    the first keyframes, so the map's scale does not drift through turns and stops. The
@@ -119,11 +119,14 @@ class VOConfig:
     # Moving objects: a new landmark must also reproject within ``max_reproj_px`` in every
     # other window keyframe that saw its track (a point on an independently moving object
     # is triangulated consistently from two views, rarely from three); a landmark that is
-    # off its track by more than ``strike_px`` in ``strikes`` tracked frames in a row is
-    # removed, and its track is never triangulated again.
+    # off its track by more than ``strike_px`` and ``strike_rel`` times the frame's median
+    # reprojection error in ``strikes`` tracked frames in a row is removed, and its track is
+    # never triangulated again. (A fixed 3 px alone struck ~2900 landmarks on the 51
+    # KITTI06 frames, and the median ATE over perturbed runs rose from 0.046 to 0.12 m.)
     multiview_check: bool = True
     strike_px: float = 3.0
-    strikes: int = 2
+    strike_rel: float = 3.0
+    strikes: int = 3
     # Also a keyframe when fewer than this many landmarks remain tracked (open terrain in a
     # sharp turn: the median parallax stays small while the map runs out of view).
     kf_min_landmarks: int = 150
@@ -550,7 +553,9 @@ class MonoVO:
         hid = ids[have]
         X = np.array([self.landmarks[int(i)] for i in hid], np.float64)
         uv, z = self._project(T, X)
-        off = (z <= 0) | (np.linalg.norm(uv - pts[have], axis=1) > cfg.strike_px)
+        err = np.linalg.norm(uv - pts[have], axis=1)
+        thr = max(cfg.strike_px, cfg.strike_rel * float(np.median(err[z > 0]))) if (z > 0).any() else cfg.strike_px
+        off = (z <= 0) | (err > thr)
         # a pose that most landmarks disagree with says more about the pose than the landmarks
         if off.mean() > 0.5:
             return

@@ -11,6 +11,12 @@ from tests.bench.harness import Figure, register
 
 log = logging.getLogger(__name__)
 
+# VO figures are the median of RUNS runs: the full tracks, then RUNS - 1 runs with
+# DROP of the track ids removed (seeded). One run alone is a lottery ticket: on KITTI06 a
+# run's ATE moves between 0.02 and 0.09 m when 2 % of its tracks are missing.
+RUNS = 5
+DROP = 0.02
+
 
 def _track_all(rec, indices=None):
     from autolabel.tracking import KLTTracker
@@ -24,6 +30,7 @@ def bench_kitti(quick: bool) -> list[Figure]:
     import cv2
 
     from autolabel.geometry import evaluate, to44
+    from autolabel.tracking import drop_tracks
     from autolabel.vo import run_vo, textbook_vo
     from pipelines.sources.kitti import KittiRecording
     from tests.conftest import SHARED_DATA
@@ -47,15 +54,23 @@ def bench_kitti(quick: bool) -> list[Figure]:
     t_vo = time.perf_counter() - t0
     ours = evaluate(res.poses, gt, fps=10)
     tb = evaluate(textbook_vo(seq, rec.camera.K), gt, fps=10)
+    runs, tb_runs = [ours.ate_sim3_m], [tb.ate_sim3_m]
+    for r in range(1, RUNS):
+        s = drop_tracks(seq, DROP, r)
+        runs.append(evaluate(run_vo(s, rec.camera.K).poses, gt).ate_sim3_m)
+        tb_runs.append(evaluate(textbook_vo(s, rec.camera.K), gt).ate_sim3_m)
     n = len(frames)
     fps_track = n / t_track
     fps_both = n / (t_track + t_vo)
     return [
-        Figure("odometry.kitti06_ate_sim3_m", ours.ate_sim3_m, "m", baseline=tb.ate_sim3_m,
+        Figure("odometry.kitti06_ate_sim3_m", float(np.median(runs)), "m", baseline=float(np.median(tb_runs)),
                baseline_name="textbook frame-to-frame, same tracks", target=0.05, target_op="<=",
-               note=f"Sim(3)-aligned, 51 frames, {ours.path_length_m:.1f} m path; RPE {ours.rpe_trans_pct:.2f} %/frame"),
-        Figure("odometry.textbook_kitti06_ate_sim3_m", tb.ate_sim3_m, "m",
-               note="Shi-Tomasi 2000 + KLT + 5-point RANSAC, unit steps, no BA (README reference: 0.067 m)"),
+               note=f"Sim(3)-aligned, 51 frames, {ours.path_length_m:.1f} m path; median of {RUNS} runs (all tracks, "
+                    f"then {DROP:.0%} of the tracks dropped, seeded): {np.round(runs, 3).tolist()} m, textbook "
+                    f"{np.round(tb_runs, 3).tolist()} m; all-track run RPE {ours.rpe_trans_pct:.2f} %/frame"),
+        Figure("odometry.textbook_kitti06_ate_sim3_m", float(np.median(tb_runs)), "m",
+               note="Shi-Tomasi 2000 + KLT + 5-point RANSAC, unit steps, no BA (README reference: 0.067 m); "
+                    "median of the same runs"),
         Figure("odometry.speed_ratio_vs_tracking", fps_both / fps_track, "x", baseline=None,
                target=0.5, target_op=">=",
                note=f"frames/s at 1226x370: tracking alone {fps_track:.1f}, tracks+vo {fps_both:.1f}"),
@@ -88,14 +103,28 @@ def _synthetic_runs(quick: bool):
         for k, (ids, pts) in enumerate(seq):
             vo.process(k, ids, pts)
         res = vo.finish()
+        # the same VO on RUNS - 1 copies of the tracks with DROP of them missing (figure: the median)
+        from autolabel.geometry import evaluate
+        from autolabel.tracking import drop_tracks
+        from autolabel.vo import textbook_vo
+
+        gt = to44(rec.ground_truth.poses())
+        pert, pert_tb = [], []
+        for r in range(1, 3 if quick else RUNS):
+            s = drop_tracks(seq, DROP, r)
+            v2 = MonoVO(rec.camera.K, None, pitch_rad=rec.camera_pitch_rad)
+            for k, (ids, pts) in enumerate(s):
+                v2.process(k, ids, pts)
+            pert.append(evaluate(v2.finish().poses, gt).ate_sim3_pct)
+            pert_tb.append(evaluate(textbook_vo(s, rec.camera.K), gt).ate_sim3_pct)
         tid = np.concatenate([i for i, _ in seq])
         fr = np.concatenate([np.full(len(i), k) for k, (i, _) in enumerate(seq)])
         uv = np.concatenate([p for _, p in seq])
         heights = final_road_heights(res.poses, res.landmark_ids, res.landmarks,
                                      {"track_id": tid, "frame": fr, "u": uv[:, 0], "v": uv[:, 1]},
                                      rec.camera_pitch_rad, seed, K=rec.camera.K)
-        runs.append({"rec": rec, "seq": seq, "vo": res, "heights": heights,
-                     "gt": to44(rec.ground_truth.poses())})
+        runs.append({"rec": rec, "seq": seq, "vo": res, "heights": heights, "gt": gt,
+                     "vo_perturbed_pct": pert, "textbook_perturbed_pct": pert_tb})
     return runs
 
 
@@ -117,8 +146,9 @@ def bench_synthetic(quick: bool) -> list[Figure]:
     for r in runs:
         rec, res, gt = r["rec"], r["vo"], r["gt"]
         L = path_length(gt)
-        vo_pct.append(evaluate(res.poses, gt).ate_sim3_pct)
-        tb_pct.append(evaluate(textbook_vo(r["seq"], rec.camera.K), gt).ate_sim3_pct)
+        vo_pct.append(float(np.median([evaluate(res.poses, gt).ate_sim3_pct] + r["vo_perturbed_pct"])))
+        tb_pct.append(float(np.median([evaluate(textbook_vo(r["seq"], rec.camera.K), gt).ate_sim3_pct]
+                                      + r["textbook_perturbed_pct"])))
         inp = PoseGraphInputs(t_ns=rec.timestamps_ns, vo_poses=res.poses, vo_causal=res.causal,
                               vo_valid=res.valid, road_height=r["heights"], road_height_causal=res.road_height_causal,
                               camera_height_m=rec.camera_height_m, camera_pitch_rad=rec.camera_pitch_rad,
@@ -158,7 +188,9 @@ def bench_synthetic(quick: bool) -> list[Figure]:
     figs = [
         Figure("odometry.synthetic_vo_ate_sim3_pct", float(np.mean(vo_pct)), "% of path", baseline=float(np.mean(tb_pct)),
                baseline_name="textbook frame-to-frame, same tracks", target=1.0, target_op="<=",
-               note=f"mean over {n} synthetic seeds x {frames} frames; per seed {np.round(vo_pct, 2).tolist()} vs textbook {np.round(tb_pct, 2).tolist()}"),
+               note=f"mean over {n} synthetic seeds x {frames} frames of each seed's median over {len(runs[0]['vo_perturbed_pct']) + 1} "
+                    f"runs (all tracks, then {DROP:.0%} dropped); per seed {np.round(vo_pct, 2).tolist()} vs textbook "
+                    f"{np.round(tb_pct, 2).tolist()}; every run {[np.round([evaluate(r['vo'].poses, r['gt']).ate_sim3_pct] + r['vo_perturbed_pct'], 2).tolist() for r in runs]}"),
         Figure("odometry.synthetic_gps_ate_pct", float(np.mean(gps_pct)), "% of path", target=1.0, target_op="<=",
                baseline=float(np.mean(gpsimu_pct)), baseline_name="GPS + IMU without wheel speed",
                note=f"SE(3)-aligned metric ATE, VO + GPS + IMU + wheel speed; per seed {np.round(gps_pct, 2).tolist()}; GPS+IMU only {np.round(gpsimu_pct, 2).tolist()}"),
