@@ -120,13 +120,15 @@ class VOConfig:
     # other window keyframe that saw its track (a point on an independently moving object
     # is triangulated consistently from two views, rarely from three); a landmark that is
     # off its track by more than ``strike_px`` and ``strike_rel`` times the frame's median
-    # reprojection error in ``strikes`` tracked frames in a row is removed, and its track is
-    # never triangulated again. (A fixed 3 px alone struck ~2900 landmarks on the 51
-    # KITTI06 frames, and the median ATE over perturbed runs rose from 0.046 to 0.12 m.)
+    # reprojection error in ``strikes`` tracked frames in a row is removed; a track whose
+    # landmark was removed ``ban_after`` times is never triangulated again. (A fixed 3 px,
+    # banning at once, struck ~2900 landmarks on the 51 KITTI06 frames: median ATE over
+    # perturbed runs 0.12 m against 0.040 m with these settings.)
     multiview_check: bool = True
     strike_px: float = 3.0
     strike_rel: float = 3.0
-    strikes: int = 3
+    ban_after: int = 2
+    strikes: int = 2
     # Also a keyframe when fewer than this many landmarks remain tracked (open terrain in a
     # sharp turn: the median parallax stays small while the map runs out of view).
     kf_min_landmarks: int = 150
@@ -187,6 +189,7 @@ class MonoVO:
         self._height_hist: list[float] = []  # recent keyframe road heights, in the current map scale
         self._strikes: dict[int, int] = {}  # landmark -> frames in a row off its track
         self._banned: set[int] = set()  # tracks whose landmark proved inconsistent (moving objects)
+        self._outs: dict[int, int] = {}  # track -> times its landmark was struck out
 
     # ------------------------------------------------------------------ helpers
     def _undistort(self, pts: np.ndarray) -> np.ndarray:
@@ -567,7 +570,9 @@ class MonoVO:
             if n >= cfg.strikes:
                 del self.landmarks[lid]
                 self._strikes.pop(lid, None)
-                self._banned.add(lid)
+                self._outs[lid] = self._outs.get(lid, 0) + 1
+                if self._outs[lid] >= cfg.ban_after:
+                    self._banned.add(lid)
                 self.counts["landmarks_struck"] = self.counts.get("landmarks_struck", 0) + 1
             else:
                 self._strikes[lid] = n

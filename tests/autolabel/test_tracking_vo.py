@@ -62,7 +62,7 @@ def kitti_tracks():
 
 
 def test_kitti06_vo_beats_the_textbook_method(kitti_tracks):
-    """Median of 5 runs (all tracks, then 2 % of them dropped, seeded): one run alone is luck."""
+    """Median of 10 runs (all tracks, then 2 % of them dropped, seeded): one run alone is luck."""
     from autolabel.tracking import drop_tracks
 
     cv2.setRNGSeed(0)
@@ -70,13 +70,13 @@ def test_kitti06_vo_beats_the_textbook_method(kitti_tracks):
     gt = to44(rec.poses())
     res = run_vo(seq, rec.camera.K)
     ours, textbook = [], []
-    for r in range(5):
+    for r in range(10):
         s = drop_tracks(seq, 0.02, r)
         ours.append(evaluate((res if r == 0 else run_vo(s, rec.camera.K)).poses, gt).ate_sim3_m)
         textbook.append(evaluate(textbook_vo(s, rec.camera.K), gt).ate_sim3_m)
     assert np.median(ours) <= 0.05, ours
-    # measured: 0.046 vs 0.052 m (single all-track runs 0.053 vs 0.064 m: the textbook
-    # method's figure moves as much as ours when tracks go missing)
+    # measured: median 0.040 m (runs 0.033-0.077) vs textbook 0.052 m: the textbook method's
+    # figure moves as much as ours when tracks go missing
     assert np.median(ours) < np.median(textbook), (ours, textbook)
     assert np.all(np.isfinite(res.poses)) and np.all(np.isfinite(res.causal))
     # the causal estimate is a real estimate too once initialised

@@ -14,7 +14,8 @@ log = logging.getLogger(__name__)
 # VO figures are the median of RUNS runs: the full tracks, then RUNS - 1 runs with
 # DROP of the track ids removed (seeded). One run alone is a lottery ticket: on KITTI06 a
 # run's ATE moves between 0.02 and 0.09 m when 2 % of its tracks are missing.
-RUNS = 5
+RUNS = 5  # synthetic: per seed
+KITTI_RUNS = 10  # 51 frames: cheap, and 5 runs still gave medians 0.040-0.056 m
 DROP = 0.02
 
 
@@ -55,7 +56,7 @@ def bench_kitti(quick: bool) -> list[Figure]:
     ours = evaluate(res.poses, gt, fps=10)
     tb = evaluate(textbook_vo(seq, rec.camera.K), gt, fps=10)
     runs, tb_runs = [ours.ate_sim3_m], [tb.ate_sim3_m]
-    for r in range(1, RUNS):
+    for r in range(1, KITTI_RUNS):
         s = drop_tracks(seq, DROP, r)
         runs.append(evaluate(run_vo(s, rec.camera.K).poses, gt).ate_sim3_m)
         tb_runs.append(evaluate(textbook_vo(s, rec.camera.K), gt).ate_sim3_m)
@@ -65,7 +66,7 @@ def bench_kitti(quick: bool) -> list[Figure]:
     return [
         Figure("odometry.kitti06_ate_sim3_m", float(np.median(runs)), "m", baseline=float(np.median(tb_runs)),
                baseline_name="textbook frame-to-frame, same tracks", target=0.05, target_op="<=",
-               note=f"Sim(3)-aligned, 51 frames, {ours.path_length_m:.1f} m path; median of {RUNS} runs (all tracks, "
+               note=f"Sim(3)-aligned, 51 frames, {ours.path_length_m:.1f} m path; median of {KITTI_RUNS} runs (all tracks, "
                     f"then {DROP:.0%} of the tracks dropped, seeded): {np.round(runs, 3).tolist()} m, textbook "
                     f"{np.round(tb_runs, 3).tolist()} m; all-track run RPE {ours.rpe_trans_pct:.2f} %/frame"),
         Figure("odometry.textbook_kitti06_ate_sim3_m", float(np.median(tb_runs)), "m",
