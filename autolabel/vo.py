@@ -37,7 +37,7 @@ to one global scale (the first initialisation baseline is 1).
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -184,7 +184,6 @@ class MonoVO:
         self.pitch = pitch_rad
         self.road_heights: list[float] = []
         self._rng = np.random.default_rng(0)
-        self._kf_height: tuple[int, float] | None = None  # (keyframe, road height measured after its BA)
         self._height_ref: float | None = None  # road height the map's scale is held to (map units)
         self._height_hist: list[float] = []  # recent keyframe road heights, in the current map scale
         self._strikes: dict[int, int] = {}  # landmark -> frames in a row off its track
@@ -219,6 +218,12 @@ class MonoVO:
             return 0.0, 0
         return float(np.median(np.linalg.norm(a - b, axis=1))) / self.px_scale, len(a)
 
+    def _tracked(self, ids: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The map's landmarks among tracks ``ids`` (M,): their ids (L,), world points (L, 3) and pixels (L, 2)."""
+        have = np.array([int(i) in self.landmarks for i in ids], bool)
+        X = np.array([self.landmarks[int(i)] for i in ids[have]], np.float64).reshape(-1, 3)
+        return ids[have], X, np.asarray(pts, np.float64)[have]
+
     def _road_height(self, k: int, pose: np.ndarray) -> float:
         """Camera height over the road plane of the map's landmarks tracked in frame k (map units; NaN if unknown).
 
@@ -227,34 +232,32 @@ class MonoVO:
         """
         from autolabel.scale import road_height
 
-        ids, pts = self.obs[k]
-        have = np.array([int(i) in self.landmarks for i in ids], bool)
-        if have.sum() < 15:
+        _, X, uv_t = self._tracked(*self.obs[k])
+        if len(X) < 15:
             return float("nan")
-        X = np.array([self.landmarks[int(i)] for i in ids[have]], np.float64)
         uv, z = self._project(pose, X)
-        ok = (z > 0) & (np.linalg.norm(uv - pts[have], axis=1) <= self.cfg.road_reproj_px)
+        ok = (z > 0) & (np.linalg.norm(uv - uv_t, axis=1) <= self.cfg.road_reproj_px)
         if ok.sum() < 15:
             return float("nan")
         Tcw = inv(pose)
         Xc = X[ok] @ Tcw[:3, :3].T + Tcw[:3, 3]
         return road_height(Xc, self.pitch, self._rng)[0]
 
-    def _hold_scale(self, k: int) -> None:
-        """Keyframe k was just bundle-adjusted: measure the road height and rescale the window towards the reference."""
+    def _hold_scale(self, k: int) -> float:
+        """Keyframe k was just bundle-adjusted: measure the road height (returned, map units after any
+        rescale; NaN if unknown) and rescale the window towards the reference."""
         cfg = self.cfg
         h = self._road_height(k, self.poses[k])
-        self._kf_height = (k, h)
         if not np.isfinite(h):
-            return
+            return h
         self._height_hist = (self._height_hist + [h])[-max(cfg.road_scale_history, cfg.road_scale_init):]
         if self._height_ref is None:
             if len(self._height_hist) >= cfg.road_scale_init:
                 self._height_ref = float(np.median(self._height_hist[-cfg.road_scale_init:]))
-            return
+            return h
         ratio = self._height_ref / float(np.median(self._height_hist[-cfg.road_scale_history:]))
         if abs(np.log(ratio)) < np.log1p(cfg.road_scale_deadband):
-            return
+            return h
         c = float(ratio ** cfg.road_scale_gain)
         win = self._window()
         pivot = self.poses[win[0]][:3, 3].copy()
@@ -264,16 +267,18 @@ class MonoVO:
         for lid in seen & self.landmarks.keys():
             self.landmarks[lid] = pivot + c * (self.landmarks[lid] - pivot)
         self._height_hist = [x * c for x in self._height_hist]
-        self._kf_height = (k, h * c)
         self.counts["scale_corrections"] = self.counts.get("scale_corrections", 0) + 1
+        return h * c
 
-    def _record(self, k: int, flag: int, pose: np.ndarray, n_tracked: int = 0, n_inliers: int = 0):
+    def _record(self, k: int, flag: int, pose: np.ndarray, n_tracked: int = 0, n_inliers: int = 0,
+                road_height: float | None = None):
+        """Store frame k's outputs; ``road_height``: the keyframe's, when already measured."""
         self.frames.append({"flag": flag, "causal": pose.copy(), "n_tracked": n_tracked, "n_inliers": n_inliers})
         h = float("nan")
         # the road height is measured at keyframes, right after the map was refined
         is_kf = bool(self.kfs) and self.kfs[-1] == k
         if self.pitch is not None and self.initialised and flag in VALID_FLAGS and k in self.obs and is_kf:
-            h = self._kf_height[1] if self._kf_height and self._kf_height[0] == k else self._road_height(k, pose)
+            h = self._road_height(k, pose) if road_height is None else road_height
         self.road_heights.append(h)
         if len(self.frames) >= 2 and flag in VALID_FLAGS:
             step = float(np.linalg.norm(pose[:3, 3] - self.last_pose[:3, 3]))
@@ -483,11 +488,9 @@ class MonoVO:
     def _pnp(self, k: int, ids, pts, guess: np.ndarray):
         """PnP of frame k on the map; returns (c2w pose or None, inlier ids, n tracked)."""
         cfg = self.cfg
-        have = np.array([int(i) in self.landmarks for i in ids], bool)
-        if have.sum() < cfg.min_pnp_inliers:
-            return None, np.zeros(0, np.int64), int(have.sum())
-        obj = np.array([self.landmarks[int(i)] for i in ids[have]], np.float64)
-        img = pts[have].astype(np.float64)
+        hid, obj, img = self._tracked(ids, pts)
+        if len(hid) < cfg.min_pnp_inliers:
+            return None, np.zeros(0, np.int64), len(hid)
         Tcw = inv(guess)
         rvec0, _ = cv2.Rodrigues(Tcw[:3, :3])
         tvec0 = Tcw[:3, 3].reshape(3, 1).copy()
@@ -495,14 +498,14 @@ class MonoVO:
             obj, img, self.K, None, rvec0.copy(), tvec0, useExtrinsicGuess=True, iterationsCount=100,
             reprojectionError=cfg.pnp_px, confidence=cfg.ransac_confidence, flags=cv2.SOLVEPNP_ITERATIVE)
         if not ok or inliers is None or len(inliers) < cfg.min_pnp_inliers:
-            return None, np.zeros(0, np.int64), int(have.sum())
+            return None, np.zeros(0, np.int64), len(hid)
         inl = inliers.ravel()
         rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], self.K, None, rvec, tvec)
         R, _ = cv2.Rodrigues(rvec)
         T = np.eye(4)
         T[:3, :3] = R
         T[:3, 3] = tvec.ravel()
-        return inv(T), ids[have][inl], int(have.sum())
+        return inv(T), hid[inl], len(hid)
 
     def _track(self, k: int, ids, pts) -> int:
         cfg = self.cfg
@@ -527,6 +530,7 @@ class MonoVO:
         # last keyframe gives no baseline (sharp turns would otherwise spawn keyframes
         # with tiny baselines and poorly triangulated landmarks)
         trans_flow = self._translation_parallax(last_kf, T, ids, pts)
+        kf_height = None
         make_kf = (trans_flow >= cfg.kf_parallax_px or n_tracked < cfg.kf_min_tracked * max(n_kf_tracked, 1)
                    or n_tracked < cfg.kf_min_landmarks)
         if make_kf:
@@ -537,26 +541,24 @@ class MonoVO:
             self._add_landmarks(k)
             self._bundle_adjust()
             if cfg.road_scale and self.pitch is not None:
-                self._hold_scale(k)
+                kf_height = self._hold_scale(k)
             T = self.poses[k]
             self.counts["keyframes"] = len(self.kfs)
         else:
             self.rel[k] = (last_kf, inv(self.poses[last_kf]) @ T)
         ref_kf = self.kfs[-2] if make_kf and len(self.kfs) >= 2 else last_kf
         flag = DYNAMIC if self._dynamic_fraction(ref_kf, T, ids, pts) > cfg.dynamic_fraction else OK
-        self._record(k, flag, T, n_tracked, len(inl_ids))
+        self._record(k, flag, T, n_tracked, len(inl_ids), road_height=kf_height)
         return flag
 
     def _cull(self, T: np.ndarray, ids: np.ndarray, pts: np.ndarray) -> None:
         """Strike landmarks tracked in this frame that project more than ``strike_px`` off their track under pose T."""
         cfg = self.cfg
-        have = np.array([int(i) in self.landmarks for i in ids], bool)
-        if not have.any():
+        hid, X, uv_t = self._tracked(ids, pts)
+        if not len(hid):
             return
-        hid = ids[have]
-        X = np.array([self.landmarks[int(i)] for i in hid], np.float64)
         uv, z = self._project(T, X)
-        err = np.linalg.norm(uv - pts[have], axis=1)
+        err = np.linalg.norm(uv - uv_t, axis=1)
         thr = max(cfg.strike_px, cfg.strike_rel * float(np.median(err[z > 0]))) if (z > 0).any() else cfg.strike_px
         off = (z <= 0) | (err > thr)
         # a pose that most landmarks disagree with says more about the pose than the landmarks
@@ -647,14 +649,13 @@ class MonoVO:
         v = gtsam.Values()
         xk = {kf: gtsam.symbol("x", kf) for kf in kfs}
         L = lambda i: gtsam.symbol("l", i)  # noqa: E731
-        X = xk.__getitem__
         tight = gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)
         for j, kf in enumerate(kfs):
-            v.insert(X(kf), gtsam.Pose3(self.poses[kf]))
+            v.insert(xk[kf], gtsam.Pose3(self.poses[kf]))
             if j < 2:
-                g.add(gtsam.PriorFactorPose3(X(kf), gtsam.Pose3(self.poses[kf]), tight))
+                g.add(gtsam.PriorFactorPose3(xk[kf], gtsam.Pose3(self.poses[kf]), tight))
         for a, b, dist, sigma in ranges:
-            g.add(gtsam.RangeFactorPose3(X(a), X(b), float(dist), gtsam.noiseModel.Isotropic.Sigma(1, float(sigma))))
+            g.add(gtsam.RangeFactorPose3(xk[a], xk[b], float(dist), gtsam.noiseModel.Isotropic.Sigma(1, float(sigma))))
         Factor = gtsam.GenericProjectionFactorCal3_S2
         for lid in cand:
             lk = L(lid)
@@ -669,7 +670,7 @@ class MonoVO:
             log.debug("bundle adjustment failed: %s", e)
             return False
         for kf in kfs:
-            self.poses[kf] = res.atPose3(X(kf)).matrix()
+            self.poses[kf] = res.atPose3(xk[kf]).matrix()
         for lid in cand:
             landmarks[lid] = np.asarray(res.atPoint3(L(lid)))
         # drop landmarks that no longer fit (all observations checked at once)
@@ -738,9 +739,24 @@ class MonoVO:
         )
 
 
-def run_vo(frames_tracks, K: np.ndarray, dist: np.ndarray | None = None, cfg: VOConfig = VOConfig()) -> VOResult:
-    """Run VO over an iterable of ``(ids (M,), pts (M, 2))`` per frame."""
-    vo = MonoVO(K, dist, cfg)
+def vo_settings(cfg: VOConfig, pitch_rad: float | None) -> tuple[VOConfig, float]:
+    """The VO configuration and pitch (rad) to run with for a camera whose pitch may be unknown (None).
+
+    The road heights are always measured (at pitch 0 when unknown: the pose graph's scale
+    needs them), but the ground-plane scale hold (``VOConfig.road_scale``) needs the real
+    pitch: on KITTI06 (pitch not published) holding the scale at an assumed pitch of 0 gave a
+    Sim(3) ATE of 0.40 m against 0.040 m without the hold.
+    """
+    if pitch_rad is None:
+        return (replace(cfg, road_scale=False) if cfg.road_scale else cfg), 0.0
+    return cfg, float(pitch_rad)
+
+
+def run_vo(frames_tracks, K: np.ndarray, dist: np.ndarray | None = None, cfg: VOConfig = VOConfig(),
+           pitch_rad: float | None = None) -> VOResult:
+    """Run VO over an iterable of ``(ids (M,), pts (M, 2))`` per frame; ``pitch_rad`` the camera
+    pitch (rad, positive down) when known (road heights and the ground-plane scale hold)."""
+    vo = MonoVO(K, dist, cfg, pitch_rad=pitch_rad)
     for k, (ids, pts) in enumerate(frames_tracks):
         vo.process(k, ids, pts)
     return vo.finish()

@@ -107,8 +107,7 @@ class CausalOdometry:
 
         from autolabel.scale import body_from_camera
         from autolabel.tracking import KLTTracker, TrackerConfig
-        from autolabel.vo import MonoVO, VOConfig
-        from pipelines.stages.vo import vo_settings
+        from autolabel.vo import MonoVO, VOConfig, vo_settings
 
         cv2.setRNGSeed(cfg.seed)
         self.cfg, self.horizon_s, self.n_waypoints = cfg, horizon_s, n_waypoints

@@ -20,29 +20,15 @@ Scale is arbitrary (first baseline = 1); the pose graph makes it metric.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 
 import numpy as np
 
 from autolabel.geometry import write_kitti_poses
-from autolabel.vo import FLAG_NAMES, MonoVO, VOConfig, VOResult
+from autolabel.vo import FLAG_NAMES, MonoVO, VOConfig, VOResult, vo_settings
 from pipelines.engine import Stage, StageResult
 from pipelines.sources.base import CameraModel
 from pipelines.stages.tracks import per_frame
-
-
-def vo_settings(cfg: VOConfig, pitch_rad: float | None) -> tuple[VOConfig, float]:
-    """The VO configuration and pitch (rad) to run with for a camera whose pitch may be unknown (None).
-
-    The road heights are always measured (at pitch 0 when unknown: the pose graph's scale
-    needs them), but the ground-plane scale hold (``VOConfig.road_scale``) needs the real
-    pitch: on KITTI06 (pitch not published) holding the scale at an assumed pitch of 0 gave a
-    Sim(3) ATE of 0.40 m against 0.040 m without the hold.
-    """
-    if pitch_rad is None:
-        return (dataclasses.replace(cfg, road_scale=False) if cfg.road_scale else cfg), 0.0
-    return cfg, float(pitch_rad)
 
 
 def vo_from_tracks(table: dict, n_frames: int, camera: CameraModel, cfg: VOConfig, bar=lambda it, **kw: it,
@@ -97,8 +83,7 @@ class VisualOdometry(Stage):
         ts = pq.read_table(ctx.input("frames") / "index.parquet").column("timestamp_ns").to_numpy()
         cam_info = json.loads((ctx.input("frames") / "camera.json").read_text())
         pitch = cam_info.get("camera_pitch_rad")
-        res = vo_from_tracks(table, len(ts), camera, ctx.config, bar=ctx.bar,
-                             pitch_rad=None if pitch is None else float(pitch))
+        res = vo_from_tracks(table, len(ts), camera, ctx.config, bar=ctx.bar, pitch_rad=pitch)
         write_vo(ctx.output("vo"), res, ts)
         warnings = []
         bad = int((~res.valid).sum())

@@ -186,14 +186,10 @@ def _vo_runs(rec, seq, gt, **changes) -> dict[str, float]:
     path), and how far the keyframes' causal road heights stray from the first ones (median
     |log(h / h_ref)|: the map's scale change, measured on the road)."""
     from autolabel.tracking import drop_tracks
-    from autolabel.vo import MonoVO
 
     ate, stray = [], []
     for r in range(3):
-        vo = MonoVO(rec.camera.K, None, VOConfig(**changes), pitch_rad=rec.camera_pitch_rad)
-        for k, (ids, pts) in enumerate(drop_tracks(seq, 0.02, r)):
-            vo.process(k, ids, pts)
-        res = vo.finish()
+        res = run_vo(drop_tracks(seq, 0.02, r), rec.camera.K, cfg=VOConfig(**changes), pitch_rad=rec.camera_pitch_rad)
         assert np.all(np.isfinite(res.poses)) and np.all(np.isfinite(res.causal))
         ate.append(evaluate(res.poses, gt).ate_sim3_pct)
         h = res.road_height_causal[np.isfinite(res.road_height_causal)]

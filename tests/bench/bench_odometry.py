@@ -84,8 +84,9 @@ def _synthetic_runs(quick: bool):
 
     import cv2
 
-    from autolabel.geometry import to44
-    from autolabel.vo import MonoVO
+    from autolabel.geometry import evaluate, to44
+    from autolabel.tracking import KLTTracker, drop_tracks
+    from autolabel.vo import run_vo, textbook_vo
     from pipelines.sources.synthetic import open_synthetic
     from pipelines.stages.pose_graph import final_road_heights
     from tests.conftest import REPO
@@ -96,27 +97,16 @@ def _synthetic_runs(quick: bool):
     for seed in seeds:
         rec = open_synthetic({"seed": seed, "frames": frames}, Path(cache))
         cv2.setRNGSeed(seed)
-        from autolabel.tracking import KLTTracker
-
         tr = KLTTracker()
         seq = [tr.step(img) for _, img in rec.frames()]
-        vo = MonoVO(rec.camera.K, None, pitch_rad=rec.camera_pitch_rad)
-        for k, (ids, pts) in enumerate(seq):
-            vo.process(k, ids, pts)
-        res = vo.finish()
-        # the same VO on RUNS - 1 copies of the tracks with DROP of them missing (figure: the median)
-        from autolabel.geometry import evaluate
-        from autolabel.tracking import drop_tracks
-        from autolabel.vo import textbook_vo
-
+        res = run_vo(seq, rec.camera.K, pitch_rad=rec.camera_pitch_rad)
+        # all tracks, then RUNS - 1 copies of them with DROP missing (figure: the median)
         gt = to44(rec.ground_truth.poses())
-        pert, pert_tb = [], []
+        pert = [evaluate(res.poses, gt).ate_sim3_pct]
+        pert_tb = [evaluate(textbook_vo(seq, rec.camera.K), gt).ate_sim3_pct]
         for r in range(1, 3 if quick else RUNS):
             s = drop_tracks(seq, DROP, r)
-            v2 = MonoVO(rec.camera.K, None, pitch_rad=rec.camera_pitch_rad)
-            for k, (ids, pts) in enumerate(s):
-                v2.process(k, ids, pts)
-            pert.append(evaluate(v2.finish().poses, gt).ate_sim3_pct)
+            pert.append(evaluate(run_vo(s, rec.camera.K, pitch_rad=rec.camera_pitch_rad).poses, gt).ate_sim3_pct)
             pert_tb.append(evaluate(textbook_vo(s, rec.camera.K), gt).ate_sim3_pct)
         tid = np.concatenate([i for i, _ in seq])
         fr = np.concatenate([np.full(len(i), k) for k, (i, _) in enumerate(seq)])
@@ -125,7 +115,7 @@ def _synthetic_runs(quick: bool):
                                      {"track_id": tid, "frame": fr, "u": uv[:, 0], "v": uv[:, 1]},
                                      rec.camera_pitch_rad, seed, K=rec.camera.K)
         runs.append({"rec": rec, "seq": seq, "vo": res, "heights": heights, "gt": gt,
-                     "vo_perturbed_pct": pert, "textbook_perturbed_pct": pert_tb})
+                     "vo_runs_pct": pert, "textbook_runs_pct": pert_tb})
     return runs
 
 
@@ -133,12 +123,11 @@ def _synthetic_runs(quick: bool):
 def bench_synthetic(quick: bool) -> list[Figure]:
     import dataclasses
 
-    from autolabel.geometry import ate, evaluate, path_length
+    from autolabel.geometry import ate, path_length
     from autolabel.kiss import KissConfig, relative_poses
     from autolabel.pose_graph import PoseGraphConfig, PoseGraphInputs, solve
     from autolabel.scale import body_from_camera
     from autolabel.trajectory import trajectories
-    from autolabel.vo import textbook_vo
 
     runs = _synthetic_runs(quick)
     vo_pct, tb_pct, gps_pct, gpsimu_pct, mono_pct, speed_rms, gap = [], [], [], [], [], [], []
@@ -147,9 +136,8 @@ def bench_synthetic(quick: bool) -> list[Figure]:
     for r in runs:
         rec, res, gt = r["rec"], r["vo"], r["gt"]
         L = path_length(gt)
-        vo_pct.append(float(np.median([evaluate(res.poses, gt).ate_sim3_pct] + r["vo_perturbed_pct"])))
-        tb_pct.append(float(np.median([evaluate(textbook_vo(r["seq"], rec.camera.K), gt).ate_sim3_pct]
-                                      + r["textbook_perturbed_pct"])))
+        vo_pct.append(float(np.median(r["vo_runs_pct"])))
+        tb_pct.append(float(np.median(r["textbook_runs_pct"])))
         inp = PoseGraphInputs(t_ns=rec.timestamps_ns, vo_poses=res.poses, vo_causal=res.causal,
                               vo_valid=res.valid, road_height=r["heights"], road_height_causal=res.road_height_causal,
                               camera_height_m=rec.camera_height_m, camera_pitch_rad=rec.camera_pitch_rad,
@@ -189,9 +177,9 @@ def bench_synthetic(quick: bool) -> list[Figure]:
     figs = [
         Figure("odometry.synthetic_vo_ate_sim3_pct", float(np.mean(vo_pct)), "% of path", baseline=float(np.mean(tb_pct)),
                baseline_name="textbook frame-to-frame, same tracks", target=1.0, target_op="<=",
-               note=f"mean over {n} synthetic seeds x {frames} frames of each seed's median over {len(runs[0]['vo_perturbed_pct']) + 1} "
+               note=f"mean over {n} synthetic seeds x {frames} frames of each seed's median over {len(runs[0]['vo_runs_pct'])} "
                     f"runs (all tracks, then {DROP:.0%} dropped); per seed {np.round(vo_pct, 2).tolist()} vs textbook "
-                    f"{np.round(tb_pct, 2).tolist()}; every run {[np.round([evaluate(r['vo'].poses, r['gt']).ate_sim3_pct] + r['vo_perturbed_pct'], 2).tolist() for r in runs]}"),
+                    f"{np.round(tb_pct, 2).tolist()}; every run {[np.round(r['vo_runs_pct'], 2).tolist() for r in runs]}"),
         Figure("odometry.synthetic_gps_ate_pct", float(np.mean(gps_pct)), "% of path", target=1.0, target_op="<=",
                baseline=float(np.mean(gpsimu_pct)), baseline_name="GPS + IMU without wheel speed",
                note=f"SE(3)-aligned metric ATE, VO + GPS + IMU + wheel speed; per seed {np.round(gps_pct, 2).tolist()}; GPS+IMU only {np.round(gpsimu_pct, 2).tolist()}"),
