@@ -189,6 +189,11 @@ class MonoVO:
         self._strikes: dict[int, int] = {}  # landmark -> frames in a row off its track
         self._banned: set[int] = set()  # tracks whose landmark proved inconsistent (moving objects)
         self._outs: dict[int, int] = {}  # track -> times its landmark was struck out
+        # gtsam objects reused by every bundle adjustment: calibration, pixel noise, and the
+        # projection factors of the window's keyframes (keyframe -> landmark -> factor; a
+        # keyframe's observations never change, and most of them are in the next window too)
+        self._gtsam: tuple | None = None
+        self._factors: dict[int, dict[int, object]] = {}
 
     # ------------------------------------------------------------------ helpers
     def _undistort(self, pts: np.ndarray) -> np.ndarray:
@@ -220,8 +225,9 @@ class MonoVO:
 
     def _tracked(self, ids: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The map's landmarks among tracks ``ids`` (M,): their ids (L,), world points (L, 3) and pixels (L, 2)."""
-        have = np.array([int(i) in self.landmarks for i in ids], bool)
-        X = np.array([self.landmarks[int(i)] for i in ids[have]], np.float64).reshape(-1, 3)
+        lm = self.landmarks
+        have = np.array([i in lm for i in np.asarray(ids).tolist()], bool)
+        X = np.array([lm[i] for i in ids[have].tolist()], np.float64).reshape(-1, 3)
         return ids[have], X, np.asarray(pts, np.float64)[have]
 
     def _road_height(self, k: int, pose: np.ndarray) -> float:
@@ -525,7 +531,7 @@ class MonoVO:
             return LOST
         if cfg.strikes > 0:
             self._cull(T, ids, pts)
-        n_kf_tracked = sum(1 for i in self.obs[last_kf][0] if int(i) in self.landmarks)
+        n_kf_tracked = len(self.landmarks.keys() & self.obs[last_kf][0].tolist())
         # keyframes need parallax from translation: flow explained by the rotation since the
         # last keyframe gives no baseline (sharp turns would otherwise spawn keyframes
         # with tiny baselines and poorly triangulated landmarks)
@@ -584,7 +590,8 @@ class MonoVO:
 
     def _add_landmarks(self, k: int) -> None:
         ids, pts = self.obs[k]
-        new = np.array([int(i) not in self.landmarks and int(i) not in self._banned for i in ids], bool)
+        lm, banned = self.landmarks, self._banned
+        new = np.array([i not in lm and i not in banned for i in ids.tolist()], bool)
         if not new.any():
             return
         todo_ids, todo_pts = ids[new], pts[new]
@@ -617,51 +624,73 @@ class MonoVO:
 
     def _bundle_adjust(self) -> None:
         win = self._window()
-        if len(win) >= 3 and self._optimise(win, self.landmarks, self.cfg.max_ba_landmarks, self.cfg.ba_iterations):
+        for kf in [kf for kf in self._factors if kf not in win]:
+            del self._factors[kf]
+        if len(win) >= 3 and self._optimise(win, self.landmarks, self.cfg.max_ba_landmarks, self.cfg.ba_iterations,
+                                            reuse=True):
             self.counts["ba_runs"] += 1
 
     def _optimise(self, kfs: list[int], landmarks: dict[int, np.ndarray], max_landmarks: int,
-                  iterations: int, ranges: list[tuple[int, int, float, float]] = ()) -> bool:
+                  iterations: int, ranges: list[tuple[int, int, float, float]] = (), reuse: bool = False) -> bool:
         """Bundle-adjust keyframes ``kfs`` (the first two held) and their landmarks, in place.
 
         ``ranges``: optional ``(kf_a, kf_b, distance, sigma)`` soft constraints on the
-        distance between two keyframe centres (map units).
+        distance between two keyframe centres (map units). ``reuse``: keep the projection
+        factors made for the next call (the sliding window).
         """
         import gtsam
 
         cfg = self.cfg
-        seen: dict[int, list[tuple[int, np.ndarray]]] = {}
         have = np.fromiter(landmarks.keys(), np.int64, len(landmarks))
-        for kf in kfs:
+        # every observation of a landmark in these keyframes: (landmark, keyframe index, pixel)
+        o_lid, o_j, o_p = [], [], []
+        for j, kf in enumerate(kfs):
             ids, pts = self.kf_obs[kf]
             m = np.isin(ids, have)
-            for lid, p in zip(ids[m].tolist(), pts[m], strict=True):
-                seen.setdefault(lid, []).append((kf, p))
-        cand = [lid for lid, o in seen.items() if len(o) >= 2]
-        if len(cand) < cfg.min_pnp_inliers:
+            o_lid.append(ids[m].astype(np.int64))
+            o_j.append(np.full(int(m.sum()), j, np.int64))
+            o_p.append(np.asarray(pts, np.float64)[m])
+        o_lid, o_j, o_p = np.concatenate(o_lid), np.concatenate(o_j), np.concatenate(o_p).reshape(-1, 2)
+        lids, inv_idx, n_obs = np.unique(o_lid, return_inverse=True, return_counts=True)
+        # landmarks seen at least twice, most observed first (ties by id), at most max_landmarks
+        order = np.lexsort((lids, -n_obs))
+        order = order[n_obs[order] >= 2][:max_landmarks]
+        if len(order) < cfg.min_pnp_inliers:
             return False
-        cand.sort(key=lambda lid: (-len(seen[lid]), lid))
-        cand = cand[:max_landmarks]
-        K = gtsam.Cal3_S2(self.K[0, 0], self.K[1, 1], 0.0, self.K[0, 2], self.K[1, 2])
-        noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(cfg.huber_k),
-                                               gtsam.noiseModel.Isotropic.Sigma(2, cfg.pixel_sigma))
+        rank = np.full(len(lids), -1, np.int64)
+        rank[order] = np.arange(len(order))
+        r = rank[inv_idx]
+        sel = np.flatnonzero(r >= 0)
+        sel = sel[np.lexsort((o_j[sel], r[sel]))]  # by landmark rank, then keyframe order
+        cand = lids[order].tolist()
+        o_lid, o_j, o_p = o_lid[sel], o_j[sel], o_p[sel]
+        if self._gtsam is None:
+            self._gtsam = (gtsam.Cal3_S2(self.K[0, 0], self.K[1, 1], 0.0, self.K[0, 2], self.K[1, 2]),
+                           gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(cfg.huber_k),
+                                                          gtsam.noiseModel.Isotropic.Sigma(2, cfg.pixel_sigma)))
+        K, noise = self._gtsam
         g = gtsam.NonlinearFactorGraph()
         v = gtsam.Values()
-        xk = {kf: gtsam.symbol("x", kf) for kf in kfs}
-        L = lambda i: gtsam.symbol("l", i)  # noqa: E731
+        xk = [gtsam.symbol("x", kf) for kf in kfs]
         tight = gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)
         for j, kf in enumerate(kfs):
-            v.insert(xk[kf], gtsam.Pose3(self.poses[kf]))
+            v.insert(xk[j], gtsam.Pose3(self.poses[kf]))
             if j < 2:
-                g.add(gtsam.PriorFactorPose3(xk[kf], gtsam.Pose3(self.poses[kf]), tight))
+                g.add(gtsam.PriorFactorPose3(xk[j], gtsam.Pose3(self.poses[kf]), tight))
+        pos = {kf: j for j, kf in enumerate(kfs)}
         for a, b, dist, sigma in ranges:
-            g.add(gtsam.RangeFactorPose3(xk[a], xk[b], float(dist), gtsam.noiseModel.Isotropic.Sigma(1, float(sigma))))
-        Factor = gtsam.GenericProjectionFactorCal3_S2
+            g.add(gtsam.RangeFactorPose3(xk[pos[a]], xk[pos[b]], float(dist),
+                                         gtsam.noiseModel.Isotropic.Sigma(1, float(sigma))))
+        lkey = {lid: gtsam.symbol("l", lid) for lid in cand}
         for lid in cand:
-            lk = L(lid)
-            v.insert(lk, landmarks[lid])
-            for kf, p in seen[lid]:
-                g.add(Factor(p, noise, xk[kf], lk, K))
+            v.insert(lkey[lid], landmarks[lid])
+        Factor = gtsam.GenericProjectionFactorCal3_S2
+        made = [self._factors.setdefault(kf, {}) if reuse else {} for kf in kfs]
+        for lid, j, p in zip(o_lid.tolist(), o_j.tolist(), o_p, strict=True):
+            f = made[j].get(lid)
+            if f is None:
+                f = made[j][lid] = Factor(p, noise, xk[j], lkey[lid], K)
+            g.add(f)
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(iterations)
         try:
@@ -669,22 +698,19 @@ class MonoVO:
         except RuntimeError as e:  # indeterminant system: keep the current estimate
             log.debug("bundle adjustment failed: %s", e)
             return False
-        for kf in kfs:
-            self.poses[kf] = res.atPose3(xk[kf]).matrix()
+        for j, kf in enumerate(kfs):
+            self.poses[kf] = res.atPose3(xk[j]).matrix()
         for lid in cand:
-            landmarks[lid] = np.asarray(res.atPoint3(L(lid)))
+            landmarks[lid] = np.asarray(res.atPoint3(lkey[lid]))
         # drop landmarks that no longer fit (all observations checked at once)
-        obs_l = np.array([lid for lid in cand for _ in seen[lid]], np.int64)
-        obs_k = np.array([kf for lid in cand for kf, _ in seen[lid]], np.int64)
-        obs_p = np.array([p for lid in cand for _, p in seen[lid]], np.float64)
-        X_obs = np.array([landmarks[lid] for lid in cand for _ in seen[lid]], np.float64)
-        bad = np.zeros(len(obs_l), bool)
-        for kf in kfs:
-            sel = obs_k == kf
-            if sel.any():
-                uv, z = self._project(self.poses[kf], X_obs[sel])
-                bad[sel] = (z <= 0) | (np.linalg.norm(uv - obs_p[sel], axis=1) > 2 * cfg.max_reproj_px)
-        for lid in set(obs_l[bad].tolist()):
+        X_obs = np.array([landmarks[lid] for lid in o_lid.tolist()], np.float64).reshape(-1, 3)
+        bad = np.zeros(len(o_lid), bool)
+        for j, kf in enumerate(kfs):
+            s = o_j == j
+            if s.any():
+                uv, z = self._project(self.poses[kf], X_obs[s])
+                bad[s] = (z <= 0) | (np.linalg.norm(uv - o_p[s], axis=1) > 2 * cfg.max_reproj_px)
+        for lid in set(o_lid[bad].tolist()):
             del landmarks[lid]
         return True
 

@@ -17,6 +17,7 @@ log = logging.getLogger(__name__)
 RUNS = 5  # synthetic: per seed
 KITTI_RUNS = 10  # 51 frames: cheap, and 5 runs still gave medians 0.040-0.056 m
 DROP = 0.02
+SPEED_REPS = 3  # timed passes of tracking and VO for the throughput ratio
 
 
 def _track_all(rec, indices=None):
@@ -43,16 +44,23 @@ def bench_kitti(quick: bool) -> list[Figure]:
     rec = KittiRecording(root)
     frames = [img for _, img in rec.frames()]
     gt = to44(rec.poses())
-    cv2.setRNGSeed(0)
     from autolabel.tracking import KLTTracker
 
-    t0 = time.perf_counter()
-    tr = KLTTracker()
-    seq = [tr.step(f) for f in frames]
-    t_track = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    res = run_vo(seq, rec.camera.K)
-    t_vo = time.perf_counter() - t0
+    # throughput: tracking alone and VO on its tracks, timed SPEED_REPS times in turn after
+    # one untimed pass of each (imports, first-call set-up); the medians make the ratio
+    t_track, t_vo = [], []
+    for rep in range(SPEED_REPS + 1):
+        cv2.setRNGSeed(0)
+        t0 = time.perf_counter()
+        tr = KLTTracker()
+        seq = [tr.step(f) for f in frames]
+        t1 = time.perf_counter()
+        res = run_vo(seq, rec.camera.K)
+        t2 = time.perf_counter()
+        if rep:
+            t_track.append(t1 - t0)
+            t_vo.append(t2 - t1)
+    t_track, t_vo = float(np.median(t_track)), float(np.median(t_vo))
     ours = evaluate(res.poses, gt, fps=10)
     tb = evaluate(textbook_vo(seq, rec.camera.K), gt, fps=10)
     runs, tb_runs = [ours.ate_sim3_m], [tb.ate_sim3_m]
@@ -74,7 +82,8 @@ def bench_kitti(quick: bool) -> list[Figure]:
                     "median of the same runs"),
         Figure("odometry.speed_ratio_vs_tracking", fps_both / fps_track, "x", baseline=None,
                target=0.5, target_op=">=",
-               note=f"frames/s at 1226x370: tracking alone {fps_track:.1f}, tracks+vo {fps_both:.1f}"),
+               note=f"frames/s at 1226x370: tracking alone {fps_track:.1f}, tracks+vo {fps_both:.1f} "
+                    f"(median of {SPEED_REPS} timed passes after a warm-up pass)"),
     ]
 
 
