@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import types
 from pathlib import Path
 
 import cv2
@@ -396,10 +397,47 @@ def test_transformers_backend_random_small_config(tmp_path, world):
     pred = est.estimate(View(fr.rgb, world.K), (64, 128))
     assert pred.size == (64, 128) and pred.kind == RELATIVE_INVERSE and pred.valid.all()
     assert est._input_size((64, 128)) == (70, 126)  # multiples of the 14-pixel patch grid
-    # the road plane makes the relative output metric (scale and shift of inverse depth)
+    # random weights bear no relation to the road: the fit refuses (flagged, no pixel valid)
+    # instead of guessing a scale
     uv, z = road_targets(pred.K, pred.size, world.cfg.camera_pitch_rad, world.cfg.camera_height_m)
     out, fit = fit_metric(pred, uv, z, "road")
-    assert out.kind == METRIC and (out.values[out.valid] > 0).all() and np.isfinite(out.values).all()
+    assert not fit.ok and out.kind == METRIC and not out.valid.any() and out.flag == FLAG_NO_SCALE
+
+
+def test_transformers_backend_output_is_made_metric_by_the_road(tmp_path, world):
+    """The backend's pre/post-processing (patch-grid input size, bicubic resize back) with a
+    network that answers the true inverse depth at its input size (x 0.37 + 0.05: a relative
+    model's unknown scale and shift): the road fit must recover metric depth."""
+    torch = pytest.importorskip("torch")
+    pytest.importorskip("transformers", reason="transformers is not installed (the 'transformers' extra)")
+    import cv2
+
+    folder = tmp_path / "da"
+    sha = _tiny_depth_anything(folder)
+    est = make_estimator("transformers", path=folder, sha256=sha)
+    fr = world.frame(5)
+    size = (64, 128)
+
+    class TrueInverseDepth(torch.nn.Module):
+        def forward(self, pixel_values):
+            h, w = pixel_values.shape[-2:]
+            d = cv2.resize(fr.depth.astype(np.float32), (w, h), interpolation=cv2.INTER_NEAREST)
+            inv = np.where(d > 0, 1.0 / np.maximum(d, 1e-3), 0.0) * 0.37 + 0.05
+            return types.SimpleNamespace(predicted_depth=torch.from_numpy(inv.astype(np.float32))[None])
+
+    est.model = TrueInverseDepth()
+    pred = est.estimate(View(fr.rgb, world.K), size)
+    assert pred.kind == RELATIVE_INVERSE and pred.size == size
+    uv, z = road_targets(pred.K, pred.size, world.cfg.camera_pitch_rad, world.cfg.camera_height_m)
+    out, fit = fit_metric(pred, uv, z, "road")
+    assert fit.ok and out.kind == METRIC and out.valid.mean() > 0.5
+    # inverse depth = (relative - 0.05) / 0.37: the fit finds that scale and shift
+    assert fit.scale == pytest.approx(1 / 0.37, rel=0.03) and fit.shift == pytest.approx(-0.05 / 0.37, abs=0.01)
+    gt = resize_depth(fr.depth, size)
+    v = out.valid & (gt > 0) & (gt < 30)
+    rel = np.abs(out.values[v] - gt[v]) / gt[v]
+    # resampling blurs the depth edges (the tails); the surfaces come back within a few %
+    assert v.mean() > 0.5 and np.median(rel) < 0.05 and np.mean(rel < 0.25) > 0.9
 
 
 def test_transformers_backend_refuses_bad_checkpoints(tmp_path):
@@ -595,7 +633,10 @@ def test_stage_sgbm_on_stereo_with_a_broken_right_frame(world, tmp_path):
         KittiRecording(root)
 
 
-def test_stage_transformers_backend_is_made_metric(stage_build, tmp_path):
+def test_stage_transformers_backend_refuses_unscalable_frames(stage_build, tmp_path):
+    """The stage with the transformers backend end to end (config keys, checkpoint hash,
+    provenance); its random-weight network cannot be fitted to the road, and the frames must
+    say so. (The metric fit of a fittable output: the backend test above.)"""
     pytest.importorskip("transformers", reason="transformers is not installed (the 'transformers' extra)")
     import pyarrow.parquet as pq
 
@@ -615,9 +656,9 @@ def test_stage_transformers_backend_is_made_metric(stage_build, tmp_path):
         fr = pq.read_table(out / "frames.parquet").to_pandas()
         assert np.isfinite(d).all() and (d >= 0).all()
         ok = fr.flag.to_numpy() == 0
-        # random weights bear no relation to the road, so the robust fit refuses most frames:
+        # random weights bear no relation to the road, so the robust fit refuses the frames:
         # they are flagged and written as 0, never given a guessed scale
-        assert set(fr.flag_name) <= {"ok", "no_scale"} and (d[~ok] == 0).all()
+        assert (~ok).mean() >= 0.5 and set(fr.flag_name[~ok]) == {"no_scale"} and (d[~ok] == 0).all()
         assert set(fr.scale_source[ok]) <= {scale} and set(fr.scale_source[~ok]) == {"none"}
         res = [o for o in rep.outcomes if o.task.stage == "depth"][0].result
         assert res.models == {"depth_anything:da": sha} and "transformers" in res.provenance["depth"]

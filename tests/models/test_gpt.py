@@ -32,6 +32,7 @@ from models.gpt_data import (
     NONE,
     TRAJ,
     VIDEO,
+    DatasetError,
     ShardSchemaError,
     ShardWindows,
     TokenArrayWindows,
@@ -91,9 +92,10 @@ def tcfg(**kw) -> TrainConfig:
 
 def write_dataset(root: Path, recordings: dict[str, tuple[str, int]], k: int = K, seed: int = 0,
                   windows: list[tuple] | None = None, drop_column: str | None = None,
-                  row_group: int = 5) -> dict[str, dict[str, np.ndarray]]:
+                  row_group: int = 5, edit=None) -> dict[str, dict[str, np.ndarray]]:
     """DIR/meta/info.json + DIR/data/<split>-*.parquet (pipelines.schema.frame_schema rows);
-    ``recordings``: id -> (split, frames). Returns the columns written per recording."""
+    ``recordings``: id -> (split, frames); ``edit(rid, columns)`` may change a recording's
+    columns (in place) before they are written. Returns the columns written per recording."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -114,6 +116,8 @@ def write_dataset(root: Path, recordings: dict[str, tuple[str, int]], k: int = K
             "traj_past_token": rng.integers(0, k, n).astype(np.int16),
             "traj_future_token": rng.integers(0, k, n).astype(np.int16),
         }
+        if edit is not None:
+            edit(rid, written[rid])
     for split, rids in by_split.items():
         for i, rid in enumerate(rids):  # one shard per recording, row groups of `row_group` rows
             w = written[rid]
@@ -288,6 +292,46 @@ def test_windows_parquet_and_invalid_tokens(tmp_path):
     assert len(items) == 2  # the run 2..8 holds windows starting at 2 and 3
     img, _, _ = parse_sequence(Vocab(V_IMG, K), items[1][0], 3, 3, T)
     assert np.array_equal(img, rows["r"]["image_tokens"][3:9])
+
+
+def _invalid(frame: int, column: str, value: int):
+    def edit(rid, cols):
+        cols[column][frame] = value
+    return edit
+
+
+def test_windows_with_invalid_trajectory_tokens_are_skipped_or_refused(tmp_path):
+    # no meta/windows.parquet: a window holding a -1 (no trajectory) token is skipped
+    a = tmp_path / "a"
+    rows = write_dataset(a, {"r": ("train", 12)}, edit=_invalid(5, "traj_past_token", -1))
+    clean = tmp_path / "clean"
+    write_dataset(clean, {"r": ("train", 12)})
+    # 12 frames hold windows at 0..6; the -1 at frame 5 is in windows 0..5 (the past tokens of
+    # all six frames of a window are used), so only the window at 6 is left
+    assert len(list(ShardWindows(clean, "train", 3, 3, stride_s=0.1))) == 7
+    items = list(ShardWindows(a, "train", 3, 3, stride_s=0.1))
+    assert len(items) == 1
+    img, _, _ = parse_sequence(Vocab(V_IMG, K), items[0][0], 3, 3, T)
+    assert np.array_equal(img, rows["r"]["image_tokens"][6:12])
+    # listed as valid by meta/windows.parquet: refused, naming the recording and the frame
+    b = tmp_path / "b"
+    write_dataset(b, {"r": ("train", 12)}, windows=[("train", "r", 0, 12)], edit=_invalid(5, "traj_past_token", -1))
+    with pytest.raises(DatasetError, match=r"frame 0 of recording 'r' as valid, but a trajectory token"):
+        list(ShardWindows(b, "train", 3, 3, stride_s=0.1))
+
+
+def test_image_tokens_outside_the_vocabulary_are_refused(tmp_path):
+    write_dataset(tmp_path, {"r": ("train", 12)}, edit=_invalid(7, "image_tokens", V_IMG))
+    # caught while the shard is read, naming the file and its row group (frames 5..9)
+    with pytest.raises(DatasetError, match=rf"train-00000-of-00001.parquet: row group 1 holds image token {V_IMG} >= V_img={V_IMG}"):
+        list(ShardWindows(tmp_path, "train", 3, 3, stride_s=0.1))
+
+
+def test_listed_windows_missing_from_the_shards_are_refused(tmp_path):
+    # windows.parquet lists frames 0..14, the shard holds 0..11
+    write_dataset(tmp_path, {"r": ("train", 12)}, windows=[("train", "r", 0, 15)])
+    with pytest.raises(DatasetError, match=r"lists frames 0\.\.14 of recording 'r', but the train shards lack frame 12"):
+        list(ShardWindows(tmp_path, "train", 3, 3, stride_s=0.1))
 
 
 def test_token_array_windows_and_sampler_resume():

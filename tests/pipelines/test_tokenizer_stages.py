@@ -126,7 +126,8 @@ def test_importance_outputs_follow_the_ground_truth(built):
     res = report.outcomes
     prov = [o.result.provenance for o in res if o.task.stage == "importance"]
     assert all(p["importance"] == "source-provided" for p in prov)
-    assert all("disparity" in p["importance.depth"] or "depth" in p["importance.depth"] for p in prov)
+    assert all(p["importance.depth"] in ("source-provided (depth)", "source-provided (disparity and Camera.bf)")
+               for p in prov), prov
     # the bdd palette has no road class: road comes from the ground plane (depth + camera height)
     assert all("ground plane" in p["importance.road"] for p in prov)
     assert all(o.result.counts["road_from_depth"] == 12 for o in res if o.task.stage == "importance")
