@@ -62,7 +62,7 @@ from autolabel.segmentation.maskrcnn import (
     resize_frame,
     save_segmenter,
 )
-from pipelines.errors import D3navError, SourceError
+from pipelines.errors import ConfigError, D3navError, SourceError
 
 log = logging.getLogger(__name__)
 
@@ -268,10 +268,14 @@ def to_target(img: np.ndarray, ids: np.ndarray, labels: np.ndarray):
                "masks": torch.from_numpy(masks.astype(np.uint8)).reshape(-1, *ids.shape)}
 
 
-def load_samples(specs: Sequence[str], arch: ArchConfig, cfg: TrainConfig, cache_dir, bar) -> list[Sample]:
+def load_samples(specs: Sequence[str], arch: ArchConfig, cfg: TrainConfig, cache_dir, bar,
+                 ids: list[str] | None = None) -> list[Sample]:
+    """Training samples of the recordings ``specs``; their recording ids are appended to ``ids``."""
     lookup = label_lookup(arch)
     samples: list[Sample] = []
     for rec in open_specs(specs, cache_dir):
+        if ids is not None:
+            ids.append(rec.id)
         idx = range(0, len(rec), max(1, cfg.frame_stride))
         for i in bar(idx, desc=f"read {rec.id}"):
             t = read_truth(rec, [i])[0]
@@ -365,8 +369,9 @@ def train_segmenter(cfg: TrainConfig = TrainConfig(), run: RunConfig = RunConfig
         torch.set_rng_state(ex["torch_rng"])
         log.info("resuming %s at step %d", out, step)
 
-    samples = load_samples(cfg.train, arch, cfg, run.cache_dir, bar)
-    heldout = _heldout(cfg, run)
+    train_ids: list[str] = []
+    samples = load_samples(cfg.train, arch, cfg, run.cache_dir, bar, train_ids)
+    heldout = _heldout(cfg, run, set(train_ids))
     n_inst = int(sum(len(s.labels) for s in samples))
     log.info("training on %d frames (%d instances), %d held-out frames", len(samples), n_inst,
              sum(len(v) for v in heldout.values()))
@@ -431,9 +436,12 @@ def train_segmenter(cfg: TrainConfig = TrainConfig(), run: RunConfig = RunConfig
     return rep
 
 
-def _heldout(cfg: TrainConfig, run: RunConfig) -> dict[str, list[FrameTruth]]:
+def _heldout(cfg: TrainConfig, run: RunConfig, train_ids: set[str] = frozenset()) -> dict[str, list[FrameTruth]]:
     out = {}
-    for rec in open_specs(cfg.heldout, run.cache_dir):
+    for spec, rec in zip(cfg.heldout, open_specs(cfg.heldout, run.cache_dir), strict=True):
+        if rec.id in train_ids:
+            raise ConfigError("heldout", f"recording {rec.id!r} ({spec}) is also a training recording: its "
+                              "metrics would be on the training data (give another recording, or --no-heldout)")
         n = len(rec) if run.eval_frames is None else min(len(rec), run.eval_frames)
         out[rec.id] = read_truth(rec, range(n))
     return out

@@ -47,11 +47,18 @@ from autolabel.segmentation.train import (
     read_truth,
     train_segmenter,
 )
-from pipelines.errors import CorruptFileError, D3navError, MissingFileError, StageFailed
+from pipelines.errors import (
+    ConfigError,
+    CorruptFileError,
+    D3navError,
+    MissingFileError,
+    StageFailed,
+)
 from pipelines.sources.base import CLASS_ID
 
 VEH, TWO, PED = CLASS_ID["vehicle"], CLASS_ID["two_wheeler"], CLASS_ID["pedestrian"]
 TINY = "synthetic:seed=5,frames=6,width=256,height=128,fps=2"
+TINY_HELDOUT = "synthetic:seed=6,frames=4,width=256,height=128,fps=2"  # another world
 # tiny models: 256x128 processing, small heads
 TINY_ARCH = ArchConfig(fpn_channels=32, mask_head_channels=32, mask_head_layers=2, box_head_dim=64,
                        rpn_post_nms_train=200, box_batch_per_image=64,
@@ -337,9 +344,14 @@ def test_coco_checkpoint_loader_with_same_keys_and_shapes(tmp_path):
 def test_training_resume_equals_uninterrupted(tmp_path, cache, monkeypatch):
     from autolabel.segmentation import train as T
 
-    cfg = TrainConfig(train=(TINY,), heldout=(TINY,), arch=TINY_ARCH, min_size=128, max_size=256, steps=4,
-                      warmup_steps=1)
     run = dict(cache_dir=str(cache), threads=1, progress=False, eval_every=2, checkpoint_every=2)
+    # a held-out recording that is also trained on would report training-data metrics
+    same = TrainConfig(train=(TINY,), heldout=(TINY.replace("frames=6", "frames=3"),), arch=TINY_ARCH, steps=1)
+    with pytest.raises(ConfigError, match="heldout.*'synth-s0005'.*is also a training recording"):
+        train_segmenter(same, RunConfig(out=str(tmp_path / "same.pt"), **run))
+    assert not (tmp_path / "same.pt").exists()
+    cfg = TrainConfig(train=(TINY,), heldout=(TINY_HELDOUT,), arch=TINY_ARCH, min_size=128, max_size=256, steps=4,
+                      warmup_steps=1)
     full = train_segmenter(cfg, RunConfig(out=str(tmp_path / "a.pt"), **run))
     assert [h["step"] for h in full["history"]] == [2, 4]
     assert set(full["final"]["pixel_iou"]) == {"vehicle", "two_wheeler", "pedestrian"}
@@ -376,15 +388,18 @@ def test_training_resume_equals_uninterrupted(tmp_path, cache, monkeypatch):
         train_segmenter(cfg, RunConfig(out=str(tmp_path / "c.pt"), **run))
 
 
-def test_train_cli_main(tmp_path, cache):
+def test_train_cli_main(tmp_path, cache, capsys):
     from autolabel.segmentation.train import main
 
     rc = main(["--out", str(tmp_path / "cli.pt"), "--train", TINY, "--no-heldout", "--steps", "1",
                "--min-size", "128", "--max-size", "256", "--cache-dir", str(cache), "--threads", "1",
                "--no-progress", "--fpn-channels", "32"])
     assert rc == 0 and (tmp_path / "cli.pt.sha256").is_file()
+    capsys.readouterr()
     assert main(["--out", str(tmp_path / "x.pt"), "--train", "kitti:/nonexistent", "--no-heldout",
                  "--steps", "1", "--no-progress"]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "/nonexistent" in err and "Traceback" not in err
 
 
 # ----------------------------------------------------------------------------- ground truth

@@ -405,13 +405,14 @@ def test_nan_loss_stops_and_keeps_last_good_state(recordings, tmp_path, monkeypa
 
 def test_finetune_from_checkpoint_and_variant_mismatch(recordings, tmp_path):
     fdirs, idirs = [d[0] for d in recordings], [d[1] for d in recordings]
-    base = train_tokenizer(fdirs, idirs, tmp_path / "base", quick_cfg(steps=30, lr=3e-3), model_cfg=tiny())
-    ft = train_tokenizer(fdirs, idirs, tmp_path / "ft", quick_cfg(steps=3, warmup_steps=0, lr=1e-4),
+    # all three measured on the same held-out quarter of the frames (val=0.25), never trained on
+    base = train_tokenizer(fdirs, idirs, tmp_path / "base", quick_cfg(steps=30, lr=3e-3), val=0.25, model_cfg=tiny())
+    ft = train_tokenizer(fdirs, idirs, tmp_path / "ft", quick_cfg(steps=3, warmup_steps=0, lr=1e-4), val=0.25,
                          model_cfg=tiny(), init_checkpoint=base.checkpoint, init_sha256=base.sha256)
     assert ft.info["init_sha256"] == base.sha256 and ft.sha256 != base.sha256
     # it starts from the base's weights: after 3 small steps it reconstructs far better
     # than a model trained from scratch for the same 3 steps
-    fresh = train_tokenizer(fdirs, idirs, tmp_path / "fresh", quick_cfg(steps=3, warmup_steps=0, lr=1e-4),
+    fresh = train_tokenizer(fdirs, idirs, tmp_path / "fresh", quick_cfg(steps=3, warmup_steps=0, lr=1e-4), val=0.25,
                             model_cfg=tiny())
     psnr = {k: r.info["validation_metrics"]["psnr"] for k, r in (("base", base), ("ft", ft), ("fresh", fresh))}
     assert psnr["ft"] > psnr["fresh"] + 3.0 and psnr["ft"] > psnr["base"] - 1.0, psnr

@@ -141,7 +141,7 @@ def test_frames_sort_numerically_and_duplicates_are_dropped(tmp_path):
 
 
 def test_missing_folder_and_empty_frames(tmp_path):
-    with pytest.raises(MissingFileError):
+    with pytest.raises(MissingFileError, match=r"nope: recording folder not found \(expected a bdd folder"):
         BddRecording(tmp_path / "nope")
     (tmp_path / "e" / "rgb_img").mkdir(parents=True)
     with pytest.raises(MissingFileError, match="no frames"):
@@ -214,7 +214,7 @@ def test_sensor_csv_errors(tmp_path):
     head = "timestamp,latitude,longitude,speed\n"
     root = tmp_path / "a"
     make_bdd(root, n=2, csv_text=head + f"{T0 + 100},12.9,77.5,1.0\n{T0},12.9,77.5,1.0\n")
-    with pytest.raises(TimestampError):
+    with pytest.raises(TimestampError, match=r"a\.csv: sensor CSV timestamps go backwards at entry 1.*expected monotonically"):
         BddRecording(root)
     root = tmp_path / "b"
     make_bdd(root, n=2, csv_text=head + f"{T0},12.9,77.5,1.0\n{T0},12.9,77.5,1.0\n{T0 + 100},12.91,77.5,2\n")

@@ -129,7 +129,7 @@ def test_layout_and_recording(rec, small):
     files = rec.files()
     assert files == sorted(files) and all(p.is_file() for p in files)
     assert small / "gt" / "agents.parquet" in files
-    with pytest.raises(MissingFileError):
+    with pytest.raises(MissingFileError, match=r"gt/world\.json: not a synthetic recording"):
         SyntheticRecording(small / "rgb_img")
 
 
