@@ -383,14 +383,17 @@ def _check_local(files: list[PlannedFile], folder: Path, exact: bool = True) -> 
 
 def _publish_folder(dest: Path, files: list[PlannedFile], overwrite: bool, result: dict) -> None:
     old = False
+    # overwrite replaces a d3nav dataset (a previous publish), never a file or a folder of
+    # other things: a mistyped target must not delete someone's files
     if dest.is_symlink() or (dest.exists() and not dest.is_dir()):
-        if not overwrite:
-            raise DatasetError(f"{dest} exists and is not a folder; pass overwrite=True (--overwrite) to replace it")
-        old = True
+        raise DatasetError(f"{dest} exists and is not a folder; refusing to replace it (choose another target)")
     elif dest.is_dir() and any(dest.iterdir()):
         if not _check_local(files, dest):
             result.update(status="unchanged", verified={"files": len(files), "sha256": len(files), "git_blob_id": 0})
             return
+        if not (dest / "meta" / "info.json").is_file():
+            raise DatasetError(f"{dest} is not empty and holds no d3nav dataset; refusing to replace it, even with "
+                               "--overwrite (empty it yourself, or choose another target)")
         if not overwrite:
             raise DatasetError(f"{dest} already exists and holds other files; pass overwrite=True (--overwrite) "
                                "to replace it, or choose another target")

@@ -310,17 +310,18 @@ def _export_dest(config: Config, base_dir: Path) -> Path:
 
 def _check_export(stages, planner, config: Config, base_dir: Path, overwrite: bool) -> None:
     """Before anything runs: refuse a build whose export would be refused at its end."""
-    if overwrite:
-        return
     dest = _export_dest(config, base_dir)
     for stage in stages:
         fn = getattr(stage, "export_conflict", None)
         if fn is None or stage.scope != "global":
             continue
-        why = fn(dest, planner.tasks(stage)[0].key)
-        if why:
-            raise PipelineError(f"{why}: pass --overwrite (make dataset ARGS=--overwrite) to replace it, or set "
-                                f"build.output to another folder; nothing was run")
+        conflict = fn(dest, planner.tasks(stage)[0].key, overwrite)
+        if conflict:
+            why, replaceable = conflict
+            hint = ("pass --overwrite (make dataset ARGS=--overwrite) to replace it, or set build.output to "
+                    "another folder" if replaceable else
+                    "--overwrite only replaces a d3nav dataset: set build.output to another folder (or empty it)")
+            raise PipelineError(f"{why}: {hint}; nothing was run")
 
 
 def _export(stages, report, cache: Cache, config: Config, base_dir: Path, overwrite: bool) -> Path | None:

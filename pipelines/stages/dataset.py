@@ -696,24 +696,25 @@ class Shards(Stage):
             return Path(dest)
         return export_dataset(src, dest, overwrite=overwrite)
 
-    def export_conflict(self, dest: Path, key: str) -> str | None:
+    def export_conflict(self, dest: Path, key: str, overwrite: bool = False) -> tuple[str, bool] | None:
         """Why exporting this build's dataset (``dataset_id`` = the task ``key``) to ``dest``
-        would be refused without ``--overwrite``; None when it would not. The runner asks
-        before running anything, so a build is not refused at its end."""
+        would be refused: ``(reason, replaceable)``, replaceable meaning ``--overwrite`` lifts it
+        (another d3nav dataset); None when it would not be refused. The runner asks before
+        running anything, so a build is not refused at its end."""
         dest = Path(dest)
         if not dest.exists():
             return None
-        if not dest.is_dir():
-            return f"build.output {dest} exists and is not a folder"
+        if dest.is_symlink() or not dest.is_dir():
+            return f"build.output {dest} exists and is not a folder", False
         if not any(dest.iterdir()):
             return None
         if not (dest / "meta" / "info.json").is_file():
-            return f"build.output {dest} is not empty and holds no d3nav dataset"
+            return f"build.output {dest} is not empty and holds no d3nav dataset", False
         theirs = _dataset_id(dest)
-        if theirs == key:
+        if theirs == key or overwrite:
             return None
         return (f"build.output {dest} holds the dataset of another build (dataset_id {theirs}; this build's "
-                f"will be {key})")
+                f"will be {key})"), True
 
     # ------------------------------------------------------------ reading one recording
     def _recording_rows(self, ctx, rid: str, t_info: dict, q) -> dict:
@@ -1102,16 +1103,19 @@ def export_dataset(stage_output_dir: str | Path, dest: str | Path, overwrite: bo
     src_abs = src.absolute()
     if dest == src_abs or src_abs in dest.parents or dest in src_abs.parents:
         raise DatasetError(f"cannot export {src} to {dest}: one folder contains the other")
-    if dest.exists() and not overwrite:
+    if dest.exists():
+        # overwrite replaces another d3nav dataset, never a file or a folder of other things
+        # (a mistyped build.output must not delete someone's files)
         if dest.is_file() or dest.is_symlink():
-            raise DatasetError(f"{dest} exists and is not a folder; pass overwrite=True (--overwrite) to replace it")
+            raise DatasetError(f"{dest} exists and is not a folder; refusing to replace it (choose another "
+                               "build.output)")
         if any(dest.iterdir()):
             other = _dataset_root(dest)
             theirs = _dataset_id(other) if other is not None else None
             if other is None or other != dest:
-                raise DatasetError(f"{dest} is not empty and holds no d3nav dataset; refusing to replace it "
-                                   "(pass overwrite=True / --overwrite, or choose another build.output)")
-            if theirs != _dataset_id(src):
+                raise DatasetError(f"{dest} is not empty and holds no d3nav dataset; refusing to replace it, even "
+                                   "with overwrite (empty it yourself, or choose another build.output)")
+            if theirs != _dataset_id(src) and not overwrite:
                 raise DatasetError(f"{dest} holds another dataset (dataset_id {theirs}, this build's is "
                                    f"{_dataset_id(src)}); pass overwrite=True / --overwrite to replace it")
     dest.parent.mkdir(parents=True, exist_ok=True)

@@ -162,10 +162,12 @@ def test_prediction_never_keeps_nan_or_negative():
 def test_resize_depth_never_mixes_invalid():
     d = np.zeros((8, 8), np.float32)
     d[:, 4:] = 10.0
+    # the invalid (0) left half stays invalid and the right half keeps its value: no 5 m
+    # average at the boundary, in either direction
     small = resize_depth(d, (4, 4))
-    assert set(np.unique(small)) <= {0.0, 10.0}
+    assert np.array_equal(small, np.tile([0.0, 0.0, 10.0, 10.0], (4, 1)))
     big = resize_depth(d, (16, 16))
-    assert set(np.unique(big)) <= {0.0, 10.0}
+    assert np.array_equal(big, np.tile(np.r_[np.zeros(8), np.full(8, 10.0)], (16, 1)))
 
 
 def test_to_grid_maps_between_crops():
@@ -176,7 +178,8 @@ def test_to_grid_maps_between_crops():
     K2[0, 2] -= 8  # half size, cropped 8 columns
     q = p.to_grid(K2, (32, 48))
     cols = q.values[10]
-    assert np.all(np.diff(cols) > 0) and abs(cols[0] - (2 * 8 + 1.5)) <= 1.5
+    # grid pixel x sits at source column 16.5 + 2x (pixel centres), which holds value 17.5 + 2x
+    assert np.allclose(cols, 17.5 + 2 * np.arange(48), atol=0.05)
 
 
 # ============================================================ multiview

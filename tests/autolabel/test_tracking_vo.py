@@ -142,7 +142,8 @@ def test_vo_lost_then_reinitialised_keeps_going(kitti_tracks):
     res = run_vo([tr.step(f) for f in seq_frames], rec.camera.K)
     assert res.counts["lost"] >= 1 and res.counts["initialisations"] >= 2
     assert (res.flags[-10:] == OK).all()
-    assert LOST in res.flags or NO_FEATURES in res.flags
+    # the two black frames themselves: no texture, flagged so, never a pose guess called ok
+    assert set(res.flags[12:14].tolist()) <= {LOST, NO_FEATURES} and NO_FEATURES in res.flags[12:14]
 
 
 def test_alignment_recovers_a_known_similarity():

@@ -219,6 +219,12 @@ def test_hash_split_rule_is_deterministic():
     ids = [f"drive-{i}" for i in range(400)]
     a = [hash_split(i, 0.15, 0.15) for i in ids]
     assert a == [hash_split(i, 0.15, 0.15) for i in ids]
+    # the same in another interpreter with another str hash salt (Python's hash() would differ)
+    code = ("import sys; from pipelines.registry import hash_split; "
+            "print(','.join(hash_split(f'drive-{i}', 0.15, 0.15) for i in range(400)))")
+    env = {**os.environ, "PYTHONHASHSEED": "12345"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.strip().split(",") == a
     frac_test = a.count("test") / len(a)
     assert 0.08 < frac_test < 0.22 and a.count("train") > 200
 

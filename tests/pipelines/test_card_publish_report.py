@@ -455,6 +455,16 @@ def test_publish_to_a_folder_gives_a_copy_datasets_reads_identically(fast, tmp_p
     assert publish(src, str(dest), overwrite=True)["status"] == "uploaded"
     assert not (dest / "notes.txt").exists() and tree(dest) == b
     assert sorted(p.name for p in dest.parent.iterdir()) == ["bengaluru"]  # no temporary folders left
+    # a folder that holds no dataset, or a file, is never replaced, even with overwrite
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "thesis.tex").write_text("years of work")
+    with pytest.raises(DatasetError, match="holds no d3nav dataset; refusing to replace it, even with --overwrite"):
+        publish(src, str(mine), overwrite=True)
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(DatasetError, match="is not a folder; refusing"):
+        publish(src, str(tmp_path / "file"), overwrite=True)
+    assert (mine / "thesis.tex").read_text() == "years of work" and (tmp_path / "file").read_text() == "x"
 
 
 def test_folder_upload_failing_half_way_leaves_nothing_and_a_retry_succeeds(fast, tmp_path, monkeypatch):

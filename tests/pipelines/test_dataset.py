@@ -348,6 +348,10 @@ def test_templates_fitted_on_20k_paths_generalise_to_held_out_paths():
     assert np.allclose(e["ade"], 1.0) and np.allclose(e["fde"], 1.0) and np.all(e["dtw"] <= 8.0 + 1e-9)
     straight = np.stack([np.arange(1, 9) * 5.0, np.zeros(8)], 1).reshape(1, -1)
     assert path_length(straight)[0] == pytest.approx(40.0)
+    # on a straight path (waypoints 5 m apart) no warping beats the diagonal: DTW = 8 x 1 m
+    side = straight.copy()
+    side[:, 1::2] += 1.0
+    assert path_errors(straight, side)["dtw"] == pytest.approx([8.0])
 
 
 # ================================================================ shards through the engine
@@ -667,7 +671,13 @@ def test_export_is_atomic_and_never_overwrites_another_dataset(built, tmp_path, 
     (junk / "notes.txt").write_text("mine")
     with pytest.raises(DatasetError, match="holds no d3nav dataset"):
         export_dataset(ds, junk)
-    assert (junk / "notes.txt").read_text() == "mine"
+    # ... even with overwrite (which replaces another dataset, not someone's files), and a file
+    with pytest.raises(DatasetError, match="holds no d3nav dataset; refusing to replace it, even with overwrite"):
+        export_dataset(ds, junk, overwrite=True)
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(DatasetError, match="is not a folder; refusing"):
+        export_dataset(ds, tmp_path / "afile", overwrite=True)
+    assert (junk / "notes.txt").read_text() == "mine" and (tmp_path / "afile").read_text() == "x"
     with pytest.raises(DatasetError, match="not a built dataset"):
         export_dataset(junk, tmp_path / "x")
 
@@ -768,3 +778,11 @@ def test_build_into_another_builds_dataset_is_refused_before_anything_runs(tmp_p
     report = build(p, cfg, overwrite=True)
     assert report.ok and tree(dest) == tree(report.output_dir("shards") / "dataset")
     assert build(p, cfg).ok  # the same build again: no conflict
+    # a build.output holding other things is refused, --overwrite or not, before anything runs
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "calib.txt").write_text("P0: 1 0 0")
+    cfg2 = dataset_config(tmp_path / "w", [f"build.output={mine}", "shards.window_frames=30"], p)
+    with pytest.raises(PipelineError, match="holds no d3nav dataset: --overwrite only replaces a d3nav dataset"):
+        build(p, cfg2, overwrite=True)
+    assert [x.name for x in mine.iterdir()] == ["calib.txt"]
