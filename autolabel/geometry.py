@@ -16,10 +16,13 @@ Metrics:
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+log = logging.getLogger(__name__)
 
 
 def to44(p: np.ndarray) -> np.ndarray:
@@ -44,10 +47,26 @@ def inv(T: np.ndarray) -> np.ndarray:
 
 
 def read_kitti_poses(path: Path) -> np.ndarray:
-    """KITTI pose file → (N, 4, 4)."""
-    rows = np.loadtxt(path, dtype=np.float64, ndmin=2)
+    """KITTI pose file (one line of 12 numbers, a row-major 3x4 pose, per frame) → (N, 4, 4).
+
+    Raises :class:`~pipelines.errors.MissingFileError` / :class:`~pipelines.errors.CorruptFileError`
+    naming the file."""
+    from pipelines.errors import CorruptFileError, MissingFileError
+
+    path = Path(path)
+    if not path.is_file():
+        what = "is a folder" if path.is_dir() else "not found"
+        raise MissingFileError(path, f"{what}; expected a KITTI pose file (12 numbers per line)")
+    if not path.read_text(errors="replace").strip():
+        raise CorruptFileError(path, "no poses; expected one line of 12 numbers per frame")
+    try:
+        rows = np.loadtxt(path, dtype=np.float64, ndmin=2)
+    except ValueError as e:
+        raise CorruptFileError(path, f"not a KITTI pose file ({e}); expected 12 numbers per line") from None
+    if rows.size == 0:
+        raise CorruptFileError(path, "no poses; expected one line of 12 numbers per frame")
     if rows.shape[1] != 12:
-        raise ValueError(f"{path}: expected 12 numbers per line, got {rows.shape[1]}")
+        raise CorruptFileError(path, f"expected 12 numbers per line, got {rows.shape[1]}")
     return to44(rows.reshape(-1, 3, 4))
 
 
@@ -57,9 +76,14 @@ def write_kitti_poses(path: Path, poses: np.ndarray) -> None:
 
 
 def rotation_angle(R: np.ndarray) -> np.ndarray:
-    """Rotation angle(s) in radians of (..., 3, 3) matrices."""
+    """Rotation angle(s) in radians of (..., 3, 3) matrices.
+
+    atan2 of the skew and trace parts: exact near 0 (arccos of the trace is not, and a pose
+    file's rotations, written to 9 digits, are orthonormal only to ~1e-9)."""
+    R = np.asarray(R, np.float64)
     c = (np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0
-    return np.arccos(np.clip(c, -1.0, 1.0))
+    w = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
+    return np.arctan2(np.linalg.norm(w, axis=-1) / 2.0, c)
 
 
 def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool) -> tuple[float, np.ndarray, np.ndarray]:
@@ -158,10 +182,24 @@ def scale_drift(est: np.ndarray, ref: np.ndarray, gap: int = 10) -> float:
 
 
 def evaluate(est: np.ndarray, ref: np.ndarray, fps: float | None = None, rpe_gap: int = 1) -> OdometryMetrics:
-    """All odometry metrics of ``est`` against ``ref`` (same length, frame-aligned)."""
+    """All odometry metrics of ``est`` against ``ref`` (same length, frame-aligned).
+
+    Frames whose estimated or reference pose is not finite (a reference with gaps) are left
+    out, with a warning; the RPE then steps between the remaining frames. Fewer than 3
+    finite frames raise :class:`~pipelines.errors.PoseError`."""
+    from pipelines.errors import PoseError
+
     est, ref = to44(est), to44(ref)
     if est.shape != ref.shape:
-        raise ValueError(f"estimate has {len(est)} poses, reference {len(ref)}")
+        raise PoseError(f"estimate has {len(est)} poses, reference {len(ref)}; expected one of each per frame")
+    finite = np.isfinite(est).all((1, 2)) & np.isfinite(ref).all((1, 2))
+    if finite.sum() < 3:
+        raise PoseError(f"only {int(finite.sum())} of {len(est)} frames have finite estimated and reference "
+                        "poses; at least 3 are needed")
+    if not finite.all():
+        log.warning("%d of %d frames have non-finite poses (estimate or reference): evaluated on the other %d",
+                    int((~finite).sum()), len(est), int(finite.sum()))
+        est, ref = est[finite], ref[finite]
     _, s = align(est, ref, "sim3")
     a_sim, _ = align(est, ref, "sim3")
     # RPE after Sim(3) alignment so scale-free estimates are comparable

@@ -69,5 +69,9 @@ class SpecError(D3navError):
     """A recording spec string (``kind:path?key=value``) is malformed or escapes its folder."""
 
 
+class PoseError(D3navError):
+    """Poses that cannot be evaluated (too few finite frames, mismatched lengths)."""
+
+
 class DatasetError(D3navError):
     """A built dataset (shards, meta) is inconsistent or corrupt."""

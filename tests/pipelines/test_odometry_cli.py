@@ -1,0 +1,128 @@
+"""``d3nav odometry`` / ``d3nav eval-odometry``: outputs, failed runs, bad pose files."""
+
+from __future__ import annotations
+
+import json
+import logging
+
+import numpy as np
+import pytest
+
+from autolabel.geometry import evaluate, read_kitti_poses, to44, write_kitti_poses
+from pipelines.errors import CorruptFileError, D3navError, MissingFileError, PoseError
+
+SPEC = "synthetic:seed=3,frames=40,width=256,height=128"
+
+
+@pytest.fixture(scope="module")
+def rec(tmp_path_factory):
+    from pipelines.sources.spec import open_recording
+
+    return open_recording(SPEC, cache_dir=tmp_path_factory.mktemp("sources"))
+
+
+def _files(folder):
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir())}
+
+
+def test_odometry_outputs_and_a_failed_rerun_leaves_them(rec, tmp_path, monkeypatch):
+    import pipelines.odometry as od
+
+    out = tmp_path / "vo"
+    s = od.run_odometry(rec, out)
+    names = {"poses.txt", "causal_poses.txt", "vo.parquet", "landmarks.parquet", "tracks.png", "birdseye.png",
+             "metrics.json"}
+    assert set(_files(out)) == names
+    assert len(read_kitti_poses(out / "poses.txt")) == len(rec) == s["frames"]
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["frames"] == len(rec) and m["ate_sim3_m"] < 0.05 * m["path_length_m"]
+    before = _files(out)
+
+    # a run failing after its poses were written (here: in the plot) changes nothing in out
+    def broken(*a, **k):
+        raise RuntimeError("disk full")
+
+    monkeypatch.setattr("autolabel.plots.birdseye", broken)
+    with pytest.raises(RuntimeError, match="disk full"):
+        od.run_odometry(rec, out)
+    assert _files(out) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["vo"]  # no temporary folder left
+    monkeypatch.undo()
+
+    # a run without ground truth replaces every file and removes the stale metrics and plot
+    monkeypatch.setattr(od, "ground_truth_poses", lambda r: None)
+    od.run_odometry(rec, out)
+    assert set(_files(out)) == names - {"metrics.json", "birdseye.png"}
+    # --out naming a file is refused
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(D3navError, match="afile exists and is not a folder"):
+        od.run_odometry(rec, tmp_path / "afile")
+
+
+def test_ground_truth_with_gaps_is_evaluated_on_its_finite_frames(rec, tmp_path, monkeypatch, caplog):
+    import pipelines.odometry as od
+
+    gt = od.ground_truth_poses(rec)
+    holed = gt.copy()
+    holed[10:25] = np.nan  # a reference that lost its fix for 15 frames
+    monkeypatch.setattr(od, "ground_truth_poses", lambda r: holed)
+    with caplog.at_level(logging.WARNING):
+        s = od.run_odometry(rec, tmp_path / "vo")
+    assert "15 of 40 frames have non-finite poses" in caplog.text
+    assert s["metrics"]["frames"] == 25 and np.isfinite(s["metrics"]["ate_sim3_m"])
+    assert (tmp_path / "vo" / "birdseye.png").is_file()
+    # the same numbers as evaluating the finite frames by hand
+    est = read_kitti_poses(tmp_path / "vo" / "poses.txt")
+    keep = np.r_[0:10, 25:40]
+    assert s["metrics"]["ate_sim3_m"] == pytest.approx(evaluate(est[keep], gt[keep]).ate_sim3_m, rel=1e-6)
+    # a reference that is NaN nearly everywhere: no metrics, the poses still written
+    holed[2:] = np.nan
+    s = od.run_odometry(rec, tmp_path / "vo2")
+    assert "metrics" not in s and (tmp_path / "vo2" / "poses.txt").is_file()
+    assert not (tmp_path / "vo2" / "metrics.json").exists()
+
+
+def test_eval_odometry_rejects_bad_pose_files(rec, tmp_path):
+    from pipelines.odometry import eval_odometry, ground_truth_poses
+
+    gt = ground_truth_poses(rec)
+    good = tmp_path / "gt.txt"
+    write_kitti_poses(good, gt)
+    # a file against itself: every error exactly 0 (rotations written to 9 digits included)
+    m = eval_odometry(good, good, fps=10)
+    assert m["ate_sim3_m"] < 1e-6 and m["rpe_rot_deg"] < 1e-6 and m["rpe_trans_pct"] < 1e-6
+    with pytest.raises(MissingFileError, match="nope.txt: not found; expected a KITTI pose file"):
+        eval_odometry(tmp_path / "nope.txt", good)
+    with pytest.raises(MissingFileError, match="is a folder"):
+        eval_odometry(tmp_path, good)
+    (tmp_path / "words.txt").write_text("these are not poses\n")
+    with pytest.raises(CorruptFileError, match="words.txt: not a KITTI pose file"):
+        eval_odometry(tmp_path / "words.txt", good)
+    (tmp_path / "empty.txt").write_text("")
+    with pytest.raises(CorruptFileError, match="empty.txt: no poses"):
+        eval_odometry(tmp_path / "empty.txt", good)
+    (tmp_path / "six.txt").write_text("1 0 0 0 1 0\n")
+    with pytest.raises(CorruptFileError, match="expected 12 numbers per line, got 6"):
+        eval_odometry(tmp_path / "six.txt", good)
+    write_kitti_poses(tmp_path / "short.txt", gt[:5])
+    with pytest.raises(PoseError, match="has 5 poses but .* has 40"):
+        eval_odometry(tmp_path / "short.txt", good)
+    write_kitti_poses(tmp_path / "one.txt", gt[:1])
+    with pytest.raises(PoseError, match="only 1 of 1 frames"):
+        eval_odometry(tmp_path / "one.txt", tmp_path / "one.txt")
+    with pytest.raises(PoseError, match="--fps -5.0: expected a positive frame rate"):
+        eval_odometry(good, good, fps=-5.0)
+
+
+def test_eval_odometry_cli_prints_json_or_one_line_error(rec, tmp_path):
+    from typer.testing import CliRunner
+
+    from pipelines.cli import app
+    from pipelines.odometry import ground_truth_poses
+
+    good = tmp_path / "gt.txt"
+    write_kitti_poses(good, to44(ground_truth_poses(rec)))
+    r = CliRunner().invoke(app, ["eval-odometry", str(good), str(good), "--fps", "10"])
+    assert r.exit_code == 0 and json.loads(r.stdout)["frames"] == 40
+    r = CliRunner().invoke(app, ["eval-odometry", str(tmp_path / "missing.txt"), str(good)])
+    assert r.exit_code != 0 and "missing.txt: not found" in r.output and "Traceback" not in r.output
