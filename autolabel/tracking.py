@@ -47,6 +47,17 @@ class TrackerConfig:
     mask_top: float = 0.0
     mask_bottom: float = 0.0
 
+    def __post_init__(self):
+        for name in ("max_corners", "min_distance", "block_size", "win_size", "grid_rows", "grid_cols"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}={getattr(self, name)}: must be at least 1")
+        if self.max_level < 0 or not self.fb_threshold_px > 0 or not 0 < self.quality_level < 1:
+            raise ValueError(f"max_level={self.max_level} (>= 0), fb_threshold_px={self.fb_threshold_px} (> 0), "
+                             f"quality_level={self.quality_level} (in (0, 1)): out of range")
+        if not (0 <= self.mask_top < 1 and 0 <= self.mask_bottom < 1 and self.mask_top + self.mask_bottom < 1):
+            raise ValueError(f"mask_top={self.mask_top}, mask_bottom={self.mask_bottom}: fractions of the height "
+                             "that leave some rows to detect in")
+
 
 def to_gray(frame: np.ndarray) -> np.ndarray:
     """RGB uint8 (H, W, 3) or grey (H, W) → grey uint8 (H, W)."""

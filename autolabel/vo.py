@@ -133,6 +133,19 @@ class VOConfig:
     # sharp turn: the median parallax stays small while the map runs out of view).
     kf_min_landmarks: int = 150
 
+    def __post_init__(self):
+        if self.window < 3:
+            raise ValueError(f"window={self.window}: the sliding window needs at least 3 keyframes")
+        for name in ("ransac_px", "pnp_px", "kf_parallax_px", "init_parallax_px", "max_reproj_px", "pixel_sigma",
+                     "huber_k", "strike_px", "road_reproj_px"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name}={getattr(self, name)}: must be positive")
+        for name in ("max_ba_landmarks", "ba_iterations", "min_features", "min_init_inliers", "min_pnp_inliers"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}={getattr(self, name)}: must be at least 1")
+        if not 0 < self.ransac_confidence < 1:
+            raise ValueError(f"ransac_confidence={self.ransac_confidence}: a probability in (0, 1)")
+
 
 @dataclass
 class VOResult:

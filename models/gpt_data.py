@@ -280,6 +280,9 @@ class ShardWindows(torch.utils.data.IterableDataset):
     def _check_columns(self, path: Path) -> None:
         import pyarrow.parquet as pq
 
+        from pipelines.schema import require_readable_parquet
+
+        require_readable_parquet([path], DatasetError)
         names = set(pq.read_schema(path).names)
         missing = [c for c in SHARD_COLUMNS if c not in names]
         if missing:
@@ -289,9 +292,12 @@ class ShardWindows(torch.utils.data.IterableDataset):
     def _read_runs(self) -> dict[str, list[tuple[int, int]]] | None:
         import pyarrow.parquet as pq
 
+        from pipelines.schema import require_readable_parquet
+
         path = self.info.root / "meta" / "windows.parquet"
         if not path.is_file():
             return None
+        require_readable_parquet([path], DatasetError)
         t = pq.read_table(path)
         missing = [c for c in WINDOW_COLUMNS if c not in t.column_names]
         if missing:

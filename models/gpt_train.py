@@ -143,7 +143,12 @@ def load_checkpoint(path: str | Path, map_location="cpu") -> dict:
     path = Path(path)
     if not path.is_file():
         raise WorldModelError(f"{path}: no such checkpoint")
-    ck = torch.load(path, map_location=map_location, weights_only=True)
+    try:
+        ck = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:  # noqa: BLE001 - any unpickling failure is a corrupt file here
+        raise WorldModelError(f"{path}: not a readable GPT checkpoint ({type(e).__name__}: {str(e)[:200]})") from None
+    if not isinstance(ck, dict):
+        raise WorldModelError(f"{path}: not a GPT checkpoint (holds a {type(ck).__name__}, expected a dict)")
     for k in ("model_config", "model"):
         if k not in ck:
             raise WorldModelError(f"{path}: not a GPT checkpoint (no {k!r})")

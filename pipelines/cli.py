@@ -421,12 +421,13 @@ def sources():
 
 @app.command()
 def synth(
-    out: Path = typer.Option(..., "--out", "-o", help="Folder to write the recording into."),
+    out: Path = typer.Option(..., "--out", "-o", help="Parent folder: the recording is written to OUT/<id>/."),
     seed: int = typer.Option(0, "--seed"),
     frames: int = typer.Option(300, "--frames"),
     set_: list[str] = typer.Option([], "--set", help="World parameter KEY=VALUE, e.g. --set width=640 --set height=480."),
     rec_id: str | None = typer.Option(None, "--id", help="Recording id (default synth-sNNNN)."),
     preview: bool = typer.Option(False, "--preview", help="Also write a contact sheet preview.png."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace a synthetic recording already at OUT/<id>."),
 ):
     """Render a synthetic recording (bdd layout + gt/ ground truth).
 
@@ -446,6 +447,17 @@ def synth(
             k, v = item.split("=", 1)
             params[k.strip()] = yaml.safe_load(v)
         cfg = WorldConfig.from_params(params)
+        if out.exists() and not out.is_dir():
+            raise D3navError(f"--out {out} exists and is not a folder; expected the folder to write OUT/<id>/ into")
+        from pipelines.sources.synthetic.config import check_rec_id, default_id
+
+        target = out / check_rec_id(rec_id or default_id(cfg))
+        if target.exists():
+            if not (target / "gt" / "world.json").is_file():
+                raise D3navError(f"{target} exists and is not a synthetic recording; refusing to replace it "
+                                 "(choose another --out or --id)")
+            if not overwrite:
+                raise D3navError(f"{target} already holds a synthetic recording; pass --overwrite to replace it")
         path = generate(cfg, out, rec_id=rec_id, progress=True)
         typer.echo(f"recording: {path}")
         if preview:

@@ -235,7 +235,10 @@ def from_dict(cls: type, data: Any, prefix: str = "") -> Any:
         if f.name in data:
             dotted = f"{prefix}.{f.name}" if prefix else f.name
             kwargs[f.name] = coerce(hints[f.name], data[f.name], dotted)
-    return cls(**kwargs)
+    try:
+        return cls(**kwargs)
+    except ValueError as e:  # a range check of the dataclass (its __post_init__)
+        raise ConfigError(prefix or cls.__name__, str(e)) from None
 
 
 # ---------------------------------------------------------------------------- loading

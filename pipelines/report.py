@@ -546,8 +546,12 @@ def report(dir: str | Path, out_html: str | Path | None = None, *, manifest: str
     """
     import pyarrow.parquet as pq
 
+    from pipelines.schema import require_readable_parquet
+
     root, manifest = _resolve_input(Path(dir), manifest)
     info = json.loads((root / "meta" / "info.json").read_text())
+    require_readable_parquet(sorted((root / "meta").glob("*.parquet")) + sorted((root / "data").glob("*.parquet"))
+                             + sorted((root / "labels").glob("*.parquet")))
     notes: list[str] = []
     build = None
     try:

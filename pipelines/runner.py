@@ -353,6 +353,8 @@ def build(pipeline: Pipeline, config: Config, *, base_dir: Path | None = None,
     executor = executor or config.build.executor
     if workers < 1:
         raise PipelineError("--workers must be >= 1")
+    if executor not in ("local", "ray"):
+        raise PipelineError(f"--executor {executor!r}: expected 'local' or 'ray'")
     t_start = time.perf_counter()
     with workdir_lock(workdir):
         cache = Cache(workdir / "cache")

@@ -228,3 +228,20 @@ SPLITS = ("train", "validation", "test")
 def shard_name(split: str, index: int, count: int) -> str:
     """``data/<split>-00000-of-00004.parquet`` (Hugging Face naming)."""
     return f"{split}-{index:05d}-of-{count:05d}.parquet"
+
+
+def require_readable_parquet(paths, error: type[Exception] | None = None) -> None:
+    """Raise ``error`` (default :class:`~pipelines.errors.DatasetError`) naming the first of
+    ``paths`` whose Parquet footer cannot be read (a truncated or overwritten shard), before
+    any reader trips on it."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from pipelines.errors import DatasetError
+
+    for p in paths:
+        try:
+            pq.read_metadata(p)
+        except (pa.ArrowInvalid, OSError) as e:
+            raise (error or DatasetError)(f"{p}: not a readable Parquet file ({e}); the dataset is damaged: "
+                               f"`d3nav validate` lists every problem, a rebuild replaces it") from None

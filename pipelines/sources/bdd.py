@@ -277,6 +277,7 @@ class BddRecording(Recording):
         if path is None:
             return None, None, None
         table = read_sensor_csv(path, columns, root=self.root)
+        table.require_overlap(self.timestamps_ns)
         self.report.dropped_duplicate_timestamps += table.report.dropped_duplicate_timestamps
         self.report.dropped_unreadable_rows += table.report.dropped_unreadable_rows
         self.report.notes += table.report.notes

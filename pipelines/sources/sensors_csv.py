@@ -115,6 +115,25 @@ class SensorTable:
             report=self.report,
         )
 
+    def require_overlap(self, frames_t_ns: np.ndarray, slack_s: float = 5.0) -> None:
+        """Raise :class:`~pipelines.errors.TimestampError` naming the CSV when none of its streams
+        overlaps the frames' time span (``frames_t_ns`` (N,) int64, the same clock), widened by
+        ``slack_s`` seconds: a CSV in another clock or unit, not a sensor that started late."""
+        from pipelines.errors import TimestampError
+
+        spans = [(int(s.t_ns[0]), int(s.t_ns[-1])) for s in (self.gps, self.imu, self.speed)
+                 if s is not None and len(s)]
+        if not spans or not len(frames_t_ns):
+            return
+        f0, f1 = int(frames_t_ns[0]), int(frames_t_ns[-1])
+        slack = int(slack_s * 1e9)
+        if any(a <= f1 + slack and b >= f0 - slack for a, b in spans):
+            return
+        a, b = min(x for x, _ in spans), max(y for _, y in spans)
+        raise TimestampError(self.path, f"sensor rows span {a / 1e9:.3f}..{b / 1e9:.3f} s but the frames "
+                             f"{f0 / 1e9:.3f}..{f1 / 1e9:.3f} s: no overlap (expected the frames' clock and "
+                             "unit; check the timestamp column's unit, or the recording's sensor offset)")
+
     @property
     def first_timestamp_ns(self) -> int | None:
         """Earliest timestamp of any stream (ns, CSV clock), None when all are absent."""

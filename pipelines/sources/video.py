@@ -355,7 +355,9 @@ class VideoRecording(Recording):
             )
         else:
             csv_t0 = int(round(offset_ms * 1e6))
-        return table.shifted(video_t0 - csv_t0)
+        shifted = table.shifted(video_t0 - csv_t0)
+        shifted.require_overlap(self._src_t_ns)
+        return shifted
 
     # --- Recording interface ------------------------------------------------------------
     def __len__(self) -> int:

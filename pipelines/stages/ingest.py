@@ -42,6 +42,16 @@ class IngestConfig:
     # Keep at most this many frames (None = all).
     max_frames: int | None = None
 
+    def __post_init__(self):
+        if not self.fps > 0:
+            raise ValueError(f"fps={self.fps}: the dataset frame rate must be positive (Hz)")
+        if not 0 < self.tolerance <= 1:
+            raise ValueError(f"tolerance={self.tolerance}: a fraction of the frame period in (0, 1]")
+        if not 0 < self.horizon_frac < 1:
+            raise ValueError(f"horizon_frac={self.horizon_frac}: a fraction of the height in (0, 1)")
+        if self.max_frames is not None and self.max_frames < 1:
+            raise ValueError(f"max_frames={self.max_frames}: at least 1 (or null for all frames)")
+
 
 def resample_indices(t_ns: np.ndarray, fps: float, tolerance: float = 0.5):
     """Grid ``t0 + k/fps``; returns (grid times ns, source indices, gaps).

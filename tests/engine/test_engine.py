@@ -213,6 +213,17 @@ def test_empty_split_is_an_error(tmp_path):
         build(toy_pipeline(), cfg)
 
 
+def test_bad_workers_and_executor_are_errors(tmp_path):
+    from pipelines.errors import PipelineError
+
+    cfg = toy_config(tmp_path / "w")
+    with pytest.raises(PipelineError, match="--executor 'bogus': expected 'local' or 'ray'"):
+        build(toy_pipeline(), cfg, executor="bogus")
+    with pytest.raises(PipelineError, match="--workers must be >= 1"):
+        build(toy_pipeline(), cfg, workers=-2)
+    assert not (tmp_path / "w" / "cache").exists() or not any((tmp_path / "w" / "cache").rglob("*.json"))
+
+
 def test_hash_split_rule_is_deterministic():
     from pipelines.registry import hash_split
 

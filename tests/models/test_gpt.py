@@ -552,3 +552,24 @@ def test_evaluate_reports_components_and_perplexity():
     assert ev["image"] is None and ev["traj"] is None and ev["n_video"] == 10 * T
     assert math.isclose(ev["ppl"], math.exp(ev["ce"])) and math.isclose(ev["ce"], ev["video"])
     assert abs(ev["ce"] - math.log(V_IMG + 4)) < 0.5  # untrained: close to uniform over the vocabulary
+
+
+def test_corrupt_shards_and_checkpoints_are_named(tmp_path):
+    import pipelines.report as report_mod
+
+    write_dataset(tmp_path / "ds", {"r": ("train", 12)})
+    shard = tmp_path / "ds" / "data" / "train-00000-of-00001.parquet"
+    shard.write_bytes(shard.read_bytes()[:200])  # truncated: the footer is gone
+    with pytest.raises(DatasetError, match=r"train-00000-of-00001.parquet: not a readable Parquet file.*d3nav validate"):
+        ShardWindows(tmp_path / "ds", "train", 3, 3, stride_s=0.1)
+    from pipelines.errors import DatasetError as PipelinesDatasetError
+
+    with pytest.raises(PipelinesDatasetError, match="train-00000-of-00001.parquet: not a readable Parquet file"):
+        report_mod.report(tmp_path / "ds", tmp_path / "r.html")
+    assert not (tmp_path / "r.html").exists()
+    (tmp_path / "bad.pt").write_text("garbage")
+    with pytest.raises(WorldModelError, match=r"bad.pt: not a readable GPT checkpoint"):
+        load_checkpoint(tmp_path / "bad.pt")
+    torch.save([1, 2, 3], tmp_path / "list.pt")
+    with pytest.raises(WorldModelError, match=r"list.pt: not a GPT checkpoint \(holds a list"):
+        load_checkpoint(tmp_path / "list.pt")

@@ -786,3 +786,21 @@ def test_build_into_another_builds_dataset_is_refused_before_anything_runs(tmp_p
     with pytest.raises(PipelineError, match="holds no d3nav dataset: --overwrite only replaces a d3nav dataset"):
         build(p, cfg2, overwrite=True)
     assert [x.name for x in mine.iterdir()] == ["calib.txt"]
+
+
+@pytest.mark.parametrize("override, message", [
+    ("ingest.fps=0", r"config key 'ingest': fps=0.0: the dataset frame rate must be positive"),
+    ("ingest.max_frames=0", r"config key 'ingest': max_frames=0: at least 1"),
+    ("vo.window=-3", r"config key 'vo': window=-3: the sliding window needs at least 3 keyframes"),
+    ("vo.ransac_px=0", r"config key 'vo': ransac_px=0.0: must be positive"),
+    ("tracks.max_corners=0", r"config key 'tracks': max_corners=0: must be at least 1"),
+    ("tracks.mask_top=1.2", r"config key 'tracks': mask_top=1.2, mask_bottom=0.0: fractions of the height"),
+])
+def test_out_of_range_settings_are_refused_when_the_config_loads(tmp_path, override, message):
+    from pipelines.cli import default_config_path
+    from pipelines.config import load_config
+    from pipelines.errors import ConfigError
+    from pipelines.stages import default_pipeline
+
+    with pytest.raises(ConfigError, match=message):
+        load_config(default_config_path(), [f"build.workdir={tmp_path}", override], default_pipeline().config_classes())

@@ -212,6 +212,16 @@ def test_non_numeric_names_are_skipped_with_a_note(tmp_path):
 
 def test_sensor_csv_errors(tmp_path):
     head = "timestamp,latitude,longitude,speed\n"
+    # a CSV on another clock (here: 10^12 ms = 31 years off) is refused, not silently unused
+    root = tmp_path / "clock"
+    far = T0 + 10**12
+    make_bdd(root, n=3, csv_text=head + f"{far},12.9,77.5,1.0\n{far + 100},12.9,77.5,1.0\n")
+    with pytest.raises(TimestampError, match=r"clock\.csv: sensor rows span .* no overlap"):
+        BddRecording(root)
+    # a sensor starting a second after the first frame is fine
+    root = tmp_path / "late"
+    make_bdd(root, n=3, csv_text=head + f"{T0 + 150},12.9,77.5,1.0\n{T0 + 250},12.9,77.5,1.0\n")
+    assert BddRecording(root).speed() is not None
     root = tmp_path / "a"
     make_bdd(root, n=2, csv_text=head + f"{T0 + 100},12.9,77.5,1.0\n{T0},12.9,77.5,1.0\n")
     with pytest.raises(TimestampError, match=r"a\.csv: sensor CSV timestamps go backwards at entry 1.*expected monotonically"):
@@ -221,7 +231,7 @@ def test_sensor_csv_errors(tmp_path):
     rec = BddRecording(root)
     assert rec.report.dropped_duplicate_timestamps == 1 and len(rec.speed()) == 2
     root = tmp_path / "c"
-    make_bdd(root, n=2, csv_text="time,speed\n1,2\n")
+    make_bdd(root, n=2, csv_text=f"time,speed\n{T0},2\n")
     with pytest.raises(CorruptFileError, match="timestamp") as e:
         BddRecording(root)
     assert "c.csv" in str(e.value)

@@ -403,3 +403,29 @@ def test_image_formation_flags(tmp_path):
     rq = SyntheticRecording(quiet)
     noise = ra.frame(2).astype(float) - rq.frame(2).astype(float)
     assert 0.8 < noise.std() < 2.5  # image_noise_std = 1.5 grey levels (clipped at 0 and 255)
+
+
+def test_synth_cli_never_replaces_without_asking(tmp_path):
+    from typer.testing import CliRunner
+
+    from pipelines.cli import app
+
+    args = ["synth", "--out", str(tmp_path), "--seed", "3", "--frames", "3", "--set", "width=128", "--set", "height=64"]
+    r = CliRunner().invoke(app, args)
+    assert r.exit_code == 0, r.output
+    world = (tmp_path / "synth-s0003" / "gt" / "world.json").read_bytes()
+    r = CliRunner().invoke(app, args[:6] + ["4"] + args[7:])
+    assert r.exit_code == 2 and "already holds a synthetic recording; pass --overwrite" in r.output
+    assert (tmp_path / "synth-s0003" / "gt" / "world.json").read_bytes() == world
+    r = CliRunner().invoke(app, args[:6] + ["4"] + args[7:] + ["--overwrite"])
+    assert r.exit_code == 0 and len(SyntheticRecording(tmp_path / "synth-s0003")) == 4
+    # a folder of that name that is not a synthetic recording: refused even with --overwrite
+    (tmp_path / "other" / "synth-s0003").mkdir(parents=True)
+    (tmp_path / "other" / "synth-s0003" / "notes.txt").write_text("mine")
+    r = CliRunner().invoke(app, ["synth", "--out", str(tmp_path / "other"), "--seed", "3", "--frames", "3",
+                                 "--overwrite"])
+    assert r.exit_code == 2 and "is not a synthetic recording; refusing" in r.output
+    assert (tmp_path / "other" / "synth-s0003" / "notes.txt").read_text() == "mine"
+    (tmp_path / "afile").write_text("x")
+    r = CliRunner().invoke(app, ["synth", "--out", str(tmp_path / "afile"), "--frames", "3"])
+    assert r.exit_code == 2 and "exists and is not a folder" in r.output and "Traceback" not in r.output
