@@ -57,6 +57,16 @@ def _load(config: Path | None, overrides: list[str], recordings: list[str]):
     return pipeline, cfg
 
 
+# commands that hand their arguments to a module's own argparse CLI: --help (or --help-tool)
+# prints that tool's options
+PASSTHROUGH = {"allow_extra_args": True, "ignore_unknown_options": True, "help_option_names": []}
+
+
+def _tool_args(ctx: typer.Context, prefix: list[str] | None = None) -> list[str]:
+    args = ["--help" if a == "--help-tool" else a for a in ctx.args]
+    return [*(prefix or []), *args]
+
+
 def _fail(e: Exception) -> None:
     typer.echo(f"error: {e}", err=True)
     raise typer.Exit(code=2)
@@ -316,33 +326,31 @@ def depth_cloud(
         _fail(e)
 
 
-@app.command("train-tokenizer", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+@app.command("train-tokenizer", context_settings=PASSTHROUGH)
 def train_tokenizer(ctx: typer.Context):
     """Train / fine-tune the VQ-VAE frame tokenizer; all options of models.tokenizer_train (train).
 
-    Example: d3nav train-tokenizer --help-tool   (prints the tool's own options)
+    Example: d3nav train-tokenizer --help-tool   (or --help: the tool's own options)
     """
     _setup_logging(False)
     from models.tokenizer_train import main as tok_main
 
-    args = list(ctx.args)
-    raise typer.Exit(code=tok_main(["train", "--help"] if args == ["--help-tool"] else ["train", *args]) or 0)
+    raise typer.Exit(code=tok_main(_tool_args(ctx, ["train"])) or 0)
 
 
-@app.command("eval-tokenizer", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+@app.command("eval-tokenizer", context_settings=PASSTHROUGH)
 def eval_tokenizer(ctx: typer.Context):
     """RMSE, masked RMSE, a1/a2/a3, PSNR, codebook usage and perplexity of a tokenizer on held-out frames.
 
-    Example: d3nav eval-tokenizer --help-tool   (prints the tool's own options)
+    Example: d3nav eval-tokenizer --help-tool   (or --help: the tool's own options)
     """
     _setup_logging(False)
     from models.tokenizer_train import main as tok_main
 
-    args = list(ctx.args)
-    raise typer.Exit(code=tok_main(["eval", "--help"] if args == ["--help-tool"] else ["eval", *args]) or 0)
+    raise typer.Exit(code=tok_main(_tool_args(ctx, ["eval"])) or 0)
 
 
-@app.command("train-segmenter", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+@app.command("train-segmenter", context_settings=PASSTHROUGH)
 def train_segmenter(ctx: typer.Context):
     """Train the Mask R-CNN + PointRend segmenter; all options of autolabel.segmentation.train.
 
@@ -351,7 +359,7 @@ def train_segmenter(ctx: typer.Context):
     _setup_logging(False)
     from autolabel.segmentation.train import main as seg_main
 
-    raise typer.Exit(code=seg_main(list(ctx.args)) or 0)
+    raise typer.Exit(code=seg_main(_tool_args(ctx)) or 0)
 
 
 @app.command("eval-segmentation")
@@ -381,20 +389,21 @@ def eval_segmentation_cmd(
     typer.echo(json.dumps(res, indent=1, default=float))
 
 
-@app.command("train-gpt", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+@app.command("train-gpt", context_settings=PASSTHROUGH)
 def train_gpt(ctx: typer.Context):
     """Train the GPT world model on a dataset (or commaVQ tokens); all options of models.gpt_train.
 
     Example: d3nav train-gpt --data work/dataset --out work/gpt --size XS
+
     Example: d3nav train-gpt --commavq ../shared/data/commavq/tokens.npy --out work/gpt-commavq
     """
     _setup_logging(False)
     from models.gpt_train import main as gpt_main
 
-    raise typer.Exit(code=gpt_main(list(ctx.args)) or 0)
+    raise typer.Exit(code=gpt_main(_tool_args(ctx)) or 0)
 
 
-@app.command("eval-gpt", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+@app.command("eval-gpt", context_settings=PASSTHROUGH)
 def eval_gpt(ctx: typer.Context):
     """Evaluate a GPT checkpoint on a dataset split (test by default); options: python -m models.gpt_eval --help.
 
@@ -402,12 +411,13 @@ def eval_gpt(ctx: typer.Context):
     yaw-rate extrapolation, next-frame PSNR against copying the last frame, CE, frames/s.
 
     Example: d3nav eval-gpt --ckpt work/gpt-synth/finetune/best.pt --data work/dataset
+
     Example: d3nav eval-gpt --ckpt CKPT --data DIR --tokenizer tok.pt --figure fig4.png --out metrics.json
     """
     _setup_logging(False)
     from models.gpt_eval import main as eval_main
 
-    raise typer.Exit(code=eval_main(list(ctx.args)) or 0)
+    raise typer.Exit(code=eval_main(_tool_args(ctx)) or 0)
 
 
 @app.command()
@@ -532,6 +542,7 @@ def drive(
     """Drive a recording: causal odometry, tokenizer, GPT trajectory token, MPC → controls.csv, drive.mp4.
 
     Example: d3nav drive synthetic:seed=9,frames=200 --gpt work/gpt-synth/finetune/best.pt --out work/drive
+
     Example: d3nav drive kitti:../shared/data/kitti06 --gpt work/gpt-synth/finetune/best.pt --max-frames 200
     """
     _setup_logging(False)

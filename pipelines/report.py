@@ -532,7 +532,8 @@ def _resolve_input(dir: Path, manifest) -> tuple[Path, Path | None]:
             c = d / c
         if (c / "meta" / "info.json").is_file():
             return c, m
-    raise DatasetError(f"{m}: the build's dataset is not at {', '.join(str(c) for c in cands)}")
+    where = list(dict.fromkeys(str(c if c.is_absolute() else d / c) for c in cands))
+    raise DatasetError(f"{m}: the build's dataset is not at {' or '.join(where)}")
 
 
 def report(dir: str | Path, out_html: str | Path | None = None, *, manifest: str | Path | None = None,

@@ -431,8 +431,15 @@ def _check_labels(pr, root: Path, label_split: dict, intact: set, per_rec: dict)
         want = np.concatenate(st["frame_index"])
         got = np.asarray(seen.get(rid, []), dtype=np.int64)
         if not np.array_equal(np.sort(got), want):
-            pr.add("labels", f"labels/: recording {rid!r} has label rows for {len(got)} frames, the frame rows "
-                             f"{len(want)}")
+            g, w = set(got.tolist()), set(want.tolist())
+            extra, missing = sorted(g - w), sorted(w - g)
+            dup = len(got) - len(g)
+            detail = "; ".join(x for x in (
+                f"{dup} duplicated" if dup else "",
+                f"{len(missing)} frame(s) without labels (first {missing[:3]})" if missing else "",
+                f"{len(extra)} label row(s) for frames not in data/ (first {extra[:3]})" if extra else "") if x)
+            pr.add("labels", f"labels/: recording {rid!r} has {len(got)} label rows for its {len(want)} frames: "
+                             f"{detail}; expected one label row per frame row")
 
 
 def check_dataset(root: str | Path) -> None:

@@ -712,6 +712,23 @@ def test_labels_config(tmp_path):
     # the default config still loads the frame rows
     d0 = datasets.load_dataset(str(ds), cache_dir=str(tmp_path / "hf"))
     assert "image_tokens" in d0["train"].features
+    # a label row written twice in place of the next frame's (by a faulty writer: meta/info.json
+    # lists the file as written): both said, in words
+    import hashlib
+
+    import pyarrow as pa
+
+    bad = tmp_path / "bad"
+    shutil.copytree(ds, bad)
+    f = bad / "labels/validation-00000-of-00001.parquet"
+    pq.write_table(pa.concat_tables([t.slice(0, 1), t.slice(0, 1), t.slice(2)]), f)
+    info["files"]["labels/validation-00000-of-00001.parquet"].update(
+        bytes=f.stat().st_size, sha256=hashlib.sha256(f.read_bytes()).hexdigest())
+    (bad / "meta/info.json").write_text(json.dumps(info))
+    rid, f0, f1 = t.column("recording_id")[0].as_py(), t.column("frame_index")[0].as_py(), t.column("frame_index")[1].as_py()
+    probs = "\n".join(validate_dataset(bad))
+    assert f"recording {rid!r} has 120 label rows for its 120 frames: 1 duplicated; 1 frame(s) without labels " \
+           f"(first [{f1}])" in probs and f0 != f1, probs
 
 
 def test_shard_size_limit_rolls_whole_recordings(tmp_path):
