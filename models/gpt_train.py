@@ -759,10 +759,24 @@ def run_commavq(tokens_path: str | Path, out_dir: str | Path, recipe: CommaVQRec
     """
     recipe = recipe or CommaVQRecipe()
     out_dir = Path(out_dir)
-    tokens = np.load(tokens_path)
-    if tokens.ndim != 2:
-        raise WorldModelError(f"{tokens_path}: expected (frames, T) tokens, got {tokens.shape}")
+    tokens_path = Path(tokens_path)
+    if not tokens_path.is_file():
+        raise WorldModelError(f"{tokens_path}: not found; expected commaVQ tokens, a .npy of (frames, 128) integers")
+    try:
+        tokens = np.load(tokens_path, allow_pickle=False)
+    except (ValueError, OSError, EOFError) as e:
+        raise WorldModelError(f"{tokens_path}: not a readable .npy array ({e}); expected commaVQ tokens, "
+                              "(frames, 128) integers") from None
+    if not isinstance(tokens, np.ndarray) or tokens.ndim != 2:
+        raise WorldModelError(f"{tokens_path}: expected (frames, T) tokens, got "
+                              f"{getattr(tokens, 'shape', type(tokens).__name__)}")
+    if not np.issubdtype(tokens.dtype, np.integer):
+        raise WorldModelError(f"{tokens_path}: tokens are {tokens.dtype}; expected integers")
     n, t = tokens.shape
+    if n < recipe.train_stop + recipe.frames:
+        raise WorldModelError(f"{tokens_path}: {n} frames; the recipe trains on frames [0, {recipe.fit_stop}), "
+                              f"selects on [{recipe.fit_stop}, {recipe.train_stop}) and tests after that, so it "
+                              f"needs at least {recipe.train_stop + recipe.frames} frames")
     v_img = 1024
     if tokens.min() < 0 or tokens.max() >= v_img:
         raise VocabMismatchError(f"{tokens_path}: token values [{tokens.min()}, {tokens.max()}] vs commaVQ's V_img=1024")

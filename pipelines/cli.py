@@ -250,22 +250,45 @@ def report(
         _fail(e)
 
 
-def _stage_dir(workdir: Path, stage: str, recording: str) -> Path:
-    """The cache folder of one stage run, found through the build's manifest."""
+def _manifests(workdir: Path) -> list[Path]:
+    """The build manifests of ``workdir``, newest first: manifest.json, then manifests/*.json."""
+    from pipelines.errors import D3navError
+
+    latest = Path(workdir) / "manifest.json"
+    if not latest.is_file():
+        raise D3navError(f"{latest} does not exist: run d3nav build first (or pass --workdir)")
+    return [latest, *sorted((Path(workdir) / "manifests").glob("*.json"), reverse=True)]
+
+
+def _stage_run(workdir: Path, stage: str, recording: str) -> tuple[Path, dict]:
+    """The cache folder of the newest finished run of ``stage`` for ``recording`` that is
+    still in the cache, and the manifest that recorded it. Builds that ran only some stages
+    (``--only vo``) write manifests without the others, so older manifests are searched too."""
     import json
 
     from pipelines.errors import D3navError
 
-    mpath = Path(workdir) / "manifest.json"
-    if not mpath.is_file():
-        raise D3navError(f"{mpath} does not exist: run d3nav build first (or pass --workdir)")
-    m = json.loads(mpath.read_text())
-    for s in m["stages"]:
-        if s["name"] == stage:
+    paths = _manifests(workdir)
+    for mpath in paths:
+        try:
+            m = json.loads(mpath.read_text())
+        except (OSError, json.JSONDecodeError):
+            continue
+        for s in m.get("stages", []):
+            if s["name"] != stage:
+                continue
             for r in s["runs"]:
-                if r["recording"] == recording and r["status"] in ("ran", "cached"):
-                    return Path(workdir) / "cache" / stage / r["key"] / stage
-    raise D3navError(f"{mpath}: no finished '{stage}' run for recording '{recording}'")
+                if r.get("recording") == recording and r.get("status") in ("ran", "cached"):
+                    run = Path(workdir) / "cache" / stage / r["key"]
+                    if run.is_dir():
+                        return run / stage, m
+    raise D3navError(f"{paths[0]}: no finished '{stage}' run for recording '{recording}' in this workdir's "
+                     f"{len(paths)} build manifest(s) whose output is still in the cache")
+
+
+def _stage_dir(workdir: Path, stage: str, recording: str) -> Path:
+    """The cache folder of one stage run, found through the build manifests."""
+    return _stage_run(workdir, stage, recording)[0]
 
 
 @app.command("eval-depth")
@@ -286,10 +309,13 @@ def eval_depth(
 
     _setup_logging(False)
     try:
-        depth_dir = _stage_dir(workdir, "depth", recording)
+        depth_dir, m = _stage_run(workdir, "depth", recording)
         frames_dir = _stage_dir(workdir, "ingest", recording).parent / "frames"
-        m = json.loads((Path(workdir) / "manifest.json").read_text())
-        spec = next(e["spec"] for e in m["registry"] if e["id"] == recording)
+        spec = next((e["spec"] for e in m.get("registry", []) if e["id"] == recording), None)
+        if spec is None:
+            raise D3navError(f"recording {recording!r} is not in the registry of the build that made its depth")
+        if not max_depth > 0:
+            raise D3navError(f"--max-depth {max_depth}: expected a positive depth (m)")
         from pipelines.sources.spec import open_recording
 
         rec = open_recording(spec, cache_dir=Path(workdir) / "sources")

@@ -176,7 +176,10 @@ def export_frame(depth_dir: str | Path, frames_dir: str | Path, frame_index: int
             raise MissingFileError(p, "needed to export a frame's point cloud")
     depth = np.load(depth_dir / "depth_128x256.npy", mmap_mode="r")
     if not 0 <= frame_index < len(depth):
-        raise ValueError(f"frame {frame_index} out of range: the depth output has {len(depth)} frames")
+        from pipelines.errors import D3navError
+
+        raise D3navError(f"frame {frame_index} out of range: the depth output has {len(depth)} frames "
+                         f"(0..{len(depth) - 1})")
     rgb = np.load(frames_dir / "frames.npy", mmap_mode="r")[frame_index]
     cam = json.loads((frames_dir / "camera.json").read_text())
     c = cam["camera_128x256"]

@@ -698,3 +698,29 @@ def test_export_frame_cloud_and_occupancy(stage_build, tmp_path):
     occ = np.load(out["occupancy_npz"])
     labels = occ["labels"]
     assert labels.dtype == np.uint8 and set(np.unique(labels)) - {255} <= set(range(10)) and (labels == 1).any()
+
+
+def test_depth_commands_find_the_run_after_a_partial_build(stage_build, tmp_path):
+    """eval-depth / depth-cloud read the build manifests: a later build of only some stages
+    (its manifest.json has no depth stage) must not hide the depth run still in the cache."""
+    from typer.testing import CliRunner
+
+    from pipelines.cli import app
+    from pipelines.runner import build
+
+    wd, report = stage_build
+    rid = f"synth-s{WORLD['seed']:04d}"
+    work = str(report.config.build.workdir)
+    assert build(_stage_pipeline(), _stage_config(wd, ["depth.preview_every=10"]), base_dir=wd, only=["ingest"]).ok
+    r = CliRunner().invoke(app, ["eval-depth", rid, "--workdir", work])
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.stdout)["all"]["abs_rel"] > 0
+    r = CliRunner().invoke(app, ["depth-cloud", rid, "--frame", "3", "--out", str(tmp_path / "c"), "--workdir", work])
+    assert r.exit_code == 0 and (tmp_path / "c").is_dir(), r.output
+    # bad values: one line naming what was expected, no traceback
+    r = CliRunner().invoke(app, ["depth-cloud", rid, "--frame", "9999", "--out", str(tmp_path / "d"), "--workdir", work])
+    assert r.exit_code == 2 and "frame 9999 out of range" in r.output and "Traceback" not in r.output
+    r = CliRunner().invoke(app, ["eval-depth", rid, "--workdir", work, "--max-depth", "-5"])
+    assert r.exit_code == 2 and "--max-depth -5.0: expected a positive depth" in r.output
+    r = CliRunner().invoke(app, ["eval-depth", "nosuch", "--workdir", work])
+    assert r.exit_code == 2 and "no finished 'depth' run for recording 'nosuch'" in r.output

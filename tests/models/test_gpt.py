@@ -573,3 +573,25 @@ def test_corrupt_shards_and_checkpoints_are_named(tmp_path):
     torch.save([1, 2, 3], tmp_path / "list.pt")
     with pytest.raises(WorldModelError, match=r"list.pt: not a GPT checkpoint \(holds a list"):
         load_checkpoint(tmp_path / "list.pt")
+
+
+def test_commavq_token_files_are_checked(tmp_path):
+    from models.gpt_train import run_commavq
+
+    with pytest.raises(WorldModelError, match=r"nope.npy: not found; expected commaVQ tokens"):
+        run_commavq(tmp_path / "nope.npy", tmp_path / "out")
+    (tmp_path / "poses.txt").write_text("1 0 0 0\n")
+    with pytest.raises(WorldModelError, match=r"poses.txt: not a readable .npy array"):
+        run_commavq(tmp_path / "poses.txt", tmp_path / "out")
+    good = np.random.default_rng(0).integers(0, 1024, (1100, 128)).astype(np.int16)
+    np.save(tmp_path / "t.npy", good)
+    (tmp_path / "cut.npy").write_bytes((tmp_path / "t.npy").read_bytes()[:5000])
+    with pytest.raises(WorldModelError, match=r"cut.npy: not a readable .npy array"):
+        run_commavq(tmp_path / "cut.npy", tmp_path / "out")
+    np.save(tmp_path / "f.npy", good.astype(np.float32))
+    with pytest.raises(WorldModelError, match=r"f.npy: tokens are float32; expected integers"):
+        run_commavq(tmp_path / "f.npy", tmp_path / "out")
+    np.save(tmp_path / "short.npy", good[:50])
+    with pytest.raises(WorldModelError, match=r"short.npy: 50 frames; .* needs at least 1004 frames"):
+        run_commavq(tmp_path / "short.npy", tmp_path / "out")
+    assert not (tmp_path / "out").exists()
