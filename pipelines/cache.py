@@ -4,12 +4,15 @@ Layout under ``<workdir>/cache/``::
 
     <stage>/<key>/<output name>/...   a finished run: plain files (Parquet, PNG, NPZ, JSON, NPY)
     <stage>/<key>/_stage.json         its StageResult (counts, metrics, models, provenance)
+    <stage>/<key>/_files.json         every output file's size in bytes (written before _stage.json)
     <stage>/.tmp-<key>-<nonce>/       a run in progress (renamed to <key>/ when complete)
     <stage>/.work-<key>/              scratch a stage keeps across restarts (checkpoints)
 
 A finished run appears by one ``rename`` of a complete folder, so an interrupted build
 never leaves a half-written output that looks complete; stale ``.tmp-*`` folders are
-removed at the start of the next build.
+removed at the start of the next build. A finished run whose files no longer have the sizes
+recorded in ``_files.json`` (truncated or deleted afterwards) is not a cache hit: the
+build says which file and runs the stage again.
 """
 
 from __future__ import annotations
@@ -27,17 +30,48 @@ from pipelines.fsutil import fsync_tree
 log = logging.getLogger(__name__)
 
 RESULT_FILE = "_stage.json"
+FILES_FILE = "_files.json"
 
 
 class Cache:
     def __init__(self, root: Path):
         self.root = Path(root)
+        self._damaged: set[Path] = set()
 
     def path(self, stage: str, key: str) -> Path:
         return self.root / stage / key
 
     def exists(self, stage: str, key: str) -> bool:
-        return (self.path(stage, key) / RESULT_FILE).is_file()
+        """A finished run of ``stage`` / ``key`` whose files are all there with their recorded sizes."""
+        d = self.path(stage, key)
+        if not (d / RESULT_FILE).is_file():
+            return False
+        problem = self.damage(d)
+        if problem and d not in self._damaged:
+            self._damaged.add(d)
+            log.warning("cache %s/%s: %s; the stage runs again", stage, key, problem)
+        return problem is None
+
+    @staticmethod
+    def damage(run_dir: Path) -> str | None:
+        """What is wrong with the files of a finished run (None when they match ``_files.json``;
+        runs from before it was written are taken as they are)."""
+        listing = run_dir / FILES_FILE
+        if not listing.is_file():
+            return None
+        try:
+            sizes = json.loads(listing.read_text())
+        except (OSError, json.JSONDecodeError):
+            return f"{listing} is unreadable"
+        for rel, size in sizes.items():
+            f = run_dir / rel
+            try:
+                got = f.stat().st_size
+            except OSError:
+                return f"{f} is missing"
+            if got != size:
+                return f"{f} has {got} bytes, {size} were written (truncated or overwritten)"
+        return None
 
     def result(self, stage: str, key: str) -> StageResult:
         data = json.loads((self.path(stage, key) / RESULT_FILE).read_text())
@@ -54,7 +88,10 @@ class Cache:
         return p
 
     def commit(self, stage: str, key: str, tmp: Path, result: StageResult) -> Path:
-        """Write the result file into ``tmp``, then move it into place atomically."""
+        """Write the file sizes and the result file into ``tmp``, then move it into place atomically."""
+        sizes = {str(p.relative_to(tmp)): p.stat().st_size for p in sorted(tmp.rglob("*"))
+                 if p.is_file() and p.name not in (RESULT_FILE, FILES_FILE)}
+        (tmp / FILES_FILE).write_text(json.dumps(sizes, indent=0, sort_keys=True))
         (tmp / RESULT_FILE).write_text(json.dumps(result.to_dict(), indent=1, sort_keys=True))
         fsync_tree(tmp)
         final = self.path(stage, key)
@@ -65,6 +102,7 @@ class Cache:
             os.rename(final, old)
             os.rename(tmp, final)
             shutil.rmtree(old, ignore_errors=True)
+            self._damaged.discard(final)
         else:
             try:
                 os.rename(tmp, final)

@@ -49,6 +49,25 @@ def test_cache_hit_and_selective_rerun(tmp_path):
     assert all(v == "ran" for k, v in r3.items() if not k.startswith("gen"))
 
 
+def test_truncated_cache_file_is_not_a_hit(tmp_path, caplog):
+    """A cached output damaged after its run (truncated, deleted) is run again, not served;
+    its dependants keep their keys, and the rebuilt bytes equal the first ones."""
+    import logging
+
+    cfg = toy_config(tmp_path / "w")
+    r1 = build(toy_pipeline(), cfg)
+    part = r1.output_dir("gen", "synth-s0002") / "gen" / "part2.npy"
+    good = part.read_bytes()
+    part.write_bytes(good[: len(good) // 2])
+    with caplog.at_level(logging.WARNING):
+        st = statuses(build(toy_pipeline(), cfg))
+    assert "part2.npy has" in caplog.text and "truncated or overwritten" in caplog.text
+    assert st["gen[synth-s0002]"] == "ran" and part.read_bytes() == good
+    assert all(v == "cached" for k, v in st.items() if k != "gen[synth-s0002]")
+    part.unlink()
+    assert statuses(build(toy_pipeline(), cfg))["gen[synth-s0002]"] == "ran" and part.read_bytes() == good
+
+
 def test_global_stage_sees_train_split_only(tmp_path):
     cfg = toy_config(tmp_path / "w")
     report = build(toy_pipeline(), cfg)
