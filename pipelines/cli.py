@@ -257,7 +257,9 @@ def _manifests(workdir: Path) -> list[Path]:
     latest = Path(workdir) / "manifest.json"
     if not latest.is_file():
         raise D3navError(f"{latest} does not exist: run d3nav build first (or pass --workdir)")
-    return [latest, *sorted((Path(workdir) / "manifests").glob("*.json"), reverse=True)]
+    history = sorted((Path(workdir) / "manifests").glob("*.json"), key=lambda p: (p.stat().st_mtime_ns, p.name),
+                     reverse=True)
+    return [latest, *history]
 
 
 def _stage_run(workdir: Path, stage: str, recording: str) -> tuple[Path, dict]:

@@ -283,5 +283,8 @@ def select_stages(pipeline: Pipeline, only=(), from_=(), force=()) -> tuple[list
         names = set(only)
     if from_:
         names &= pipeline.descendants(from_)
+        if not names:
+            raise PipelineError(f"--only {', '.join(only)} with --from {', '.join(from_)}: none of the --only "
+                                "stages is at or after the --from stages, so nothing would run")
     forced = pipeline.descendants(force) & names if force else set()
     return [s for s in pipeline.order if s.name in names], forced

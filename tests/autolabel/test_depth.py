@@ -711,6 +711,9 @@ def test_depth_commands_find_the_run_after_a_partial_build(stage_build, tmp_path
     wd, report = stage_build
     rid = f"synth-s{WORLD['seed']:04d}"
     work = str(report.config.build.workdir)
+    # the module's build again (cached: other tests built other depth backends here since),
+    # then one of the ingest stage only
+    assert build(_stage_pipeline(), _stage_config(wd, ["depth.preview_every=10"]), base_dir=wd).ok
     assert build(_stage_pipeline(), _stage_config(wd, ["depth.preview_every=10"]), base_dir=wd, only=["ingest"]).ok
     r = CliRunner().invoke(app, ["eval-depth", rid, "--workdir", work])
     assert r.exit_code == 0, r.output

@@ -240,6 +240,8 @@ def test_bad_workers_and_executor_are_errors(tmp_path):
         build(toy_pipeline(), cfg, executor="bogus")
     with pytest.raises(PipelineError, match="--workers must be >= 1"):
         build(toy_pipeline(), cfg, workers=-2)
+    with pytest.raises(PipelineError, match="--only gen with --from double: .* nothing would run"):
+        build(toy_pipeline(), cfg, only=["gen"], from_=["double"])
     assert not (tmp_path / "w" / "cache").exists() or not any((tmp_path / "w" / "cache").rglob("*.json"))
 
 
