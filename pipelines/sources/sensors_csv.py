@@ -235,7 +235,8 @@ def read_sensor_csv(
                 raise CorruptFileError(
                     path,
                     f"no timestamp column '{ts_col}' (columns found: {', '.join(header)}); "
-                    "map yours with columns={'timestamp': 'YourName'}",
+                    "map yours in the recording spec, e.g. bdd:DIR?col.timestamp=YourName "
+                    "(Python: columns={'timestamp': 'YourName'})",
                 )
             found = {k: v for k, v in mapping.items() if v in index}
             wanted = [k for k in DEFAULT_COLUMNS if k in found and k != "timestamp"]
