@@ -349,7 +349,7 @@ def build(pipeline: Pipeline, config: Config, *, base_dir: Path | None = None,
     base_dir = Path(base_dir or Path.cwd())
     config = absolute_workdir(config, base_dir)
     workdir = Path(config.build.workdir)
-    workers = int(workers or config.build.workers)
+    workers = int(config.build.workers if workers is None else workers)
     executor = executor or config.build.executor
     if workers < 1:
         raise PipelineError("--workers must be >= 1")

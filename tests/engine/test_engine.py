@@ -238,8 +238,9 @@ def test_bad_workers_and_executor_are_errors(tmp_path):
     cfg = toy_config(tmp_path / "w")
     with pytest.raises(PipelineError, match="--executor 'bogus': expected 'local' or 'ray'"):
         build(toy_pipeline(), cfg, executor="bogus")
-    with pytest.raises(PipelineError, match="--workers must be >= 1"):
-        build(toy_pipeline(), cfg, workers=-2)
+    for bad in (-2, 0):
+        with pytest.raises(PipelineError, match="--workers must be >= 1"):
+            build(toy_pipeline(), cfg, workers=bad)
     with pytest.raises(PipelineError, match="--only gen with --from double: .* nothing would run"):
         build(toy_pipeline(), cfg, only=["gen"], from_=["double"])
     assert not (tmp_path / "w" / "cache").exists() or not any((tmp_path / "w" / "cache").rglob("*.json"))
