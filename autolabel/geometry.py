@@ -71,6 +71,7 @@ def read_kitti_poses(path: Path) -> np.ndarray:
 
 
 def write_kitti_poses(path: Path, poses: np.ndarray) -> None:
+    """Write (N, 4, 4) or (N, 3, 4) camera-to-world poses as a KITTI pose file (12 numbers a line)."""
     P = to44(poses)[:, :3, :].reshape(-1, 12)
     Path(path).write_text("".join(" ".join(f"{x:.9e}" for x in row) + "\n" for row in P))
 
@@ -142,11 +143,14 @@ class OdometryMetrics:
 
 
 def path_length(poses: np.ndarray) -> float:
+    """Length (pose units, metres for metric poses) of the path through the (N, 4, 4) poses' centres."""
     p = to44(poses)[:, :3, 3]
     return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
 
 
 def ate(est: np.ndarray, ref: np.ndarray, mode: str) -> float:
+    """Absolute trajectory error: RMSE (``ref`` units, m) of the (N, 4, 4) poses' centres after
+    aligning ``est`` to ``ref`` by ``mode`` 'se3' (rotation + translation) or 'sim3' (+ scale)."""
     a, _ = align(est, ref, mode)
     d = a[:, :3, 3] - to44(ref)[:, :3, 3]
     return float(np.sqrt((d ** 2).sum(1).mean()))
@@ -169,6 +173,8 @@ def rpe(est: np.ndarray, ref: np.ndarray, gap: int) -> tuple[float, float]:
 
 
 def scale_drift(est: np.ndarray, ref: np.ndarray, gap: int = 10) -> float:
+    """Largest over smallest ratio of estimated to reference distance travelled in ``gap``-frame
+    chunks (over 0.5 m), after Sim(3) alignment: 1.0 = no scale drift."""
     a, _ = align(est, ref, "sim3")
     pa, pg = a[:, :3, 3], to44(ref)[:, :3, 3]
     ratios = []

@@ -161,6 +161,8 @@ def latlon_to_enu(lat: np.ndarray, lon: np.ndarray, lat0: float, lon0: float) ->
 
 
 def enu_to_latlon(en: np.ndarray, lat0: float, lon0: float) -> tuple[np.ndarray, np.ndarray]:
+    """East/north offsets ``en`` (..., 2) in metres from (``lat0``, ``lon0``) degrees → latitude,
+    longitude (...,) in degrees (local tangent plane, spherical Earth)."""
     lat = lat0 + np.degrees(en[..., 1] / EARTH_RADIUS_M)
     lon = lon0 + np.degrees(en[..., 0] / (EARTH_RADIUS_M * np.cos(np.radians(lat0))))
     return lat, lon

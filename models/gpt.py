@@ -351,6 +351,10 @@ class GPT(nn.Module):
         return self.drop(x)
 
     def forward(self, idx: torch.Tensor, cache: KVCache | None = None) -> torch.Tensor:
+        """Token ids ``idx`` (B, L) int64 → next-token logits (B, L, vocab_size) float.
+
+        With ``cache`` the L tokens continue the cached ones (positions ``len(cache)`` onwards)
+        and the cache is extended; ``len(cache) + L`` must not exceed ``block_size``."""
         past = len(cache) if cache is not None else 0
         total = past + idx.shape[1]
         if total > self.cfg.block_size:

@@ -466,6 +466,25 @@ class GPTTrainConfig:
         return cls(**d)
 
 
+def read_train_config(path: str | Path) -> GPTTrainConfig:
+    """A :class:`GPTTrainConfig` from a JSON file (e.g. a run's ``recipe.json``); a
+    :class:`WorldModelError` naming the file when it is missing, not JSON, or has unknown keys."""
+    path = Path(path)
+    if not path.is_file():
+        raise WorldModelError(f"{path}: no such training config (a JSON GPTTrainConfig, e.g. a run's recipe.json)")
+    try:
+        d = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise WorldModelError(f"{path}: not JSON ({e}); expected a GPTTrainConfig") from None
+    if not isinstance(d, dict):
+        raise WorldModelError(f"{path}: holds a {type(d).__name__}; expected a JSON object of GPTTrainConfig fields")
+    try:
+        return GPTTrainConfig.from_dict(d)
+    except TypeError as e:  # unknown or missing fields
+        known = ", ".join(f.name for f in dataclasses.fields(GPTTrainConfig))
+        raise WorldModelError(f"{path}: {e}; GPTTrainConfig fields: {known}") from None
+
+
 def grid_of(info: dict, tokens_per_frame: int) -> tuple[int, int]:
     """Token grid: ``info["grid"]`` when the dataset states it, else the 1:2 aspect of the
     128x256 frames (T = 128 → 8 x 16, T = 512 → 16 x 32)."""
@@ -866,7 +885,7 @@ def main(argv: list[str] | None = None) -> int:
             summary = run_commavq(args.commavq, args.out, r, resume=True)
             summary.pop("history", None)
         else:
-            cfg = GPTTrainConfig.from_dict(json.loads(args.config.read_text())) if args.config else GPTTrainConfig()
+            cfg = read_train_config(args.config) if args.config else GPTTrainConfig()
             cfg = dataclasses.replace(cfg, n_in=args.n_in, n_out=args.n_out, stride_s=args.stride,
                                       pretrain=tune(cfg.pretrain, args.pretrain_steps),
                                       finetune=tune(cfg.finetune, args.finetune_steps),

@@ -212,7 +212,8 @@ class TrajectoryQuantizer:
         return out
 
     def encode_past(self, past: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
-        """Past paths (oldest first, DESIGN.md) → template ids of their mirror images."""
+        """Past paths (M, 2N) metres, oldest first (DESIGN.md) → template ids (M,) int16 of their
+        mirror images (-1 where ``valid`` (M,) is False)."""
         return self.encode(mirror(_as_paths(past, "past paths")), valid)
 
     def decode(self, tokens: np.ndarray) -> np.ndarray:
@@ -226,7 +227,7 @@ class TrajectoryQuantizer:
         return out
 
     def decode_past(self, tokens: np.ndarray) -> np.ndarray:
-        """Template ids of past paths → past paths (oldest first)."""
+        """Template ids (M,) of past paths → past paths (M, 2N) metres, oldest first."""
         return mirror(self.decode(tokens))
 
     # ------------------------------------------------------------ files

@@ -373,6 +373,8 @@ class VQVAE(nn.Module):
         return self.quantizer(self.encoder(x), generator, tw)
 
     def decode(self, z_q: torch.Tensor) -> torch.Tensor:
+        """Quantised latents ``z_q`` (B, D, grid_h, grid_w) → frames (B, 3, 128, 256) in the model
+        range, about [-1, 1], not clipped (:func:`pipelines.schema.model_to_frame` clips and makes uint8)."""
         return self.decoder(z_q)
 
     def forward(self, x: torch.Tensor, generator: torch.Generator | None = None,

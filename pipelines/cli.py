@@ -216,7 +216,12 @@ def publish(
     from pipelines.publish import publish as do_publish
 
     try:
-        lic = dict(item.split("=", 1) for item in license_)
+        lic = {}
+        for item in license_:
+            if "=" not in item or not item.split("=", 1)[0] or not item.split("=", 1)[1]:
+                raise D3navError(f"--license {item!r}: expected SOURCE=LICENCE, e.g. --license bdd=CC-BY-NC-4.0")
+            k, v = item.split("=", 1)
+            lic[k] = v
         result = do_publish(path, to, dry_run=dry_run, overwrite=overwrite, licences=lic or None,
                             private=private or None)
     except (D3navError, ValueError) as e:

@@ -79,6 +79,31 @@ class Target:
     text: str
 
 
+def redact_url(url: str, keep_user: bool = True) -> str:
+    """``url`` with its password replaced by ``***`` (or, ``keep_user=False``, without any
+    ``user:password@`` part): for logs, results and the card, never for writing."""
+    from urllib.parse import urlsplit, urlunsplit
+
+    parts = urlsplit(url)
+    if parts.username is None and parts.password is None:
+        return url
+    host = parts.hostname or ""
+    if parts.port:
+        host += f":{parts.port}"
+    if keep_user:
+        user = parts.username or ""
+        host = f"{user}{':***' if parts.password is not None else ''}@{host}"
+    return urlunsplit((parts.scheme, host, parts.path, parts.query, parts.fragment))
+
+
+def _hide(text: str, url: str) -> str:
+    """``text`` with the password of ``url`` (if any) replaced by ``***``."""
+    from urllib.parse import urlsplit
+
+    pw = urlsplit(url).password
+    return text.replace(pw, "***") if pw else text
+
+
 def parse_target(text: str) -> Target:
     """The target of ``--to`` (see the module docstring)."""
     t = str(text).strip()
@@ -103,7 +128,7 @@ def parse_target(text: str) -> Target:
             fsspec.get_filesystem_class(m.group(1))
         except (ImportError, ValueError) as e:
             raise DatasetError(f"publish: {t!r}: fsspec has no usable file system for '{m.group(1)}://' ({e})") from e
-        return Target("fsspec", t.rstrip("/"), t)
+        return Target("fsspec", t.rstrip("/"), redact_url(t))  # text: never the password
     return Target("folder", str(Path(t).expanduser().absolute()), t)
 
 
@@ -218,7 +243,8 @@ def publish(dir: str | Path, target: str, dry_run: bool = False, overwrite: bool
                            "`d3nav validate` lists them):\n  " + "\n  ".join(problems))
     try:
         record = card_record(root, manifest, licences)
-        card = render_card(root, repo=tgt.location, hub=tgt.kind == "hub", build=record)
+        card = render_card(root, repo=redact_url(tgt.location, keep_user=False) if tgt.kind == "fsspec"
+                           else tgt.location, hub=tgt.kind == "hub", build=record)
     except DatasetError as e:
         raise DatasetError(f"refusing to publish {root}: its card cannot be rendered: {e}") from e
     card_problems = check_card(card, root, for_publish=True)
@@ -228,7 +254,8 @@ def publish(dir: str | Path, target: str, dry_run: bool = False, overwrite: bool
         log.warning("the card of %s says some values are '%s': the build's manifest redacted them", root,
                     NOT_RECORDED)
     files = plan_files(root, card, {BUILD_FILE: record_bytes(record)})
-    result = {"target": tgt.text, "kind": tgt.kind, "location": tgt.location, "dataset": str(root),
+    result = {"target": tgt.text, "kind": tgt.kind,
+              "location": redact_url(tgt.location) if tgt.kind == "fsspec" else tgt.location, "dataset": str(root),
               "status": "dry-run", "files": [f.row() for f in files], "total_bytes": sum(f.size for f in files),
               "deleted": [], "commit": None, "verified": None}
     log.info("publish %s -> %s: %d files, %s%s", root, tgt.text, len(files), _human(result["total_bytes"]),
@@ -466,13 +493,14 @@ def _publish_fsspec(url: str, files: list[PlannedFile], overwrite: bool, result:
     fs, path = fsspec.core.url_to_fs(url)
     path = path.rstrip("/")
     proto = url.split("://", 1)[0]
+    shown = redact_url(url)
     existing = _fs_listing(fs, path)
     if existing:
         if not _fs_check(fs, path, files):
             result.update(status="unchanged", verified={"files": len(files), "sha256": len(files), "git_blob_id": 0})
             return
         if not overwrite:
-            raise DatasetError(f"{url} already holds {len(existing)} file(s); pass overwrite=True (--overwrite) to "
+            raise DatasetError(f"{shown} already holds {len(existing)} file(s); pass overwrite=True (--overwrite) to "
                                "replace them, or choose another target")
     parent, _, name = path.rpartition("/")
     nonce = uuid.uuid4().hex[:8]
@@ -508,13 +536,14 @@ def _publish_fsspec(url: str, files: list[PlannedFile], overwrite: bool, result:
             try:
                 fs.mv(aside, path, recursive=True)
             except Exception:  # noqa: BLE001
-                log.error("could not move the previous copy %s://%s back to %s", proto, aside, url)
+                log.error("could not move the previous copy %s://%s back to %s", proto, aside, shown)
         try:
             fs.rm(tmp, recursive=True)
         except Exception:  # noqa: BLE001
             pass
-        raise DatasetError(f"publishing to {url} failed after {done} of {len(files)} files: {type(e).__name__}: {e}. "
-                           f"Nothing that reads as a dataset was placed at {url} (meta/info.json and README.md are "
+        raise DatasetError(_hide(f"publishing to {shown} failed after {done} of {len(files)} files: "
+                                 f"{type(e).__name__}: {e}. ", url) +
+                           f"Nothing that reads as a dataset was placed at {shown} (meta/info.json and README.md are "
                            "moved last); run the same command again to retry") from e
     for p in (tmp, aside):
         try:
@@ -524,5 +553,5 @@ def _publish_fsspec(url: str, files: list[PlannedFile], overwrite: bool, result:
             log.warning("could not remove %s://%s", proto, p)
     problems = _fs_check(fs, path, files)
     if problems:
-        raise DatasetError(f"published to {url} but verification failed:\n  " + "\n  ".join(problems))
+        raise DatasetError(_hide(f"published to {shown} but verification failed:\n  " + "\n  ".join(problems), url))
     result.update(status="uploaded", verified={"files": len(files), "sha256": len(files), "git_blob_id": 0})

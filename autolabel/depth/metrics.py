@@ -202,6 +202,13 @@ def evaluate_recording(depth_dir: Path, frames_dir: Path, recording, max_depth: 
         edges.append(edge_metrics(pred[k], g, max_depth, tol_px))
     out: dict = {"frames_evaluated": used, "frames_flagged": int((flags != 0).sum()),
                  "max_depth_m": max_depth, "median_scaling": median_scaling}
+    info_path = depth_dir / "info.json"
+    if info_path.is_file():  # where the labels came from: a 'source' backend copies the ground truth
+        info = json.loads(info_path.read_text())
+        out["labels"] = {"backend": info.get("backend"), "provenance": info.get("provenance")}
+        if info.get("backend") == "source":
+            log.warning("%s: the depth labels are the recording's own depth (backend 'source'): these metrics "
+                        "compare the ground truth with itself, not an estimator", depth_dir)
     for name, parts in acc.items():
         if parts:
             d = np.concatenate([p[0] for p in parts])

@@ -105,6 +105,13 @@ class PlaneSweepConfig:
     # pixel's ray (under a flat road) are invalid; 0 = off.
     max_below_road: float = 1.3
 
+    def __post_init__(self):
+        if self.window % 2 == 0 or self.window < 3:
+            raise ValueError(f"plane-sweep window must be odd and >= 3, got {self.window}")
+        if not 0 < self.min_depth_m < self.max_depth_m:
+            raise ValueError(f"plane-sweep depth range must satisfy 0 < min_depth_m < max_depth_m, got "
+                             f"{self.min_depth_m}, {self.max_depth_m}")
+
 
 # --------------------------------------------------------------------------------------------
 # relative pose refinement
@@ -291,11 +298,7 @@ class PlaneSweep(DepthEstimator):
 
     def __init__(self, config: PlaneSweepConfig | None = None):
         super().__init__()
-        self.cfg = config or PlaneSweepConfig()
-        if self.cfg.window % 2 == 0 or self.cfg.window < 3:
-            raise ValueError(f"plane-sweep window must be odd and >= 3, got {self.cfg.window}")
-        if not 0 < self.cfg.min_depth_m < self.cfg.max_depth_m:
-            raise ValueError("plane-sweep depth range must satisfy 0 < min_depth_m < max_depth_m")
+        self.cfg = config or PlaneSweepConfig()  # its own checks ran when it was made
         self.receptive_field_px = 4 * self.cfg.window  # the window plus the context SGM adds
         self.last_refinement: list[dict] = []  # reports of the current frame's refinements
         self._memo: dict = {}

@@ -36,6 +36,13 @@ class SGBMConfig:
     # Left-right check tolerance, pixels of disparity.
     lr_max_px: float = 1.0
 
+    def __post_init__(self):
+        if self.block_size % 2 == 0 or self.block_size < 3:
+            raise ValueError(f"sgbm block_size must be odd and >= 3, got {self.block_size}")
+        if not 0 < self.min_depth_m < self.max_depth_m:
+            raise ValueError(f"sgbm depth range must satisfy 0 < min_depth_m < max_depth_m, got "
+                             f"{self.min_depth_m}, {self.max_depth_m}")
+
 
 class SGBMStereo(DepthEstimator):
     """Rectified stereo pair → metric depth (``View.right`` and ``View.baseline_m`` required)."""
@@ -45,9 +52,7 @@ class SGBMStereo(DepthEstimator):
 
     def __init__(self, config: SGBMConfig | None = None):
         super().__init__()
-        self.cfg = config or SGBMConfig()
-        if self.cfg.block_size % 2 == 0 or self.cfg.block_size < 3:
-            raise ValueError(f"sgbm block_size must be odd and >= 3, got {self.cfg.block_size}")
+        self.cfg = config or SGBMConfig()  # its own checks ran when it was made
         self.receptive_field_px = 4 * self.cfg.block_size
 
     def _matcher(self, num_disp: int):

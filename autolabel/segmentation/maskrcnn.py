@@ -383,7 +383,8 @@ class Segmenter(nn.Module):
     # --- inference -------------------------------------------------------------------
     @torch.no_grad()
     def predict(self, frames: Sequence[np.ndarray], inf: InferenceConfig = InferenceConfig()) -> list[Detections]:
-        """Detect and segment RGB uint8 frames (any sizes, one batch) → one Detections each."""
+        """Detect and segment RGB uint8 frames (H, W, 3) each (any sizes, one batch) → one
+        Detections each, in that frame's own pixel coordinates (boxes x0, y0, x1, y1; masks (H, W))."""
         if not frames:
             return []
         self.eval()

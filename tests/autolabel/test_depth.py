@@ -717,7 +717,8 @@ def test_depth_commands_find_the_run_after_a_partial_build(stage_build, tmp_path
     assert build(_stage_pipeline(), _stage_config(wd, ["depth.preview_every=10"]), base_dir=wd, only=["ingest"]).ok
     r = CliRunner().invoke(app, ["eval-depth", rid, "--workdir", work])
     assert r.exit_code == 0, r.output
-    assert json.loads(r.stdout)["all"]["abs_rel"] > 0
+    res = json.loads(r.stdout)
+    assert res["all"]["abs_rel"] > 0 and res["labels"]["backend"] == "multiview"
     r = CliRunner().invoke(app, ["depth-cloud", rid, "--frame", "3", "--out", str(tmp_path / "c"), "--workdir", work])
     assert r.exit_code == 0 and (tmp_path / "c").is_dir(), r.output
     # bad values: one line naming what was expected, no traceback

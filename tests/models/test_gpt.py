@@ -595,3 +595,20 @@ def test_commavq_token_files_are_checked(tmp_path):
     with pytest.raises(WorldModelError, match=r"short.npy: 50 frames; .* needs at least 1004 frames"):
         run_commavq(tmp_path / "short.npy", tmp_path / "out")
     assert not (tmp_path / "out").exists()
+
+
+def test_training_config_files_are_checked(tmp_path):
+    import dataclasses
+
+    from models.gpt_train import read_train_config
+
+    with pytest.raises(WorldModelError, match=r"nope.json: no such training config"):
+        read_train_config(tmp_path / "nope.json")
+    (tmp_path / "bad.json").write_text("{not json")
+    with pytest.raises(WorldModelError, match=r"bad.json: not JSON"):
+        read_train_config(tmp_path / "bad.json")
+    (tmp_path / "typo.json").write_text('{"sizee": "XS"}')
+    with pytest.raises(WorldModelError, match=r"typo.json: .*sizee.*GPTTrainConfig fields: .*size"):
+        read_train_config(tmp_path / "typo.json")
+    (tmp_path / "ok.json").write_text(json.dumps(dataclasses.asdict(GPTTrainConfig())))
+    assert read_train_config(tmp_path / "ok.json") == GPTTrainConfig()

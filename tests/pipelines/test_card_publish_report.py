@@ -530,6 +530,26 @@ def test_publish_to_an_fsspec_file_system(fast):
     assert publish(fast["ds"], url)["status"] == "unchanged"
 
 
+def test_publish_never_shows_a_password_in_the_target_url(fast, caplog):
+    """ftp://user:password@host/... style targets: the password reaches the file system only,
+    never the log, the result, the printed listing or the published card."""
+    import logging
+
+    import fsspec
+
+    from pipelines.publish import format_result, publish
+
+    url = "memory://alice:s3cretPW@d3nav-pw/bengaluru"  # the memory fs takes it all as a path
+    fs = fsspec.filesystem("memory")
+    with caplog.at_level(logging.INFO):
+        res = publish(fast["ds"], url)
+    assert res["status"] == "uploaded" and res["target"] == "memory://alice:***@d3nav-pw/bengaluru"
+    readme = next(p for p in fs.find("/") if "d3nav-pw" in p and p.endswith("/bengaluru/README.md"))
+    card = fs.cat_file(readme).decode()
+    assert "s3cretPW" not in card and 'REPO = "memory://d3nav-pw/bengaluru"' in card
+    assert "s3cretPW" not in caplog.text and "s3cretPW" not in format_result(res) and "s3cretPW" not in str(res)
+
+
 # ================================================================ publishing to the Hub (stand-in)
 
 

@@ -811,6 +811,8 @@ def test_build_into_another_builds_dataset_is_refused_before_anything_runs(tmp_p
     ("vo.window=-3", r"config key 'vo': window=-3: the sliding window needs at least 3 keyframes"),
     ("vo.ransac_px=0", r"config key 'vo': ransac_px=0.0: must be positive"),
     ("tracks.max_corners=0", r"config key 'tracks': max_corners=0: must be at least 1"),
+    ("depth.multiview.window=4", r"config key 'depth.multiview': plane-sweep window must be odd and >= 3, got 4"),
+    ("depth.sgbm.block_size=2", r"config key 'depth.sgbm': sgbm block_size must be odd and >= 3, got 2"),
     ("tracks.mask_top=1.2", r"config key 'tracks': mask_top=1.2, mask_bottom=0.0: fractions of the height"),
 ])
 def test_out_of_range_settings_are_refused_when_the_config_loads(tmp_path, override, message):
