@@ -308,8 +308,8 @@ class CityscapesRecording(Recording):
                     f"label set '{label_set}' unknown; expected auto, {', '.join(LABEL_FILES)}",
                 )
             return label_set
-        for name, (sem, _) in LABEL_FILES.items():
-            if self._gt_path(0, sem).is_file():
+        for name, suffixes in LABEL_FILES.items():  # either file tells the label set
+            if any(self._gt_path(0, suffix).is_file() for suffix in suffixes):
                 return name
         return "none"
 

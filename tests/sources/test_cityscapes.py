@@ -256,3 +256,10 @@ def test_cityscapes_partial_labels(tmp_path):
     assert CAP_SEMANTIC not in rec.capabilities and CAP_INSTANCE in rec.capabilities
     assert rec.semantic(2) is None and rec.semantic(0) is not None
     assert any("1 of 3 frames" in n for n in rec.report.notes)
+    # no labelIds at all, instanceIds kept: the instances are still read (the label set was
+    # told by the semantic files alone, and none meant "no labels")
+    for p in root.rglob("*_gtFine_labelIds.png"):
+        p.unlink()
+    rec = CityscapesRecording(root)
+    assert rec.label_set == "cityscapes" and rec.capabilities == {CAP_INSTANCE}
+    assert rec.semantic(0) is None and rec.instances(0) is not None and rec.instances(0).max() > 0
