@@ -16,6 +16,7 @@ Metrics:
 
 from __future__ import annotations
 
+import io
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -57,10 +58,11 @@ def read_kitti_poses(path: Path) -> np.ndarray:
     if not path.is_file():
         what = "is a folder" if path.is_dir() else "not found"
         raise MissingFileError(path, f"{what}; expected a KITTI pose file (12 numbers per line)")
-    if not path.read_text(errors="replace").strip():
+    text = path.read_text(errors="replace")
+    if not text.strip():
         raise CorruptFileError(path, "no poses; expected one line of 12 numbers per frame")
     try:
-        rows = np.loadtxt(path, dtype=np.float64, ndmin=2)
+        rows = np.loadtxt(io.StringIO(text), dtype=np.float64, ndmin=2)
     except ValueError as e:
         raise CorruptFileError(path, f"not a KITTI pose file ({e}); expected 12 numbers per line") from None
     if rows.size == 0:
@@ -151,8 +153,11 @@ def path_length(poses: np.ndarray) -> float:
 def ate(est: np.ndarray, ref: np.ndarray, mode: str) -> float:
     """Absolute trajectory error: RMSE (``ref`` units, m) of the (N, 4, 4) poses' centres after
     aligning ``est`` to ``ref`` by ``mode`` 'se3' (rotation + translation) or 'sim3' (+ scale)."""
-    a, _ = align(est, ref, mode)
-    d = a[:, :3, 3] - to44(ref)[:, :3, 3]
+    return _rmse(align(est, ref, mode)[0], ref)
+
+
+def _rmse(aligned: np.ndarray, ref: np.ndarray) -> float:
+    d = aligned[:, :3, 3] - to44(ref)[:, :3, 3]
     return float(np.sqrt((d ** 2).sum(1).mean()))
 
 
@@ -206,8 +211,7 @@ def evaluate(est: np.ndarray, ref: np.ndarray, fps: float | None = None, rpe_gap
         log.warning("%d of %d frames have non-finite poses (estimate or reference): evaluated on the other %d",
                     int((~finite).sum()), len(est), int(finite.sum()))
         est, ref = est[finite], ref[finite]
-    _, s = align(est, ref, "sim3")
-    a_sim, _ = align(est, ref, "sim3")
+    a_sim, s = align(est, ref, "sim3")
     # RPE after Sim(3) alignment so scale-free estimates are comparable
     t_pct, r_deg = rpe(a_sim, ref, rpe_gap)
     t_s = r_s = None
@@ -215,7 +219,7 @@ def evaluate(est: np.ndarray, ref: np.ndarray, fps: float | None = None, rpe_gap
         g = max(1, int(round(fps)))
         t_s, r_s = rpe(a_sim, ref, g)
     return OdometryMetrics(
-        ate_se3_m=ate(est, ref, "se3"), ate_sim3_m=ate(est, ref, "sim3"), sim3_scale=s,
+        ate_se3_m=ate(est, ref, "se3"), ate_sim3_m=_rmse(a_sim, ref), sim3_scale=s,
         path_length_m=path_length(ref), rpe_trans_pct=t_pct, rpe_rot_deg=r_deg,
         rpe_trans_pct_per_s=t_s, rpe_rot_deg_per_s=r_s,
         scale_drift=scale_drift(est, ref, gap=max(2, int(round(fps or 10)))), frames=len(est),

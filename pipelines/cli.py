@@ -218,9 +218,9 @@ def publish(
     try:
         lic = {}
         for item in license_:
-            if "=" not in item or not item.split("=", 1)[0] or not item.split("=", 1)[1]:
+            k, _, v = item.partition("=")
+            if not k or not v:
                 raise D3navError(f"--license {item!r}: expected SOURCE=LICENCE, e.g. --license bdd=CC-BY-NC-4.0")
-            k, v = item.split("=", 1)
             lic[k] = v
         result = do_publish(path, to, dry_run=dry_run, overwrite=overwrite, licences=lic or None,
                             private=private or None)
@@ -255,47 +255,22 @@ def report(
         _fail(e)
 
 
-def _manifests(workdir: Path) -> list[Path]:
-    """The build manifests of ``workdir``, newest first: manifest.json, then manifests/*.json."""
+def _stage_run(workdir: Path, stage: str, recording: str, output: str | None = None) -> tuple[Path, dict]:
+    """A stage's output folder of the newest build that has it (:func:`pipelines.manifest.find_run`),
+    and that build's manifest; a :class:`D3navError` when there is none."""
     from pipelines.errors import D3navError
+    from pipelines.manifest import find_run
 
-    latest = Path(workdir) / "manifest.json"
-    if not latest.is_file():
-        raise D3navError(f"{latest} does not exist: run d3nav build first (or pass --workdir)")
-    history = sorted((Path(workdir) / "manifests").glob("*.json"), key=lambda p: (p.stat().st_mtime_ns, p.name),
-                     reverse=True)
-    return [latest, *history]
-
-
-def _stage_run(workdir: Path, stage: str, recording: str) -> tuple[Path, dict]:
-    """The cache folder of the newest finished run of ``stage`` for ``recording`` that is
-    still in the cache, and the manifest that recorded it. Builds that ran only some stages
-    (``--only vo``) write manifests without the others, so older manifests are searched too."""
-    import json
-
-    from pipelines.errors import D3navError
-
-    paths = _manifests(workdir)
-    for mpath in paths:
-        try:
-            m = json.loads(mpath.read_text())
-        except (OSError, json.JSONDecodeError):
-            continue
-        for s in m.get("stages", []):
-            if s["name"] != stage:
-                continue
-            for r in s["runs"]:
-                if r.get("recording") == recording and r.get("status") in ("ran", "cached"):
-                    run = Path(workdir) / "cache" / stage / r["key"]
-                    if run.is_dir():
-                        return run / stage, m
-    raise D3navError(f"{paths[0]}: no finished '{stage}' run for recording '{recording}' in this workdir's "
-                     f"{len(paths)} build manifest(s) whose output is still in the cache")
+    try:
+        run, m = find_run(workdir, stage, recording)
+    except FileNotFoundError as e:
+        raise D3navError(str(e)) from None
+    return run / (output or stage), m
 
 
-def _stage_dir(workdir: Path, stage: str, recording: str) -> Path:
-    """The cache folder of one stage run, found through the build manifests."""
-    return _stage_run(workdir, stage, recording)[0]
+def _stage_dir(workdir: Path, stage: str, recording: str, output: str | None = None) -> Path:
+    """The cache folder of one stage run's output, found through the build manifests."""
+    return _stage_run(workdir, stage, recording, output)[0]
 
 
 @app.command("eval-depth")
@@ -317,7 +292,7 @@ def eval_depth(
     _setup_logging(False)
     try:
         depth_dir, m = _stage_run(workdir, "depth", recording)
-        frames_dir = _stage_dir(workdir, "ingest", recording).parent / "frames"
+        frames_dir = _stage_dir(workdir, "ingest", recording, "frames")
         spec = next((e["spec"] for e in m.get("registry", []) if e["id"] == recording), None)
         if spec is None:
             raise D3navError(f"recording {recording!r} is not in the registry of the build that made its depth")
@@ -348,7 +323,7 @@ def depth_cloud(
 
     try:
         depth_dir = _stage_dir(workdir, "depth", recording)
-        frames_dir = _stage_dir(workdir, "ingest", recording).parent / "frames"
+        frames_dir = _stage_dir(workdir, "ingest", recording, "frames")
         try:
             seg = _stage_dir(workdir, "segmentation", recording)
         except D3navError:

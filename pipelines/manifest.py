@@ -115,26 +115,53 @@ def write_manifest(workdir: Path, report, pipeline, command: str = "") -> Path:
     return path
 
 
-def built_output(workdir: str | Path, stage: str, output: str | None = None, recording: str | None = None) -> Path:
-    """Folder of a stage's output in the cache of the last build of ``workdir``.
+def manifests(workdir: str | Path) -> list[Path]:
+    """The build manifests of ``workdir``, newest first: ``manifest.json`` (the latest build),
+    then ``manifests/*.json`` by time. Raises ``FileNotFoundError`` when there is none."""
+    workdir = Path(workdir)
+    latest = workdir / "manifest.json"
+    if not latest.is_file():
+        raise FileNotFoundError(f"{latest}: no build manifest (run `d3nav build` with this workdir first)")
+    history = sorted((workdir / "manifests").glob("*.json"), key=lambda p: (p.stat().st_mtime_ns, p.name),
+                     reverse=True)
+    return [latest, *history]
 
-    Reads ``<workdir>/manifest.json`` (written by every build) for the stage's task key,
-    e.g. ``built_output("work", "tokenizer") / "checkpoint.pt"`` is the tokenizer the
+
+def find_run(workdir: str | Path, stage: str, recording: str | None = None) -> tuple[Path, dict]:
+    """``<workdir>/cache/<stage>/<key>/`` of the newest finished run of ``stage`` (for
+    ``recording``, of a per-recording stage) that is still in the cache, and the manifest
+    that recorded it. The latest build comes first; older manifests are searched too, since
+    a build of some stages only (``--only vo``) records no run of the others. Raises
+    ``FileNotFoundError`` naming what is missing."""
+    workdir = Path(workdir)
+    paths = manifests(workdir)
+    for mpath in paths:
+        try:
+            m = json.loads(mpath.read_text())
+        except (OSError, json.JSONDecodeError):
+            continue
+        for st in m.get("stages", []):
+            if st["name"] != stage:
+                continue
+            for r in st["runs"]:
+                if ((recording is None or r.get("recording") == recording) and r.get("key")
+                        and r.get("status") in ("ran", "cached")):
+                    run = workdir / "cache" / stage / r["key"]
+                    if run.is_dir():
+                        return run, m
+    raise FileNotFoundError(f"{paths[0]}: no finished '{stage}' run for recording '{recording}' in this workdir's "
+                            f"{len(paths)} build manifest(s) whose output is still in the cache")
+
+
+def built_output(workdir: str | Path, stage: str, output: str | None = None, recording: str | None = None) -> Path:
+    """Folder of a stage's output in the cache, from the newest build that has it (:func:`find_run`).
+
+    E.g. ``built_output("work", "tokenizer") / "checkpoint.pt"`` is the tokenizer the
     dataset was encoded with. ``output`` defaults to the stage name; ``recording`` picks
     the task of a per-recording stage. Raises ``FileNotFoundError`` naming what is missing.
     """
-    workdir = Path(workdir)
-    mpath = workdir / "manifest.json"
-    if not mpath.is_file():
-        raise FileNotFoundError(f"{mpath}: no build manifest (run `d3nav build` with this workdir first)")
-    stages = {s["name"]: s for s in json.loads(mpath.read_text()).get("stages", [])}
-    if stage not in stages:
-        raise FileNotFoundError(f"{mpath}: the last build has no stage '{stage}' (stages: {sorted(stages)})")
-    runs = [r for r in stages[stage]["runs"] if recording is None or r.get("recording") == recording]
-    runs = [r for r in runs if r.get("key") and r.get("status") in ("ran", "cached")] or runs
-    if not runs:
-        raise FileNotFoundError(f"{mpath}: stage '{stage}' has no task for recording {recording!r}")
-    path = workdir / "cache" / stage / runs[0]["key"] / (output or stage)
+    run, _ = find_run(workdir, stage, recording)
+    path = run / (output or stage)
     if not path.exists():
         raise FileNotFoundError(f"{path}: output '{output or stage}' of stage '{stage}' is not in the cache "
                                 f"(cleaned? rebuild with `d3nav build`)")

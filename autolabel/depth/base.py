@@ -53,6 +53,16 @@ FLAG_NAMES = {
 }
 
 
+def check_matcher_config(what: str, size_name: str, size: int, min_depth_m: float, max_depth_m: float) -> None:
+    """Range checks of a matching estimator's config (``ValueError``, a ``ConfigError`` once loaded):
+    an odd matching window ``size`` >= 3 pixels and 0 < ``min_depth_m`` < ``max_depth_m`` metres."""
+    if size % 2 == 0 or size < 3:
+        raise ValueError(f"{what} {size_name} must be odd and >= 3, got {size}")
+    if not 0 < min_depth_m < max_depth_m:
+        raise ValueError(f"{what} depth range must satisfy 0 < min_depth_m < max_depth_m, got "
+                         f"{min_depth_m}, {max_depth_m}")
+
+
 def scale_K(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
     """Intrinsics after resizing an image by ``(sx, sy)`` (pixel-centre convention)."""
     K2 = np.array(K, np.float64).copy()

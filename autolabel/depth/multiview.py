@@ -63,6 +63,7 @@ from autolabel.depth.base import (
     Neighbour,
     Prediction,
     View,
+    check_matcher_config,
     resize_image,
     scale_K,
 )
@@ -106,11 +107,7 @@ class PlaneSweepConfig:
     max_below_road: float = 1.3
 
     def __post_init__(self):
-        if self.window % 2 == 0 or self.window < 3:
-            raise ValueError(f"plane-sweep window must be odd and >= 3, got {self.window}")
-        if not 0 < self.min_depth_m < self.max_depth_m:
-            raise ValueError(f"plane-sweep depth range must satisfy 0 < min_depth_m < max_depth_m, got "
-                             f"{self.min_depth_m}, {self.max_depth_m}")
+        check_matcher_config("plane-sweep", "window", self.window, self.min_depth_m, self.max_depth_m)
 
 
 # --------------------------------------------------------------------------------------------

@@ -19,7 +19,15 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from autolabel.depth.base import FLAG_NO_RIGHT, FLAG_OK, METRIC, DepthEstimator, Prediction, View
+from autolabel.depth.base import (
+    FLAG_NO_RIGHT,
+    FLAG_OK,
+    METRIC,
+    DepthEstimator,
+    Prediction,
+    View,
+    check_matcher_config,
+)
 
 
 @dataclass(frozen=True)
@@ -37,11 +45,7 @@ class SGBMConfig:
     lr_max_px: float = 1.0
 
     def __post_init__(self):
-        if self.block_size % 2 == 0 or self.block_size < 3:
-            raise ValueError(f"sgbm block_size must be odd and >= 3, got {self.block_size}")
-        if not 0 < self.min_depth_m < self.max_depth_m:
-            raise ValueError(f"sgbm depth range must satisfy 0 < min_depth_m < max_depth_m, got "
-                             f"{self.min_depth_m}, {self.max_depth_m}")
+        check_matcher_config("sgbm", "block_size", self.block_size, self.min_depth_m, self.max_depth_m)
 
 
 class SGBMStereo(DepthEstimator):
