@@ -8,7 +8,7 @@ ARGS ?=
 BENCH ?=
 TORCH_PINS := torch==2.14.1 torchvision==0.29.1
 
-.PHONY: help install system-deps test test-slow dataset publish report train-gpt eval-gpt drive segmenter bench bench-quick lint format clean distclean
+.PHONY: help install system-deps test test-slow dataset publish report train-gpt eval-gpt drive segmenter bench bench-quick bench-status lint format clean distclean
 
 help:
 	@echo "make install      create $(VENV) from scratch (quick when nothing changed)"
@@ -20,7 +20,8 @@ help:
 	@echo "make drive        the driving agent on RECORDING=spec with GPT_CKPT -> work/drive"
 	@echo "make test-slow    run the slower tests too"
 	@echo "make bench        run the benchmarks (BENCH=name for a subset) -> tests/bench/RESULTS.md"
-	@echo "make bench-quick  the benchmarks with reduced budgets"
+	@echo "make bench-quick  the benchmarks with reduced budgets (smoke runs -> tests/bench/_scratch)"
+	@echo "make bench-status which stored benchmark groups are stale or missing, and how to refresh them"
 	@echo "make lint         ruff"
 	@echo "make clean        remove build outputs (keeps $(VENV)); distclean removes it too"
 
@@ -87,6 +88,9 @@ bench: install
 
 bench-quick: install
 	$(PY) -m tests.bench.run --quick --out tests/bench/_scratch $(if $(BENCH),--only $(BENCH))
+
+bench-status: install
+	$(PY) -m tests.bench.status $(ARGS)
 
 lint: install
 	$(VENV)/bin/ruff check autolabel models pipelines tests

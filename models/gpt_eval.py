@@ -17,11 +17,11 @@ baselines measured in the same call:
   windows (F1 and DTW; :func:`models.gpt_train.most_frequent_paths`); constant-velocity
   extrapolation of the row's ``traj_past`` (:func:`models.gpt_train.constant_velocity_paths`:
   the last past step repeated) and its yaw-rate variant (:func:`constant_turn_rate_paths`:
-  constant speed and constant turn rate from the last two past steps), with the F1 of
-  their nearest templates; two more that need no images: the count table "future
-  template given the last input frame's past template" (:func:`past_token_table`) and
-  the training windows' mean future path; and the ground-truth template itself (the
-  quantization floor of any token predictor);
+  constant speed and constant turn rate from the last two past steps); two more that
+  need no images: the count table "future template given the last input frame's past
+  template" (:func:`past_token_table`) and the training windows' mean future path; the
+  path baselines' nearest templates are scored as tokens too (F1, accuracy); and the
+  ground-truth template itself (the quantization floor of any token predictor);
 - **subsets** of the ground truth (:func:`motion_subsets`): *turning* = the heading of
   the true future path's last segment differs from the current heading (x forward) by
   more than ``turn_deg`` (15 deg); *stopping* = the speed over the true path's last
@@ -505,9 +505,11 @@ def trajectory_metrics(pred: np.ndarray, win: EvalWindows, train: EvalWindows, q
         traj[name] = path_metrics(p, win.future_path)
         if name in tokens:
             traj[name] = {**traj_prf(tokens[name], true, k), **traj[name]}
-        elif name in ("cv", "ctrv"):  # the extrapolated path's nearest template
+        elif name in ("cv", "ctrv", "mean_path"):  # the path's nearest template, scored as a token
             near = quant.encode(p.reshape(n, -1).astype(np.float32)).astype(np.int64)
-            traj[name]["f1_nearest_template"] = traj_prf(near, true, k)["f1"]
+            prf = traj_prf(near, true, k)
+            traj[name]["f1_nearest_template"] = prf["f1"]
+            traj[name]["accuracy_nearest_template"] = prf["accuracy"]
     traj["mostfreq"]["template"] = mf_id
 
     masks = motion_subsets(win.future_path, win.waypoint_dt, turn_deg, stop_mps)
@@ -655,7 +657,7 @@ def evaluate_dataset(ckpt: str | Path, data_dir: str | Path, tokenizer_ckpt: str
                       "past_table": "most frequent future template after the last input frame's past template in "
                                     "the training windows (else mostfreq)",
                       "mean_path": "the mean future path (metres) of the training windows",
-                      "cv": "last past step repeated (traj_past); f1 of its nearest template",
+                      "cv": "last past step repeated (traj_past); F1 / accuracy of its nearest template",
                       "ctrv": "constant speed + turn rate of the last two past steps (traj_past)",
                       "oracle_template": "the ground-truth template (quantization floor of any token predictor)"},
     }

@@ -47,7 +47,10 @@ def _gt_past(recording, fps_t_ns: np.ndarray, horizon_s: float, n: int = 8):
     return out
 
 
-@register("agent")
+@register("agent", figures=["agent.fps", "agent.past_path_ade_m"],
+          sources=["models/agent.py", "models/gpt.py", "models/vqvae.py", "models/mpc.py",
+                   "models/trajectory_quantizer.py", "autolabel/tracking.py", "autolabel/vo.py",
+                   "pipelines/sources/synthetic"])
 def bench_agent(quick: bool) -> list[Figure]:
     import pyarrow.parquet as pq
     import torch

@@ -8,26 +8,30 @@ rendering and no odometry, so there is no pose noise in these paths) and measure
 the paths of drives with other seeds. The cruise speed varies per seed (4-14 m/s, the
 world caps speeds at 15 m/s). Baseline, same run: a codebook of K random train paths.
 
-Reader (``dataset.reader_ratio_vs_memmap``, ``dataset.reader_vs_xs_model_ratio``): a
-dataset built through the engine (the ``shards`` stage on the test stand-in drives
-of ``tests/pipelines/test_dataset.py`` with T = 128, V_img = 1024, K = 256), every
-train window of 6 + 6 frames one frame apart (1563 tokens) delivered in batches of 32
-by :class:`pipelines.dataset_reader.DatasetReader` as one trains with it: with its
-decoded-token cache (``cache_dir``), warm, i.e. after its first pass (which decodes
-the Parquet rows and writes the cache), the same reader's later passes memory-mapping
-the cache; against a flat uint16 memmap of the same tokens (nanoGPT style: the
-per-frame blocks ``BOS_FRAME, past token, T image tokens`` as one (N, T + 2) uint16
-file, the future tokens in memory), windows gathered from it into the same int64
-sequences by the same code (``DatasetReader._assemble``, vectorised over the batch).
-Both files are written in this run and read on every pass, so both are in the page
-cache; best of ``reps`` passes each, interleaved. The cached reader's windows are
-checked equal to the uncached reader's. The note adds the cold first pass (decode +
-cache write), a new reader's first pass over the warm cache (it checks the files'
-sha256), and the reader without cache: its default (a decoding thread ``prefetch``
-pieces ahead, which only gains where a core is free) and decoding inline
-(``prefetch=0``), whose ratio is bounded by memmap / (memmap + decoding). The
-world-model rate is one AdamW training step of the XS GPT (models/gpt.py: 6 layers x
-384) on a batch of those windows, on this CPU.
+Reader: a dataset built through the engine (the ``shards`` stage on the test stand-in
+drives of ``tests/pipelines/test_dataset.py`` with T = 128, V_img = 1024, K = 256), every
+train window of 6 + 6 frames one frame apart (1563 tokens) delivered in batches of 32 by
+:class:`pipelines.dataset_reader.DatasetReader` as one trains with it, against a flat
+uint16 memmap of the same tokens (nanoGPT style: the per-frame blocks ``BOS_FRAME, past
+token, T image tokens`` as one (N, T + 2) uint16 file, the future tokens in memory),
+windows gathered from it into the same int64 sequences by the same code
+(``DatasetReader._assemble``, vectorised over the batch). Both files are written in this
+run and read on every pass, so both are in the page cache; best of ``reps`` passes each,
+interleaved.
+
+- ``dataset.reader_ratio_vs_memmap`` (the headline): the reader with its default
+  settings, i.e. no decoded-token cache, so every pass decodes the Parquet rows (a
+  decoding thread ``prefetch`` pieces ahead, which only gains where a core is free); the
+  note adds decoding inline (``prefetch=0``), whose ratio is bounded by memmap / (memmap
+  + decoding);
+- ``dataset.reader_cached_ratio_vs_memmap``: the same reader with its optional
+  decoded-token cache (``cache_dir``), warm, i.e. its later passes memory-mapping the
+  cache its first pass wrote; the cached windows are checked equal to the uncached ones;
+  the note adds the cold first pass (decode + cache write) and a new reader's first pass
+  over the warm cache (it checks the files' sha256);
+- ``dataset.reader_vs_xs_model_ratio``: the default reader against one AdamW training
+  step of the XS GPT (models/gpt.py: 6 layers x 384) on a batch of those windows, on
+  this CPU.
 
 Build (group ``dataset_build``, apart so that ``--only dataset`` stays short):
 ``dataset.build_fresh_s`` is ``d3nav build`` (the CLI, in a subprocess, as ``make
@@ -104,10 +108,11 @@ def _template_figures(quick: bool) -> list[Figure]:
             f"by speed: {bins}; paths {t_gen:.1f} s, fit {t_fit:.1f} s")
     return [
         Figure("dataset.template_ade_pct", r["ade_pct_of_length"], "% of mean path length",
-               baseline=r0["ade_pct_of_length"], baseline_name=f"K={k} random train paths as templates",
+               baselines={f"K={k} random train paths as templates": r0["ade_pct_of_length"]}, better="lower",
                target=5.0, target_op="<=", note=note),
-        Figure("dataset.template_fde_p95_m", r["fde_p95_m"], "m", baseline=r0["fde_p95_m"],
-               baseline_name=f"K={k} random train paths as templates", note="held-out paths, see template_ade_pct"),
+        Figure("dataset.template_fde_p95_m", r["fde_p95_m"], "m",
+               baselines={f"K={k} random train paths as templates": r0["fde_p95_m"]}, better="lower",
+               note="held-out paths, see template_ade_pct"),
     ]
 
 
@@ -252,33 +257,38 @@ def _reader_figures(quick: bool) -> list[Figure]:
         c_rate, m_rate = n / min(t_cached), n / min(t_mm)
         r_rate, i_rate = n / min(t_reader), n / min(t_inline)
         shards = json.loads((ds / "meta" / "info.json").read_text())["splits"]["train"]
+        common = (f"{n} train windows (6+6 frames, stride 1 frame, {reader.block_size} tokens) of "
+                  f"{shards['recordings']} recordings, {shards['rows']} rows in {shards['shards']} shard(s), "
+                  f"batches of {bs}, best of {reps} interleaved passes; the memmap {m_rate:.0f} windows/s "
+                  f"({1e3 * min(t_mm):.1f} ms per pass); both files written in this run and read every pass "
+                  f"(page cache warm for both); load average {_load():.1f} on {_cpus()} cores; dataset built in "
+                  f"{t_build:.1f} s")
         figs.append(Figure(
-            "dataset.reader_ratio_vs_memmap", c_rate / m_rate, "x", target=0.5, target_op=">=",
+            "dataset.reader_ratio_vs_memmap", r_rate / m_rate, "x", target=0.5, target_op=">=",
             baseline_name="flat uint16 memmap of the same tokens, same assembly",
-            note=f"the reader WITH ITS DECODED-TOKEN CACHE (cache_dir), warm: {n} train windows (6+6 frames, "
-                 f"stride 1 frame, {reader.block_size} tokens) of {shards['recordings']} recordings, "
-                 f"{shards['rows']} rows in {shards['shards']} shard(s), batches of {bs}: cached reader "
-                 f"{c_rate:.0f} windows/s ({1e3 * min(t_cached):.1f} ms per pass, memory-mapping the cache's "
-                 f"{cache_mb:.1f} MB of .npy files), memmap {m_rate:.0f} windows/s ({1e3 * min(t_mm):.1f} ms), best "
-                 f"of {reps} interleaved passes, both files written in this run and read every pass (page cache "
-                 f"warm for both); cold first pass (decode the Parquet rows + write the cache) "
-                 f"{1e3 * t_cold:.1f} ms; a new reader's first pass over the warm cache (checks its sha256) "
-                 f"{1e3 * t_fresh:.1f} ms. Without the cache (decoding the Parquet rows every pass): default "
-                 f"reader (decoding thread) {r_rate:.0f} windows/s ({r_rate / m_rate:.2f}x memmap), decoding "
-                 f"inline (prefetch=0) {i_rate:.0f} windows/s ({i_rate / m_rate:.2f}x); reading + decoding the "
-                 f"Parquet rows alone takes {1e3 * min(t_dec):.1f} ms of the inline reader's "
-                 f"{1e3 * min(t_inline):.1f} ms per pass ({1e6 * min(t_dec) / shards['rows']:.2f} µs per frame: "
-                 f"pyarrow's decoding of the fixed-size list of T uint16), so uncached and inline the ratio is "
-                 f"bounded by memmap / (memmap + decoding); load average {_load():.1f} on {_cpus()} cores; "
-                 f"dataset built in {t_build:.1f} s"))
+            note=f"the reader with its default settings (no decoded-token cache: every pass decodes the Parquet "
+                 f"rows, a decoding thread {reader.prefetch} pieces ahead) {r_rate:.0f} windows/s "
+                 f"({1e3 * min(t_reader):.1f} ms per pass); decoding inline (prefetch=0) {i_rate:.0f} windows/s "
+                 f"({i_rate / m_rate:.2f}x); reading + decoding the Parquet rows alone takes "
+                 f"{1e3 * min(t_dec):.1f} ms of the inline reader's {1e3 * min(t_inline):.1f} ms per pass "
+                 f"({1e6 * min(t_dec) / shards['rows']:.2f} µs per frame: pyarrow's decoding of the fixed-size "
+                 f"list of T uint16), so uncached and inline the ratio is bounded by memmap / (memmap + "
+                 f"decoding); {common}"))
+        figs.append(Figure(
+            "dataset.reader_cached_ratio_vs_memmap", c_rate / m_rate, "x",
+            baseline_name="flat uint16 memmap of the same tokens, same assembly",
+            note=f"the reader with its optional decoded-token cache (cache_dir), warm: {c_rate:.0f} windows/s "
+                 f"({1e3 * min(t_cached):.1f} ms per pass, memory-mapping the cache's {cache_mb:.1f} MB of .npy "
+                 f"files); cold first pass (decode the Parquet rows + write the cache) {1e3 * t_cold:.1f} ms; a new "
+                 f"reader's first pass over the warm cache (checks its sha256) {1e3 * t_fresh:.1f} ms; {common}"))
         try:
             batch = next(cached.batches(2 if quick else 8))[0]
             xs_rate, xs_note = _xs_windows_per_s(batch, 1 if quick else 2)
             figs.append(Figure(
-                "dataset.reader_vs_xs_model_ratio", c_rate / xs_rate, "x", target=10.0, target_op=">=",
+                "dataset.reader_vs_xs_model_ratio", r_rate / xs_rate, "x", target=10.0, target_op=">=",
                 baseline_name="XS world model training consumption",
-                note=f"reader with its decoded-token cache (warm) {c_rate:.0f} windows/s (without the cache "
-                     f"{r_rate:.0f}: {r_rate / xs_rate:.3g}x) vs XS model {xs_rate:.2f} windows/s; {xs_note}"))
+                note=f"the reader with its default settings {r_rate:.0f} windows/s (with its warm decoded-token "
+                     f"cache {c_rate:.0f}: {c_rate / xs_rate:.3g}x) vs XS model {xs_rate:.2f} windows/s; {xs_note}"))
         except Exception as e:  # noqa: BLE001 - models/gpt.py is another issue's; report, don't fail
             log.warning("XS world-model comparison skipped: %s", e)
     return figs
@@ -362,11 +372,17 @@ def _stages():
     return default_stages()
 
 
-@register("dataset")
+@register("dataset", figures=["dataset.template_ade_pct", "dataset.template_fde_p95_m",
+                              "dataset.reader_ratio_vs_memmap", "dataset.reader_cached_ratio_vs_memmap",
+                              "dataset.reader_vs_xs_model_ratio"],
+          sources=["models/trajectory_quantizer.py", "autolabel/trajectory.py", "pipelines/sources/synthetic",
+                   "pipelines/dataset_reader.py", "pipelines/stages/dataset.py", "models/gpt.py",
+                   "tests/pipelines/test_dataset.py"])
 def bench_dataset(quick: bool) -> list[Figure]:
     return _template_figures(quick) + _reader_figures(quick)
 
 
-@register("dataset_build")
+@register("dataset_build", figures=["dataset.build_fresh_s", "dataset.build_cached_ratio"],
+          sources=["pipelines"])  # a whole build: every stage, source and the engine
 def bench_dataset_build(quick: bool) -> list[Figure]:
     return _build_figures(quick)

@@ -34,6 +34,11 @@ MOVING = (6, 7, 8)
 MAX_DEPTH = 40.0
 
 
+SOURCES = ["autolabel/depth", "pipelines/stages/depth.py", "pipelines/stages/ingest.py", "pipelines/stages/tracks.py",
+           "pipelines/stages/vo.py", "pipelines/stages/pose_graph.py", "pipelines/sources/synthetic",
+           "tests/autolabel/test_depth.py"]
+
+
 def _pipeline():
     from pipelines.engine import Pipeline
     from pipelines.stages import default_stages
@@ -92,7 +97,10 @@ def _build_and_evaluate(workdir: Path, seeds, frames: int, overrides=()):
     return report, evals, cpu
 
 
-@register("depth")
+@register("depth", figures=[
+    "depth.multiview_absrel", "depth.multiview_delta1", "depth.multiview_gt_poses_absrel",
+    "depth.multiview_gt_poses_delta1", "depth.multiview_coverage", "depth.multiview_moving_absrel",
+    "depth.multiview_edge_f", "depth.stage_cpu_s_per_frame"], sources=SOURCES)
 def bench_multiview(quick: bool) -> list[Figure]:
     seeds = HELD_OUT[:1] if quick else HELD_OUT
     frames = 40 if quick else 80
@@ -155,7 +163,8 @@ def _boost_compare(views, gts, sems, estimator, cfg=None):
     return np.nanmean(np.array(rows), 0), len(rows)
 
 
-@register("depth")
+@register("depth", figures=["depth.boost_edge_f_ratio", "depth.boost_absrel_ratio", "depth.sgbm_boost_edge_f_ratio",
+                            "depth.sgbm_boost_absrel_ratio"], sources=SOURCES)
 def bench_boosting(quick: bool) -> list[Figure]:
     from autolabel.depth.base import Neighbour, View
     from autolabel.depth.multiview import PlaneSweep, relative_pose, select_neighbours
@@ -225,7 +234,10 @@ def _cpu_fps(fn, items) -> float:
     return len(items) / max(time.process_time() - c0, 1e-9)
 
 
-@register("depth")
+@register("depth", figures=[f"depth.fps.{b}{s}" for b in ("multiview", "sgbm", "source") for s in ("", ".boosted")]
+          + ["depth.fps.multiview.128x256"],
+          optional=["depth.fps.transformers", "depth.fps.transformers.boosted"],  # with the transformers extra
+          sources=SOURCES)
 def bench_fps(quick: bool) -> list[Figure]:
     import cv2
     from threadpoolctl import threadpool_limits

@@ -14,39 +14,41 @@ Figures, each against a baseline measured in the same run:
   n_embd context, :meth:`models.gpt.GPT.flops_per_token`) / this CPU's fp32 matmul
   FLOP/s (a 1024 x 1024 torch matmul timed in the same run).
 
-Quick mode (CI) trains a few dozen steps, so its CE is far from the target.
+Quick mode (CI) trains 12 steps, so its CE is far from the target.
 
 Group ``gpt_synth`` (``make bench BENCH=gpt_synth``): the synthetic dataset's test split
 (``work/dataset``, made by ``make dataset``; skipped when absent), through
 :func:`models.gpt_eval.evaluate_dataset`, every baseline measured in the same run:
 
-- ``gpt.traj_f1``: trajectory-token macro F1 of the greedy prediction; baseline = the
-  most frequent training template; target: above it (ratio > 1).
-- ``gpt.traj_f1_mostfreq_baseline``: that baseline's F1, against the F1 of the constant-
-  velocity extrapolation's nearest template.
+- ``gpt.traj_f1`` / ``gpt.traj_accuracy``: macro F1 and top-1 accuracy (the paper's micro
+  F1) of the greedy trajectory token, judged against the best of: the most frequent
+  training template, the past-token count table, and the nearest templates of the
+  constant-velocity, constant-turn-rate and training-mean paths;
 - ``gpt.traj_dtw``: mean DTW (metres, summed along the alignment) of the decoded predicted
-  template vs the true ``traj_future``; baseline = most frequent template; target: below it.
-- ``gpt.traj_dtw_mostfreq_baseline``: that baseline's DTW, against constant velocity.
-- ``gpt.traj_dtw_cv_baseline``: constant-velocity extrapolation of ``traj_past``, against
-  the model (ratio > 1: the model is better); the note has the yaw-rate variant, the
-  past-token count table, the mean path, the quantization floor and the turning /
-  stopping subsets.
+  template vs the true ``traj_future``, judged against the best of constant velocity,
+  constant turn rate, the training mean path, the past-token table and the most frequent
+  template (ADE / FDE and the quantization floor in the note);
+- ``gpt.traj_f1_mostfreq_baseline``, ``gpt.traj_dtw_mostfreq_baseline``,
+  ``gpt.traj_dtw_cv_baseline``: those baselines' own values, for reference (the note of
+  the last has the turning / stopping subsets);
 - ``gpt.next_frame_psnr``: PSNR (dB) of the decoded greedy next frame (0.5 s ahead) vs the
-  decoded ground-truth tokens; baseline = copying the last input frame (no target in the
-  issue; the paper's Table 3 has the model above it).
+  decoded ground-truth tokens, judged against copying the last input frame (the paper's
+  Table 3 has the model above it);
 - ``gpt.copy_last_frame_psnr``: that baseline, against copying the first input frame (1.5 s old).
 
 The model: ``work/gpt-synth/finetune/best.pt`` when it exists, has the dataset's
 vocabulary and is newer than the dataset (``d3nav train-gpt`` with
 :func:`models.gpt_eval.synthetic_recipe`, see there); otherwise the bench trains that
-recipe itself (<= 30 min). The note says which. Quick mode trains a ``tiny`` model for a
-few steps and scores 12 windows: a smoke run, not a result.
+recipe itself into ``work/gpt-synth`` (<= 30 min; the agent benchmark drives with it). The
+note says which. Quick mode builds :mod:`tests.bench.quick_data`'s small dataset, trains a
+``tiny`` model for a few steps and scores 12 windows: a smoke run, not a result.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import logging
+import shutil
 import tempfile
 import time
 from pathlib import Path
@@ -116,7 +118,11 @@ def generation_times(model: GPT, prefix: torch.Tensor, repeats: int = 1) -> tupl
     return out[0], out[1]
 
 
-@register("gpt")
+GPT_SOURCES = ["models/gpt.py", "models/gpt_train.py", "models/gpt_data.py"]
+
+
+@register("gpt", figures=["gpt.commavq_heldout_ce", "gpt.commavq_bigram_baseline_ce", "gpt.kv_cache_speedup",
+                          "gpt.train_flops_fraction"], sources=GPT_SOURCES, needs=["commavq"])
 def bench_gpt(quick: bool) -> list[Figure]:
     path = SHARED_DATA / "commavq" / "tokens.npy"
     if not path.is_file():
@@ -126,7 +132,7 @@ def bench_gpt(quick: bool) -> list[Figure]:
     recipe = CommaVQRecipe()
     if quick:
         recipe = dataclasses.replace(recipe, train=dataclasses.replace(
-            recipe.train, max_steps=30, eval_interval=10, checkpoint_interval=10, patience=None, max_time_s=300.0))
+            recipe.train, max_steps=12, eval_interval=6, checkpoint_interval=6, patience=None, max_time_s=300.0))
     recipe = dataclasses.replace(recipe, train=dataclasses.replace(recipe.train, progress=False))
     with tempfile.TemporaryDirectory(prefix="bench_gpt_") as tmp:
         r = run_commavq(path, tmp, recipe)
@@ -136,9 +142,10 @@ def bench_gpt(quick: bool) -> list[Figure]:
                    f"{recipe.frames} frames), {r['steps']} steps ({r['status']}; best at step {r['best_step']}) in "
                    f"{r['train_s']:.0f} s on this CPU; trained on frames 0-899, checkpoint chosen on 900-999, scored "
                    f"on 1000-1199 with {recipe.frames - 1} frames of context; baseline = the count table of this run "
-                   f"(target = its CE - 0.2 nats){'; QUICK mode: a few dozen steps' if quick else ''}")
-    figs.append(Figure("gpt.commavq_heldout_ce", r["model_ce"], "nats", baseline=r["bigram_ce"],
-                       baseline_name="count table", target=r["bigram_ce"] - 0.2, target_op="<=", note=margin_note))
+                   f"(target = its CE - 0.2 nats){'; QUICK mode: 12 steps' if quick else ''}")
+    figs.append(Figure("gpt.commavq_heldout_ce", r["model_ce"], "nats",
+                       baselines={"count table": r["bigram_ce"], "per-position unigram": r["per_position_unigram_ce"]},
+                       better="lower", target=r["bigram_ce"] - 0.2, target_op="<=", note=margin_note))
     figs.append(Figure("gpt.commavq_bigram_baseline_ce", r["bigram_ce"], "nats", baseline=r["per_position_unigram_ce"],
                        baseline_name="per-position unigram",
                        note=f"previous-frame same-position count table, add-one unigram back-off with alpha="
@@ -157,7 +164,7 @@ def bench_gpt(quick: bool) -> list[Figure]:
                                        for s in range(0, 16 * 7, 7)]))
     cb = torch.from_numpy(np.stack([frames_sequence(Vocab(1024, 0), tokens[s: s + recipe.frames], 1)[1]
                                     for s in range(0, 16 * 7, 7)]))
-    peak = matmul_flops()
+    peak = matmul_flops(seconds=0.3 if quick else 1.0)
     tps = train_tokens_per_s(model, batch, cb, steps=2 if quick else 4)
     fpt = model.flops_per_token(batch.shape[1] - 1)
     figs.append(Figure("gpt.train_flops_fraction", tps * fpt / peak, "fraction", baseline=1.0,
@@ -190,33 +197,46 @@ def _reusable_checkpoint(ckpt: Path, data: Path) -> str | None:
     return None
 
 
-@register("gpt_synth")
+@register("gpt_synth", figures=["gpt.traj_f1", "gpt.traj_accuracy", "gpt.traj_f1_mostfreq_baseline", "gpt.traj_dtw",
+                                "gpt.traj_dtw_mostfreq_baseline", "gpt.traj_dtw_cv_baseline", "gpt.next_frame_psnr",
+                                "gpt.copy_last_frame_psnr"],
+          sources=[*GPT_SOURCES, "models/gpt_eval.py", "models/trajectory_quantizer.py", "models/vqvae.py",
+                   "tests/bench/quick_data.py"])
 def bench_gpt_synth(quick: bool) -> list[Figure]:
     from models.gpt_eval import evaluate_dataset, synthetic_recipe
     from models.gpt_train import train_gpt
 
-    if not (SYNTH_DATA / "meta" / "info.json").is_file():
-        log.warning("gpt_synth benchmark skipped: %s is absent (make dataset)", SYNTH_DATA)
-        return []
+    if quick:  # a smoke run on the small quick dataset, never the reported figures
+        from tests.bench.quick_data import quick_dataset
+
+        data = quick_dataset()
+    else:
+        data = SYNTH_DATA
+        if not (data / "meta" / "info.json").is_file():
+            log.warning("gpt_synth benchmark skipped: %s is absent (make dataset)", data)
+            return []
     torch.set_num_threads(2)
     recipe = synthetic_recipe(quick)
     ckpt = SYNTH_RUN / "finetune" / "best.pt"
-    why = "quick mode" if quick else _reusable_checkpoint(ckpt, SYNTH_DATA)
+    why = "quick mode" if quick else _reusable_checkpoint(ckpt, data)
     with tempfile.TemporaryDirectory(prefix="bench_gpt_synth_") as tmp:
         if why is None:
             source = f"reused {ckpt.relative_to(REPO)} (dataset vocabulary, newer than the dataset)"
-            train_s = None
         else:
-            log.info("gpt_synth: training the recipe (%s)", why)
+            # a full run trains into work/gpt-synth (the agent benchmark drives with it); a quick one in tmp
+            run_dir = Path(tmp) if quick else SYNTH_RUN
+            if not quick and run_dir.exists():
+                shutil.rmtree(run_dir)  # not reusable (see why): never resume from it
+            log.info("gpt_synth: training the recipe into %s (%s)", run_dir, why)
             t0 = time.perf_counter()
-            summary = train_gpt(SYNTH_DATA, tmp, recipe)
+            summary = train_gpt(data, run_dir, recipe)
             train_s = time.perf_counter() - t0
-            ckpt = Path(tmp) / "finetune" / "best.pt"
+            ckpt = run_dir / "finetune" / "best.pt"
             if not ckpt.is_file():
                 raise RuntimeError(f"gpt_synth training wrote no fine-tuned checkpoint: status {summary.get('status')}")
             source = (f"trained in this run ({why}): {summary['pretrain']['step']} + {summary['finetune']['step']} "
                       f"steps, {train_s:.0f} s")
-        res = evaluate_dataset(ckpt, SYNTH_DATA, None, "test", recipe.n_in, recipe.n_out, recipe.stride_s,
+        res = evaluate_dataset(ckpt, data, None, "test", recipe.n_in, recipe.n_out, recipe.stride_s,
                                max_windows=12 if quick else None, speed_repeats=1 if quick else 3, threads=2)
     tr, sub, nf, sp = res["traj"], res["subsets"], res["next_frame"], res["speed"]
     mc = res["model_config"]
@@ -232,36 +252,44 @@ def bench_gpt_synth(quick: bool) -> list[Figure]:
 
     subsets_note = (f"DTW on subsets ({sub['definition']}): " + "; ".join(dtw_line(k) for k in
                     ("turning", "stopping", "turning_or_stopping")))
-    others = (f"other baselines: constant turn rate {tr['ctrv']['dtw_m']:.1f} m, past-token table "
-              f"{tr['past_table']['dtw_m']:.1f} m (F1 {tr['past_table']['f1']:.3f}), training mean path "
-              f"{tr['mean_path']['dtw_m']:.1f} m, ground-truth template (quantization floor) "
-              f"{tr['oracle_template']['dtw_m']:.1f} m; ADE / FDE model {tr['model']['ade_m']:.2f} / "
-              f"{tr['model']['fde_m']:.2f} m, mostfreq {tr['mostfreq']['ade_m']:.2f} / {tr['mostfreq']['fde_m']:.2f} m")
+    others = (f"ground-truth template (quantization floor) {tr['oracle_template']['dtw_m']:.1f} m; ADE / FDE model "
+              f"{tr['model']['ade_m']:.2f} / {tr['model']['fde_m']:.2f} m, constant velocity {tr['cv']['ade_m']:.2f} / "
+              f"{tr['cv']['fde_m']:.2f} m, constant turn rate {tr['ctrv']['ade_m']:.2f} / {tr['ctrv']['fde_m']:.2f} m")
     speed = (f"{sp['traj_per_s_batch1']:.1f} trajectory predictions/s at batch 1 ({sp['traj_per_s_batched']:.0f}/s "
              f"batched)" + (f", {sp['frames_per_s_batch1']:.2f} next frames/s at batch 1 "
                             f"({sp['frames_per_s_batched']:.1f}/s batched)" if "frames_per_s_batch1" in sp else "")
              + f" (batch 1 on {sp['threads_batch1']} torch thread(s), batched on {sp['threads_batched']})")
+    # every competitor scored on the same windows: paths by DTW, tokens by F1 / accuracy (a path
+    # baseline's token is its nearest template)
+    dtw_comp = {"constant velocity": tr["cv"]["dtw_m"], "constant turn rate": tr["ctrv"]["dtw_m"],
+                "training mean path": tr["mean_path"]["dtw_m"], "past-token table": tr["past_table"]["dtw_m"],
+                "most frequent template": tr["mostfreq"]["dtw_m"]}
+
+    def token_comp(key: str) -> dict[str, float]:
+        return {"most frequent template": tr["mostfreq"][key], "past-token table": tr["past_table"][key],
+                "constant velocity's nearest template": tr["cv"][f"{key}_nearest_template"],
+                "constant turn rate's nearest template": tr["ctrv"][f"{key}_nearest_template"],
+                "training mean path's nearest template": tr["mean_path"][f"{key}_nearest_template"]}
+
     figs = [
-        Figure("gpt.traj_f1", tr["model"]["f1"], "macro F1", baseline=tr["mostfreq"]["f1"],
-               baseline_name="most frequent template", target=1.0, target_op=">", target_on="ratio",
-               note=f"{head}; accuracy {tr['model']['accuracy']:.3f} vs {tr['mostfreq']['accuracy']:.3f}; "
-                    f"greedy template after one KV-cached pass over the input frames; {speed}"),
+        Figure("gpt.traj_f1", tr["model"]["f1"], "macro F1", baselines=token_comp("f1"), better="higher",
+               note=f"{head}; greedy template after one KV-cached pass over the input frames; {speed}"),
+        Figure("gpt.traj_accuracy", tr["model"]["accuracy"], "top-1 accuracy", baselines=token_comp("accuracy"),
+               better="higher",
+               note=f"{head}; top-1 template accuracy (the paper's micro F1 = precision); greedy template"),
         Figure("gpt.traj_f1_mostfreq_baseline", tr["mostfreq"]["f1"], "macro F1",
-               baseline=tr["cv"]["f1_nearest_template"], baseline_name="constant velocity's nearest template",
                note=f"template {tr['mostfreq']['template']}, the most frequent future template of the training windows"),
-        Figure("gpt.traj_dtw", tr["model"]["dtw_m"], "m", baseline=tr["mostfreq"]["dtw_m"],
-               baseline_name="most frequent template", target=1.0, target_op="<", target_on="ratio",
+        Figure("gpt.traj_dtw", tr["model"]["dtw_m"], "m", baselines=dtw_comp, better="lower",
                note=f"{head}; decoded template vs the row's traj_future (8 waypoints, 4 s); {others}"),
-        Figure("gpt.traj_dtw_mostfreq_baseline", tr["mostfreq"]["dtw_m"], "m", baseline=tr["cv"]["dtw_m"],
-               baseline_name="constant velocity"),
-        Figure("gpt.traj_dtw_cv_baseline", tr["cv"]["dtw_m"], "m", baseline=tr["model"]["dtw_m"],
-               baseline_name="model",
+        Figure("gpt.traj_dtw_mostfreq_baseline", tr["mostfreq"]["dtw_m"], "m",
+               note="the most frequent training template's path, on the same windows"),
+        Figure("gpt.traj_dtw_cv_baseline", tr["cv"]["dtw_m"], "m",
                note=f"last step of the row's traj_past (the causal odometry's past path) repeated; {subsets_note}"),
     ]
     if nf.get("skipped") is None:
         m, c = nf["model"], nf["copy_last"]
-        figs.append(Figure("gpt.next_frame_psnr", m["psnr_db"], "dB", baseline=c["psnr_db"],
-                           baseline_name="copy last input frame",
+        figs.append(Figure("gpt.next_frame_psnr", m["psnr_db"], "dB",
+                           baselines={"copy last input frame": c["psnr_db"]}, better="higher",
                            note=f"{nf['sampling']} first output frame ({nf['horizon_s']:.1f} s after the last input "
                                 f"frame) decoded by the dataset's tokenizer vs its decoded ground-truth tokens (RMSE "
                                 f"{m['rmse']:.4f} vs {c['rmse']:.4f}; token accuracy {m['token_accuracy']:.3f} vs "

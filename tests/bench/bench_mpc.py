@@ -84,7 +84,11 @@ def _rms(errors: list[np.ndarray]) -> float:
     return float(np.sqrt(np.mean(e**2)))
 
 
-@register("mpc")
+@register("mpc", figures=[
+    "mpc.lateral_rms_m", "mpc.pure_pursuit_lateral_rms_m", "mpc.lateral_rms_synthetic_m", "mpc.lateral_rms_templates_m",
+    "mpc.lateral_rms_ego_paths_m", "mpc.lateral_max_m", "mpc.limit_violation_steps", "mpc.fallback_steps",
+    "mpc.solve_ms_p50", "mpc.solve_ms_p95"],
+    sources=["models/mpc.py", "models/pure_pursuit.py", "models/sim.py", "models/vehicle.py"])
 def bench_mpc(quick: bool) -> list[Figure]:
     refs = _references(quick)
     limits = ActuatorLimits()
@@ -125,20 +129,17 @@ def bench_mpc(quick: bool) -> list[Figure]:
     n_steps = len(wall_ms)
     common = f"{run} drives, {n_steps} steps, realistic plant (lag, 2 % model error, noise)"
     figs = [
-        Figure("mpc.lateral_rms_m", rms_all["mpc"], "m", baseline=rms_all["pp"], baseline_name="pure_pursuit",
+        Figure("mpc.lateral_rms_m", rms_all["mpc"], "m", baselines={"pure_pursuit": rms_all["pp"]}, better="lower",
                target=0.2, target_op="<=", note=f"all drives pooled; {common}"),
         Figure("mpc.pure_pursuit_lateral_rms_m", rms_all["pp"], "m",
                note="pure pursuit + PID on the same drives, plant and noise"),
-        Figure("mpc.lateral_rms_synthetic_m", rms[("mpc", "synthetic")], "m", baseline=rms[("pp", "synthetic")],
-               baseline_name="pure_pursuit", target=0.2,
+        Figure("mpc.lateral_rms_synthetic_m", rms[("mpc", "synthetic")], "m", baselines={"pure_pursuit": rms[("pp", "synthetic")]}, better="lower", target=0.2,
                note="synthetic ground-truth-like drives, 5-15 m/s with stops, and constant 5/10/15 m/s"),
-        Figure("mpc.lateral_rms_templates_m", rms[("mpc", "templates")], "m", baseline=rms[("pp", "templates")],
-               baseline_name="pure_pursuit", target=0.2,
+        Figure("mpc.lateral_rms_templates_m", rms[("mpc", "templates")], "m", baselines={"pure_pursuit": rms[("pp", "templates")]}, better="lower", target=0.2,
                note="chains of stand-in arc templates (the dataset's K-means templates come later)"),
-        Figure("mpc.lateral_rms_ego_paths_m", _rms(ego_err["mpc"]), "m", baseline=_rms(ego_err["pp"]),
-               baseline_name="pure_pursuit", target=0.2,
+        Figure("mpc.lateral_rms_ego_paths_m", _rms(ego_err["mpc"]), "m", baselines={"pure_pursuit": _rms(ego_err["pp"])}, better="lower", target=0.2,
                note="as the agent drives: a fresh 8-waypoint 4 s ego-frame path each period"),
-        Figure("mpc.lateral_max_m", worst["mpc"], "m", baseline=worst["pp"], baseline_name="pure_pursuit",
+        Figure("mpc.lateral_max_m", worst["mpc"], "m", baselines={"pure_pursuit": worst["pp"]}, better="lower",
                note="largest |lateral error| of any step"),
         Figure("mpc.limit_violation_steps", bad["mpc"], "steps", baseline=bad["pp"], baseline_name="pure_pursuit",
                target=0, target_op="<=",

@@ -11,9 +11,9 @@ from tests.bench.harness import Figure, register
 
 log = logging.getLogger(__name__)
 
-# VO figures are the median of RUNS runs: the full tracks, then RUNS - 1 runs with
-# DROP of the track ids removed (seeded). One run alone is a lottery ticket: on KITTI06 a
-# run's ATE moves between 0.02 and 0.09 m when 2 % of its tracks are missing.
+# The VO headline figures are one default run (what the stage produces). Beside it, RUNS - 1
+# runs with DROP of the track ids removed (seeded) show the spread: on KITTI06 a run's ATE
+# moves between 0.03 and 0.08 m when 2 % of its tracks are missing.
 RUNS = 5  # synthetic: per seed
 KITTI_RUNS = 10  # 51 frames: cheap, and 5 runs still gave medians 0.040-0.056 m
 DROP = 0.02
@@ -27,14 +27,23 @@ def _track_all(rec, indices=None):
     return [tr.step(img) for _, img in rec.frames(indices)]
 
 
-@register("odometry")
+SOURCES = ["autolabel/tracking.py", "autolabel/vo.py", "autolabel/geometry.py", "autolabel/pose_graph.py",
+           "autolabel/kiss.py", "autolabel/scale.py", "autolabel/trajectory.py", "pipelines/sources/kitti.py",
+           "pipelines/sources/synthetic", "pipelines/stages/tracks.py", "pipelines/stages/vo.py",
+           "pipelines/stages/pose_graph.py", "pipelines/odometry.py"]
+
+
+@register("odometry", figures=["odometry.kitti06_ate_sim3_m", "odometry.textbook_kitti06_ate_sim3_m",
+                               "odometry.speed_ratio_vs_tracking"], sources=SOURCES, needs=["kitti06"])
 def bench_kitti(quick: bool) -> list[Figure]:
     import cv2
 
     from autolabel.geometry import evaluate, to44
-    from autolabel.tracking import drop_tracks
-    from autolabel.vo import run_vo, textbook_vo
+    from autolabel.tracking import KLTTracker, TrackerConfig, drop_tracks
+    from autolabel.vo import VOConfig, run_vo, textbook_vo, vo_settings
     from pipelines.sources.kitti import KittiRecording
+    from pipelines.stages.tracks import per_frame, track_recording
+    from pipelines.stages.vo import vo_from_tracks
     from tests.conftest import SHARED_DATA
 
     root = SHARED_DATA / "kitti06"
@@ -42,48 +51,61 @@ def bench_kitti(quick: bool) -> list[Figure]:
         log.warning("%s absent: KITTI figures skipped", root)
         return []
     rec = KittiRecording(root)
-    frames = [img for _, img in rec.frames()]
+    n = len(rec)
     gt = to44(rec.poses())
-    from autolabel.tracking import KLTTracker
+    # the headline: one run of the stages' code with their default configs, as `d3nav odometry`
+    # and a build run it (tracks stage -> vo stage), RANSAC seeded as a fresh process is
+    cv2.setRNGSeed(0)
+    table = track_recording(rec, np.arange(n), TrackerConfig())
+    default = evaluate(vo_from_tracks(table, n, rec.camera, VOConfig(), pitch_rad=rec.camera_pitch_rad).poses,
+                       gt, fps=10)
+    seq = list(per_frame(table, n))
+    tb = evaluate(textbook_vo(seq, rec.camera.K), gt, fps=10)
+    # spread: the same tracks with DROP of the track ids removed (seeded), KITTI_RUNS - 1 times
+    cfg, pitch = vo_settings(VOConfig(), rec.camera_pitch_rad)
+    runs, tb_runs = [default.ate_sim3_m], [tb.ate_sim3_m]
+    for r in range(1, 3 if quick else KITTI_RUNS):
+        s = drop_tracks(seq, DROP, r)
+        runs.append(evaluate(run_vo(s, rec.camera.K, cfg=cfg, pitch_rad=pitch).poses, gt).ate_sim3_m)
+        tb_runs.append(evaluate(textbook_vo(s, rec.camera.K), gt).ate_sim3_m)
 
-    # throughput: tracking alone and VO on its tracks, timed SPEED_REPS times in turn after
-    # one untimed pass of each (imports, first-call set-up); the medians make the ratio
+    # throughput: tracking alone and VO on its tracks, timed in turn after one untimed pass
+    # of each (imports, first-call set-up); the medians make the ratio
+    frames = [img for _, img in rec.frames()]
     t_track, t_vo = [], []
-    for rep in range(SPEED_REPS + 1):
+    for rep in range((1 if quick else SPEED_REPS) + 1):
         cv2.setRNGSeed(0)
         t0 = time.perf_counter()
         tr = KLTTracker()
-        seq = [tr.step(f) for f in frames]
+        timed_seq = [tr.step(f) for f in frames]
         t1 = time.perf_counter()
-        res = run_vo(seq, rec.camera.K)
+        run_vo(timed_seq, rec.camera.K, cfg=cfg, pitch_rad=pitch)
         t2 = time.perf_counter()
         if rep:
             t_track.append(t1 - t0)
             t_vo.append(t2 - t1)
+    timed = len(t_vo)
     t_track, t_vo = float(np.median(t_track)), float(np.median(t_vo))
-    ours = evaluate(res.poses, gt, fps=10)
-    tb = evaluate(textbook_vo(seq, rec.camera.K), gt, fps=10)
-    runs, tb_runs = [ours.ate_sim3_m], [tb.ate_sim3_m]
-    for r in range(1, KITTI_RUNS):
-        s = drop_tracks(seq, DROP, r)
-        runs.append(evaluate(run_vo(s, rec.camera.K).poses, gt).ate_sim3_m)
-        tb_runs.append(evaluate(textbook_vo(s, rec.camera.K), gt).ate_sim3_m)
-    n = len(frames)
     fps_track = n / t_track
     fps_both = n / (t_track + t_vo)
+    spread = (f"the same tracks with {DROP:.0%} of the track ids dropped (seeded), {len(runs)} runs including the "
+              f"default: median {np.median(runs):.3f} m, range {min(runs):.3f}-{max(runs):.3f} m "
+              f"({np.round(runs, 3).tolist()}), textbook median {np.median(tb_runs):.3f} m "
+              f"({np.round(tb_runs, 3).tolist()})")
     return [
-        Figure("odometry.kitti06_ate_sim3_m", float(np.median(runs)), "m", baseline=float(np.median(tb_runs)),
-               baseline_name="textbook frame-to-frame, same tracks", target=0.05, target_op="<=",
-               note=f"Sim(3)-aligned, 51 frames, {ours.path_length_m:.1f} m path; median of {KITTI_RUNS} runs (all tracks, "
-                    f"then {DROP:.0%} of the tracks dropped, seeded): {np.round(runs, 3).tolist()} m, textbook "
-                    f"{np.round(tb_runs, 3).tolist()} m; all-track run RPE {ours.rpe_trans_pct:.2f} %/frame"),
-        Figure("odometry.textbook_kitti06_ate_sim3_m", float(np.median(tb_runs)), "m",
-               note="Shi-Tomasi 2000 + KLT + 5-point RANSAC, unit steps, no BA (README reference: 0.067 m); "
-                    "median of the same runs"),
+        Figure("odometry.kitti06_ate_sim3_m", default.ate_sim3_m, "m",
+               baselines={"textbook frame-to-frame, same tracks": tb.ate_sim3_m}, better="lower",
+               target=0.05, target_op="<=",
+               note=f"one run of the tracks + vo stages with their default configs (as `d3nav odometry`), "
+                    f"Sim(3)-aligned, {n} frames, {default.path_length_m:.1f} m path, RPE "
+                    f"{default.rpe_trans_pct:.2f} %/frame; {spread}"),
+        Figure("odometry.textbook_kitti06_ate_sim3_m", tb.ate_sim3_m, "m",
+               note="Shi-Tomasi 2000 + KLT + 5-point RANSAC, unit steps, no BA (README reference: 0.067 m), on the "
+                    "default run's tracks"),
         Figure("odometry.speed_ratio_vs_tracking", fps_both / fps_track, "x", baseline=None,
                target=0.5, target_op=">=",
                note=f"frames/s at 1226x370: tracking alone {fps_track:.1f}, tracks+vo {fps_both:.1f} "
-                    f"(median of {SPEED_REPS} timed passes after a warm-up pass)"),
+                    f"(median of {timed} timed passes after a warm-up pass)"),
     ]
 
 
@@ -128,7 +150,9 @@ def _synthetic_runs(quick: bool):
     return runs
 
 
-@register("odometry")
+@register("odometry", figures=["odometry.synthetic_vo_ate_sim3_pct", "odometry.synthetic_gps_ate_pct",
+                               "odometry.synthetic_mono_ate_pct", "odometry.speed_rms_mps",
+                               "odometry.causal_past_ade_m", "odometry.kiss_icp_ate_ratio"], sources=SOURCES)
 def bench_synthetic(quick: bool) -> list[Figure]:
     import dataclasses
 
@@ -145,8 +169,8 @@ def bench_synthetic(quick: bool) -> list[Figure]:
     for r in runs:
         rec, res, gt = r["rec"], r["vo"], r["gt"]
         L = path_length(gt)
-        vo_pct.append(float(np.median(r["vo_runs_pct"])))
-        tb_pct.append(float(np.median(r["textbook_runs_pct"])))
+        vo_pct.append(float(r["vo_runs_pct"][0]))  # the default run (all tracks)
+        tb_pct.append(float(r["textbook_runs_pct"][0]))
         inp = PoseGraphInputs(t_ns=rec.timestamps_ns, vo_poses=res.poses, vo_causal=res.causal,
                               vo_valid=res.valid, road_height=r["heights"], road_height_causal=res.road_height_causal,
                               camera_height_m=rec.camera_height_m, camera_pitch_rad=rec.camera_pitch_rad,
@@ -170,25 +194,29 @@ def bench_synthetic(quick: bool) -> list[Figure]:
         gpsimu_pct.append(100 * ate(solve(inp, PoseGraphConfig(use_speed=False)).camera, gt, "se3") / L)
         mono = solve(inp, PoseGraphConfig(use_gps=False, use_imu=False, use_speed=False))
         mono_pct.append(100 * ate(mono.camera, gt, "se3") / L)
-        if not quick:
-            kcfg = KissConfig(stride=3)
-            depths = [rec.ground_truth.depth(i) for i in range(len(rec))]
-            T_bc = body_from_camera(rec.camera_height_m, rec.camera_pitch_rad)
-            T_cb = np.linalg.inv(T_bc)
-            sig = np.r_[np.full(3, np.radians(kcfg.rot_sigma_deg)), np.full(3, kcfg.trans_sigma_m)]
-            extra = [(a, b, T_bc @ T @ T_cb, sig) for a, b, T in relative_poses(depths, rec.camera.K, kcfg)]
-            mono_cfg = PoseGraphConfig(use_gps=False, use_imu=False, use_speed=False)
-            with_k = solve(dataclasses.replace(inp, extra=extra), mono_cfg)
-            kiss_with.append(100 * ate(with_k.camera, gt, "se3") / L)
-            kiss_without.append(mono_pct[-1])
+        # KISS-ICP factors on ground-truth depth (quick mode too: 80 frames at stride 3 are cheap)
+        kcfg = KissConfig(stride=3)
+        depths = [rec.ground_truth.depth(i) for i in range(len(rec))]
+        T_bc = body_from_camera(rec.camera_height_m, rec.camera_pitch_rad)
+        T_cb = np.linalg.inv(T_bc)
+        sig = np.r_[np.full(3, np.radians(kcfg.rot_sigma_deg)), np.full(3, kcfg.trans_sigma_m)]
+        extra = [(a, b, T_bc @ T @ T_cb, sig) for a, b, T in relative_poses(depths, rec.camera.K, kcfg)]
+        mono_cfg = PoseGraphConfig(use_gps=False, use_imu=False, use_speed=False)
+        with_k = solve(dataclasses.replace(inp, extra=extra), mono_cfg)
+        kiss_with.append(100 * ate(with_k.camera, gt, "se3") / L)
+        kiss_without.append(mono_pct[-1])
     n = len(runs)
     frames = len(runs[0]["rec"])
     figs = [
-        Figure("odometry.synthetic_vo_ate_sim3_pct", float(np.mean(vo_pct)), "% of path", baseline=float(np.mean(tb_pct)),
-               baseline_name="textbook frame-to-frame, same tracks", target=1.0, target_op="<=",
-               note=f"mean over {n} synthetic seeds x {frames} frames of each seed's median over {len(runs[0]['vo_runs_pct'])} "
-                    f"runs (all tracks, then {DROP:.0%} dropped); per seed {np.round(vo_pct, 2).tolist()} vs textbook "
-                    f"{np.round(tb_pct, 2).tolist()}; every run {[np.round(r['vo_runs_pct'], 2).tolist() for r in runs]}"),
+        Figure("odometry.synthetic_vo_ate_sim3_pct", float(np.mean(vo_pct)), "% of path",
+               baselines={"textbook frame-to-frame, same tracks": float(np.mean(tb_pct))}, better="lower",
+               target=1.0, target_op="<=",
+               note=f"mean over {n} synthetic seeds x {frames} frames of each seed's default run (all tracks); per "
+                    f"seed {np.round(vo_pct, 2).tolist()} vs textbook {np.round(tb_pct, 2).tolist()}; spread, with "
+                    f"{DROP:.0%} of the track ids dropped (seeded; the first run is the default): mean of the "
+                    f"per-seed medians {np.mean([np.median(r['vo_runs_pct']) for r in runs]):.2f} (textbook "
+                    f"{np.mean([np.median(r['textbook_runs_pct']) for r in runs]):.2f}); every run "
+                    f"{[np.round(r['vo_runs_pct'], 2).tolist() for r in runs]}"),
         Figure("odometry.synthetic_gps_ate_pct", float(np.mean(gps_pct)), "% of path", target=1.0, target_op="<=",
                baseline=float(np.mean(gpsimu_pct)), baseline_name="GPS + IMU without wheel speed",
                note=f"SE(3)-aligned metric ATE, VO + GPS + IMU + wheel speed; per seed {np.round(gps_pct, 2).tolist()}; GPS+IMU only {np.round(gpsimu_pct, 2).tolist()}"),
@@ -203,8 +231,7 @@ def bench_synthetic(quick: bool) -> list[Figure]:
                     f"waypoint error; per seed {np.round(past_err['window'], 3).tolist()} m vs "
                     f"{np.round(past_err['per_frame'], 3).tolist()} m"),
     ]
-    if kiss_with:
-        figs.append(Figure("odometry.kiss_icp_ate_ratio", float(np.mean(kiss_with) / np.mean(kiss_without)), "x",
-                           note=f"mono graph with / without KISS-ICP factors on ground-truth depth: "
-                                f"{np.round(kiss_with, 2).tolist()} % vs {np.round(kiss_without, 2).tolist()} %"))
+    figs.append(Figure("odometry.kiss_icp_ate_ratio", float(np.mean(kiss_with) / np.mean(kiss_without)), "x",
+                       note=f"mono graph with / without KISS-ICP factors on ground-truth depth: "
+                            f"{np.round(kiss_with, 2).tolist()} % vs {np.round(kiss_without, 2).tolist()} %"))
     return figs

@@ -30,7 +30,10 @@ def _timed_build(workdir, executor: str, workers: int, recs: list[str], only=("i
     return dt
 
 
-@register("ray")
+@register("ray", figures=["ray.speedup_2_vs_1_worker", "ray.ratio_vs_local_2_workers"],
+          sources=["pipelines/ray_executor.py", "pipelines/runner.py", "pipelines/engine.py", "pipelines/cache.py",
+                   "pipelines/stages/ingest.py", "pipelines/stages/tracks.py", "pipelines/stages/vo.py",
+                   "pipelines/sources/synthetic"])
 def bench_ray(quick: bool) -> list[Figure]:
     import ray
 

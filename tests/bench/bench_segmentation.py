@@ -17,7 +17,8 @@ trained on. Figures:
   machines are noisy, the ratio less so).
 
 Without the checkpoint (``work/models/segmenter-synthetic.pt``; ``make segmenter``) the
-group reports nothing and logs why.
+group reports nothing and logs why. Quick mode trains a tiny model for 4 steps instead
+(a smoke run of this code, not a result).
 """
 
 from __future__ import annotations
@@ -39,7 +40,26 @@ def _repo():
     return REPO
 
 
-@register("segmentation")
+def _quick_checkpoint(repo):
+    """A tiny segmenter trained for a few steps (quick mode: a smoke run of the figures' code)."""
+    from autolabel.segmentation.maskrcnn import ArchConfig, PointHeadConfig
+    from autolabel.segmentation.train import RunConfig, TrainConfig, train_segmenter
+
+    out = repo / "work" / "bench" / "segmentation" / "quick-segmenter.pt"
+    arch = ArchConfig(fpn_channels=32, mask_head_channels=32, mask_head_layers=2, box_head_dim=64,
+                      rpn_post_nms_train=200, box_batch_per_image=64,
+                      point_head=PointHeadConfig(hidden=32, layers=2, train_points=49))
+    cfg = TrainConfig(train=("synthetic:seed=5,frames=6,width=256,height=128,fps=2",), heldout=(), arch=arch,
+                      min_size=128, max_size=256, steps=4, warmup_steps=1)
+    train_segmenter(cfg, RunConfig(out=str(out), cache_dir=str(repo / "work" / "sources"), threads=1,
+                                   progress=False))  # a finished run is returned, not retrained
+    return out
+
+
+@register("segmentation", figures=[
+    "segmentation.pixel_iou.vehicle", "segmentation.pixel_iou.pedestrian", "segmentation.pointrend_boundary_f_ratio",
+    "segmentation.fps", "segmentation.fps.refined"],
+    sources=["autolabel/segmentation", "pipelines/sources/synthetic"])
 def bench_segmentation(quick: bool) -> list[Figure]:
     import torch
 
@@ -59,7 +79,7 @@ def bench_segmentation(quick: bool) -> list[Figure]:
     )
 
     repo = _repo()
-    ckpt = repo / DEFAULT_OUT
+    ckpt = _quick_checkpoint(repo) if quick else repo / DEFAULT_OUT
     if not ckpt.is_file():
         log.warning("%s absent (run `make segmenter`): segmentation figures skipped", ckpt)
         return []
@@ -116,11 +136,12 @@ def bench_segmentation(quick: bool) -> list[Figure]:
                  + ", ".join(pts) + f"; trained {rep['wall_s'] / 60:.1f} min wall, {rep['cpu_s'] / 60:.1f} CPU-min")
     frames_note = f"{len(truths)} held-out frames (seeds 2001-2003), 512x256, checkpoint sha256 {info['sha256'][:12]}"
     return [
-        Figure("segmentation.pixel_iou.vehicle", float(iou_r["vehicle"]), "IoU", baseline=float(iou_p["vehicle"]),
-               baseline_name="same detections, bilinear masks", target=0.6, target_op=">=",
+        Figure("segmentation.pixel_iou.vehicle", float(iou_r["vehicle"]), "IoU",
+               baselines={"same detections, bilinear masks": float(iou_p["vehicle"])}, better="higher",
+               target=0.6, target_op=">=",
                note=frames_note + curve),
         Figure("segmentation.pixel_iou.pedestrian", float(iou_r["pedestrian"]), "IoU",
-               baseline=float(iou_p["pedestrian"]), baseline_name="same detections, bilinear masks",
+               baselines={"same detections, bilinear masks": float(iou_p["pedestrian"])}, better="higher",
                target=0.4, target_op=">=",
                note=f"two_wheeler {iou_r['two_wheeler']:.3f}; instance mask IoU "
                     f"{refined['metrics']['instance_mask_iou_mean']:.3f} (bilinear "

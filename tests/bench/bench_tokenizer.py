@@ -205,7 +205,14 @@ def _encode_speed(model, frames: np.ndarray) -> tuple[float, float, float]:
     return len(x) / best, gflop, 2 * 1024**3 / mm / 1e9
 
 
-@register("tokenizer")
+@register("tokenizer", figures=[
+    "tokenizer.masked_rmse_ratio_im_vs_plain", "tokenizer.full_rmse_ratio_im_vs_plain",
+    "tokenizer.psnr_gain_vs_downsample_db", "tokenizer.codebook_usage", "tokenizer.perplexity", "tokenizer.encode_fps",
+    "tokenizer.encode_gflop_per_frame", "tokenizer.cpu_matmul_gflops"],
+    optional=["tokenizer.kitti06_psnr", "tokenizer.cityscapes_psnr"],  # when ../shared/data has the samples
+    sources=["models/vqvae.py", "models/tokenizer_train.py", "autolabel/importance.py", "autolabel/frames.py",
+             "pipelines/stages/ingest.py", "pipelines/stages/tokenizer.py", "pipelines/sources/synthetic",
+             "pipelines/sources/kitti.py", "pipelines/sources/cityscapes.py"])
 def bench_tokenizer(quick: bool) -> list[Figure]:
     from models.tokenizer_train import FrameSet
 
@@ -262,8 +269,8 @@ def bench_tokenizer(quick: bool) -> list[Figure]:
         m = _metrics(im, rf, rmaps)
         b = _baseline_metrics(rf, rmaps, im.cfg.grid)
         masked = f", masked RMSE {m['masked_rmse']:.4f} (gtFine labels, no depth)" if "masked_rmse" in m else ""
-        figs.append(Figure(f"tokenizer.{name}_psnr", m["psnr"], "dB", baseline=b["psnr"],
-                           baseline_name="8x16 area downsample + bicubic",
+        figs.append(Figure(f"tokenizer.{name}_psnr", m["psnr"], "dB",
+                           baselines={"8x16 area downsample + bicubic": b["psnr"]}, better="higher",
                            note=f"{len(rf)} real frames, model trained on the synthetic world only; RMSE "
                                 f"{m['rmse']:.4f}, a1/a2/a3 {m['a1']:.3f}/{m['a2']:.3f}/{m['a3']:.3f}{masked}, "
                                 f"codes used {m['codebook_usage']:.3f}, perplexity {m['perplexity']:.0f}; "

@@ -14,7 +14,8 @@ from tests.bench.harness import Figure, register
 log = logging.getLogger(__name__)
 
 
-@register("world")
+@register("world", figures=["world.render_fps", "world.generate_300_frames_s"],
+          sources=["pipelines/sources/synthetic"])
 def bench_world(quick: bool) -> list[Figure]:
     import numpy as np
 

@@ -6,7 +6,12 @@
 
 Benchmark modules are ``tests/bench/bench_<group>.py``; each registers functions with
 ``tests.bench.harness.register``. A full run replaces the records of the groups it ran
-and keeps the others, so ``make bench BENCH=x`` updates one group's figures.
+and keeps the others, so ``make bench BENCH=x`` updates one group's figures. Every
+record carries the commit it ran on, whether the tree was dirty (then or at the end of
+the run), the group's wall time and the group; ``make bench-status`` says which stored
+groups are stale (:mod:`tests.bench.status`). Quick runs are smoke runs: they never write
+``tests/bench/results.json``. A group that raises, or returns a non-finite value or a
+figure it did not declare, keeps its previous records and makes the run exit 1.
 """
 
 from __future__ import annotations
@@ -15,6 +20,7 @@ import argparse
 import importlib
 import json
 import logging
+import math
 import pkgutil
 import platform
 import sys
@@ -22,9 +28,12 @@ import time
 import traceback
 from pathlib import Path
 
-from tests.bench.harness import REGISTRY
+from tests.bench import provenance
+from tests.bench.harness import GROUPS, REGISTRY
 
 HERE = Path(__file__).resolve().parent
+REQUIRED_FIELDS = ("name", "value", "unit", "group", "commit", "dirty", "wall_s", "met", "command", "date",
+                   "machine")
 
 
 def discover() -> None:
@@ -38,81 +47,177 @@ def machine() -> str:
     return f"{platform.machine()} {os.cpu_count()} cpu {platform.system()} py{platform.python_version()}"
 
 
-def render_markdown(records: list[dict]) -> str:
+def fmt(x) -> str:
+    if x is None:
+        return "—"
+    if isinstance(x, bool):
+        return str(x)
+    if isinstance(x, float):
+        return f"{x:.4g}"
+    return str(x)
+
+
+def render_markdown(records: list[dict], stale: dict[str, str | None] | None = None) -> str:
+    """RESULTS.md of ``records``; ``stale``: group -> why its records are stale (None: current)."""
+    stale = stale or {}
     lines = [
         "# Benchmark results",
         "",
-        "Written by `make bench` (`python -m tests.bench.run`). Each figure is compared with a",
-        "baseline measured in the same run; `ratio` = value / baseline. Absolute times on shared",
-        "machines are noise: read the ratios.",
+        "Written by `make bench` (`python -m tests.bench.run`); `make bench-status` lists stale and missing",
+        "groups. Each figure is judged against the **best** of its competitors, all measured in the same",
+        "run (`best competitor`; `ratio` = value / that baseline; the others are in the notes): a figure",
+        "that loses to its best competitor reads **no**, whatever else it beats. A baseline marked",
+        "(reference) is context (an oracle, a ceiling, an ablation), not a competitor. `commit` is the",
+        "code the record ran on; **stale** means the modules its group measures changed since.",
+        "Absolute times on shared machines are noise: read the ratios.",
         "",
-        "| figure | value | unit | baseline | ratio | target | met | machine | date |",
+        "| figure | value | unit | best competitor | ratio | target | met | commit | date |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
-
-    def fmt(x):
-        if x is None:
-            return "—"
-        if isinstance(x, float):
-            return f"{x:.4g}"
-        return str(x)
-
     for r in sorted(records, key=lambda r: r["name"]):
         tgt = "—" if r.get("target") is None else f"{r['target_op']} {fmt(r['target'])}" + (
             " (ratio)" if r.get("target_on") == "ratio" else "")
         base = fmt(r.get("baseline"))
         if r.get("baseline_name"):
-            base += f" ({r['baseline_name']})"
+            kind = "" if r.get("baselines") else ", reference"
+            base += f" ({r['baseline_name']}{kind})"
         met = {True: "yes", False: "**no**", None: "—"}[r.get("met")]
+        commit = (r.get("commit") or "?")[:10] + (" dirty" if r.get("dirty") else "")
+        if stale.get(r.get("group")):
+            commit += " **stale**"
         lines.append(f"| `{r['name']}` | {fmt(r['value'])} | {r['unit']} | {base} | {fmt(r.get('ratio'))} | "
-                     f"{tgt} | {met} | {r.get('machine', '')} | {r.get('date', '')} |")
-    notes = [r for r in records if r.get("note")]
+                     f"{tgt} | {met} | {commit} | {r.get('date', '')} |")
+    notes = []
+    for r in sorted(records, key=lambda r: r["name"]):
+        parts = []
+        if r.get("baselines"):
+            comp = ", ".join(f"{k} {fmt(v)}" for k, v in sorted(r["baselines"].items(), key=lambda kv: kv[1]))
+            how = f"better {r['better']}" + (f", by more than {r['margin']:.0%}" if r.get("margin") else "")
+            parts.append(f"competitors ({how}): {comp}")
+        if r.get("note"):
+            parts.append(r["note"])
+        if parts:
+            notes.append(f"- `{r['name']}`: " + "; ".join(parts))
     if notes:
-        lines += ["", "## Notes", ""]
-        lines += [f"- `{r['name']}`: {r['note']}" for r in sorted(notes, key=lambda r: r["name"])]
-    lines += ["", "Commands: " + ", ".join(sorted({f"`{r['command']}`" for r in records})), ""]
+        lines += ["", "## Notes", ""] + notes
+    groups: dict[str, dict] = {}
+    for r in records:
+        groups.setdefault(r["group"], r)
+    lines += ["", "## Groups", "", "| group | commit | wall s | command | state |", "| --- | --- | --- | --- | --- |"]
+    for g, r in sorted(groups.items()):
+        why = stale.get(g)
+        lines.append(f"| {g} | {(r.get('commit') or '?')[:10]} | {fmt(r.get('wall_s'))} | `{r.get('command')}` | "
+                     f"{'**stale**: ' + why if why else 'current'} |")
+    lines.append("")
     return "\n".join(lines)
+
+
+def group_staleness(records: list[dict], repo: Path = provenance.REPO) -> dict[str, str | None]:
+    """group -> why its stored records are stale (None: they describe the working tree's code)."""
+    out: dict[str, str | None] = {}
+    by_group: dict[str, set] = {}
+    for r in records:
+        by_group.setdefault(r.get("group"), set()).add(r.get("commit"))
+    for g, commits in by_group.items():
+        decl = GROUPS.get(g)
+        if decl is None:
+            out[g] = "not a registered group"
+            continue
+        files = provenance.dependency_files(decl.sources, repo)
+        whys = [provenance.staleness(c, files, repo) for c in sorted(commits, key=str)]
+        whys = [w for w in whys if w]
+        out[g] = whys[0] if whys else None
+    return out
+
+
+def check_figures(group: str, figs: list, quick: bool) -> list[str]:
+    """Problems with a group function's output: undeclared names, non-finite values."""
+    decl = GROUPS[group]
+    problems = []
+    for f in figs:
+        if f.name not in decl.figures and f.name not in decl.optional:
+            problems.append(f"{f.name}: not declared by group {group}")
+        vals = {"value": f.value, **{f"baseline {k}": v for k, v in f.baselines.items()}}
+        if f.baseline is not None:
+            vals["baseline"] = f.baseline
+        for what, v in vals.items():
+            try:
+                ok = math.isfinite(float(v))
+            except (TypeError, ValueError):
+                ok = False
+            if not ok:
+                problems.append(f"{f.name}: {what} is {v!r}, not a finite number")
+    return problems
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--only", action="append", default=[], help="benchmark group(s) to run")
-    ap.add_argument("--quick", action="store_true", help="reduced budgets (CI)")
+    ap.add_argument("--only", action="append", default=[], help="benchmark group(s) to run (comma-separated too)")
+    ap.add_argument("--quick", action="store_true", help="reduced budgets (CI); needs --out elsewhere")
     ap.add_argument("--out", type=Path, default=HERE, help="folder for RESULTS.md / results.json")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     discover()
-    groups = args.only or sorted(REGISTRY)
+    only = [g for o in args.only for g in o.split(",") if g]
+    groups = only or sorted(REGISTRY)
     unknown = [g for g in groups if g not in REGISTRY]
     if unknown:
         print(f"unknown benchmark group(s) {unknown}; known: {sorted(REGISTRY)}", file=sys.stderr)
         return 2
+    if args.quick and args.out.resolve() == HERE.resolve():
+        print(f"quick runs are smoke runs and never write {HERE / 'results.json'}: give --out DIR "
+              "(make bench-quick writes tests/bench/_scratch)", file=sys.stderr)
+        return 2
     args.out.mkdir(parents=True, exist_ok=True)
     json_path = args.out / "results.json"
     old = json.loads(json_path.read_text()) if json_path.exists() else []
-    command = "make bench-quick" if args.quick else ("make bench" + (f" BENCH={','.join(args.only)}" if args.only else ""))
+    command = "make bench-quick" if args.quick else ("make bench" + (f" BENCH={','.join(only)}" if only else ""))
+    commit = provenance.head_commit()
+    dirty_at_start = provenance.dirty_files()
+    if dirty_at_start:
+        logging.warning("the tree has uncommitted changes (%s): these records will be marked dirty",
+                        ", ".join(dirty_at_start[:5]))
     new: list[dict] = []
-    failed = 0
+    failed = []
     for g in groups:
+        t_group = time.perf_counter()
+        recs: list[dict] = []
+        ok = True
         for fn in REGISTRY[g]:
             t0 = time.perf_counter()
             try:
                 figs = fn(args.quick)
             except Exception:  # noqa: BLE001 - one broken benchmark must not hide the others
-                failed += 1
                 traceback.print_exc()
+                ok = False
+                continue
+            problems = check_figures(g, figs, args.quick)
+            if problems:
+                print(f"benchmark {g}.{fn.__name__}: " + "; ".join(problems), file=sys.stderr)
+                ok = False
                 continue
             for f in figs:
                 rec = f.to_record()
                 rec.update(group=g, command=command, date=time.strftime("%Y-%m-%d"), machine=machine(),
-                           quick=args.quick, seconds=round(time.perf_counter() - t0, 2))
-                new.append(rec)
+                           quick=args.quick, seconds=round(time.perf_counter() - t0, 2), commit=commit)
+                recs.append(rec)
                 print(f"{rec['name']:<45} {rec['value']!s:>12} {rec['unit']:<10} ratio={rec['ratio']} met={rec['met']}")
-    ran = set(groups)
+        if not ok:
+            failed.append(g)
+            print(f"group {g} failed: its previous records are kept", file=sys.stderr)
+            continue
+        wall = round(time.perf_counter() - t_group, 3)
+        dirty = bool(dirty_at_start) or provenance.is_dirty()
+        for rec in recs:
+            rec.update(wall_s=wall, dirty=dirty)
+        new += recs
+    ran = {r["group"] for r in new}
     records = [r for r in old if r.get("group") not in ran] + new
-    json_path.write_text(json.dumps(records, indent=1, default=float))
-    (args.out / "RESULTS.md").write_text(render_markdown(records))
+    json_path.write_text(json.dumps(records, indent=1, default=float, allow_nan=False))
+    (args.out / "RESULTS.md").write_text(render_markdown(records, group_staleness(records)))
     print(f"wrote {json_path} and {args.out / 'RESULTS.md'}")
+    if failed:
+        print(f"failed groups: {', '.join(failed)}", file=sys.stderr)
     return 1 if failed else 0
 
 
