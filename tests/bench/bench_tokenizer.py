@@ -4,10 +4,10 @@ Setup (full budget; quick mode in brackets):
 
 - data: the build's own stages (``ingest`` + ``importance``) on synthetic recordings of
   the default world (512x256 renders -> 128x256 frames): train seeds 1-6 x 300 frames
-  [1-2 x 60], held-out seeds 7-8 x 300 frames [7 x 40]; renders and stage outputs are
+  [1-2 x 40], held-out seeds 7-8 x 300 frames [7 x 40]; renders and stage outputs are
   cached under ``work/bench/tokenizer``;
 - two tokenizers with the same budget (the default ``TrainConfig``: 600 steps of 8
-  frames, the ``cpu`` preset [60 steps]), seed 0, one torch thread: one trained with the
+  frames, the ``cpu`` preset [20 steps]), seed 0, one torch thread: one trained with the
   importance-weighted loss (maps from the recordings' own labels, as the build does),
   one with the plain loss;
 - evaluation on every held-out frame. The masked RMSE uses importance maps computed
@@ -49,7 +49,7 @@ def _workdir() -> Path:
 
 def _plan(quick: bool) -> dict:
     if quick:
-        return {"train": (1, 2), "held": (7,), "train_frames": 60, "held_frames": 40, "steps": 60}
+        return {"train": (1, 2), "held": (7,), "train_frames": 40, "held_frames": 40, "steps": 20}
     return {"train": (1, 2, 3, 4, 5, 6), "held": (7, 8), "train_frames": 300, "held_frames": 300, "steps": 600}
 
 
