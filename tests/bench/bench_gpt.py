@@ -175,15 +175,23 @@ def bench_gpt(quick: bool) -> list[Figure]:
     return figs
 
 
+CODE_TAG = "bench-code.txt"  # beside the run: the code fingerprint of the group that trained it
+
+
 def _reusable_checkpoint(ckpt: Path, data: Path) -> str | None:
-    """Why ``ckpt`` cannot be reused for ``data`` (None = it can): it must exist, be a
+    """Why ``ckpt`` cannot be reused for ``data`` (None = it can): it must exist, have been
+    trained by this benchmark on the current code (its group's code fingerprint), be a
     fine-tuned model with the dataset's vocabulary and be newer than the dataset."""
     from models.gpt import GPTConfig, WorldModelError
     from models.gpt_data import check_vocab, read_info
     from models.gpt_train import load_checkpoint
+    from tests.bench.provenance import code_fingerprint
 
     if not ckpt.is_file():
         return f"{ckpt} does not exist"
+    tag = SYNTH_RUN / CODE_TAG
+    if not tag.is_file() or tag.read_text().strip() != code_fingerprint("gpt_synth"):
+        return f"{ckpt} was trained by other code than this commit's (no or another {CODE_TAG})"
     info = read_info(data)
     try:
         cfg = GPTConfig.from_dict(load_checkpoint(ckpt)["model_config"])
@@ -234,6 +242,10 @@ def bench_gpt_synth(quick: bool) -> list[Figure]:
             ckpt = run_dir / "finetune" / "best.pt"
             if not ckpt.is_file():
                 raise RuntimeError(f"gpt_synth training wrote no fine-tuned checkpoint: status {summary.get('status')}")
+            if not quick:
+                from tests.bench.provenance import code_fingerprint
+
+                (run_dir / CODE_TAG).write_text(code_fingerprint("gpt_synth") + "\n")
             source = (f"trained in this run ({why}): {summary['pretrain']['step']} + {summary['finetune']['step']} "
                       f"steps, {train_s:.0f} s")
         res = evaluate_dataset(ckpt, data, None, "test", recipe.n_in, recipe.n_out, recipe.stride_s,

@@ -39,7 +39,7 @@ def bench_ray(quick: bool) -> list[Figure]:
 
     from tests.conftest import REPO
 
-    n, frames = (2, 15) if quick else (4, 60)
+    n, frames = (2, 10) if quick else (4, 60)
     recs = [f"synthetic:seed={100 + i},frames={frames}" for i in range(n)]
     base = REPO / "work" / "bench" / "ray"
     t_local2 = _timed_build(base / "local2", "local", 2, recs)

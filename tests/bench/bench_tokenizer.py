@@ -160,14 +160,15 @@ def _train(name: str, data: dict, train_ids: list[str], importance: bool, steps:
     from models.tokenizer_train import TrainConfig, train_tokenizer
     from models.vqvae import preset
     from pipelines.config import stable_hash
+    from tests.bench.provenance import code_fingerprint
 
     torch.set_num_threads(1)
     cfg = TrainConfig(steps=steps, importance_weighting=importance, eval_frames=64)
     fdirs = [data[r]["frames"] for r in train_ids]
     idirs = [data[r]["importance"] for r in train_ids]
-    # one folder per (inputs, budget): changed data or config trains afresh, a re-run resumes
+    # one folder per (inputs, budget, code): changed data, config or code trains afresh, a re-run resumes
     key = stable_hash([[str(p) for p in fdirs], [str(p) for p in idirs] if importance else None, cfg,
-                       preset("cpu")], 12)
+                       preset("cpu"), code_fingerprint("tokenizer")], 12)
     t0 = time.perf_counter()
     res = train_tokenizer(fdirs, idirs, _workdir() / "models" / f"{name}-{key}", cfg, None,
                           model_cfg=preset("cpu"), resume=True)
@@ -242,8 +243,10 @@ def bench_tokenizer(quick: bool) -> list[Figure]:
                     f"PSNR {m_im['psnr']:.2f} vs {m_plain['psnr']:.2f} dB"),
         Figure("tokenizer.full_rmse_ratio_im_vs_plain", m_im["rmse"] / m_plain["rmse"], "ratio",
                note="the full-frame price of importance weighting (> 1 = worse overall)"),
+        # the gain is measured against bicubic, so the competitor's own gain is 0 dB by definition
         Figure("tokenizer.psnr_gain_vs_downsample_db", m_im["psnr"] - base["psnr"], "dB",
-               baseline=base["psnr"], baseline_name="8x16 area downsample + bicubic", target=1.0, target_op=">=",
+               baselines={"8x16 area downsample + bicubic (0 dB by definition)": 0.0}, better="higher",
+               target=1.0, target_op=">=",
                note=f"importance-weighted model {m_im['psnr']:.2f} dB, plain {m_plain['psnr']:.2f} dB, downsample "
                     f"{base['psnr']:.2f} dB on {len(frames)} held-out frames; a1/a2/a3 "
                     f"{m_im['a1']:.3f}/{m_im['a2']:.3f}/{m_im['a3']:.3f} (downsample {base['a1']:.3f}/"

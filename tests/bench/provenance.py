@@ -152,3 +152,19 @@ def staleness(commit: str | None, files: list[str], repo: Path = REPO) -> str | 
         more = f" and {len(changed) - 3} more" if len(changed) > 3 else ""
         return f"changed since {commit[:10]}: {', '.join(changed[:3])}{more}"
     return None
+
+
+def code_fingerprint(group: str, repo: Path = REPO) -> str:
+    """sha256 (hex, 16 digits) of the contents of every file ``group`` depends on.
+
+    A benchmark that caches a trained model between runs keys or tags it with this, so a
+    refresh after a code change trains afresh instead of reusing a model the old code
+    made (the record would carry the new commit yet measure the old code)."""
+    import hashlib
+
+    from tests.bench.harness import GROUPS
+
+    h = hashlib.sha256()
+    for f in dependency_files(GROUPS[group].sources, repo):
+        h.update(f.encode() + b"\0" + (repo / f).read_bytes() + b"\0")
+    return h.hexdigest()[:16]

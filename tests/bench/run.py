@@ -150,6 +150,23 @@ def check_figures(group: str, figs: list, quick: bool) -> list[str]:
     return problems
 
 
+def merge(old: list[dict], new: list[dict]) -> list[dict]:
+    """The stored records after a run: the groups that ran replace their records; a figure
+    a group declares but did not write this time (its data absent) keeps its old record,
+    with that record's own commit (so it reads stale when its code changed), and says so."""
+    ran = {r["group"] for r in new}
+    written = {r["name"] for r in new}
+    kept = []
+    for r in old:
+        if r.get("group") not in ran:
+            kept.append(r)
+        elif r["name"] not in written and r["name"] in GROUPS[r["group"]].figures + GROUPS[r["group"]].optional:
+            logging.warning("%s: not written by this run; its record from %s is kept", r["name"],
+                            (r.get("commit") or "?")[:10])
+            kept.append(r)
+    return kept + new
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--only", action="append", default=[], help="benchmark group(s) to run (comma-separated too)")
@@ -170,7 +187,13 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     args.out.mkdir(parents=True, exist_ok=True)
     json_path = args.out / "results.json"
-    old = json.loads(json_path.read_text()) if json_path.exists() else []
+    from tests.bench.status import ResultsError, load_records
+
+    try:  # checked before any benchmark runs: a corrupt file must not cost a run's results
+        old = load_records(json_path)
+    except ResultsError as e:
+        print(f"{e}\nmend or move the file before running benchmarks into {args.out}", file=sys.stderr)
+        return 2
     command = "make bench-quick" if args.quick else ("make bench" + (f" BENCH={','.join(only)}" if only else ""))
     commit = provenance.head_commit()
     dirty_at_start = provenance.dirty_files()
@@ -211,8 +234,7 @@ def main(argv: list[str] | None = None) -> int:
         for rec in recs:
             rec.update(wall_s=wall, dirty=dirty)
         new += recs
-    ran = {r["group"] for r in new}
-    records = [r for r in old if r.get("group") not in ran] + new
+    records = merge(old, new)
     json_path.write_text(json.dumps(records, indent=1, default=float, allow_nan=False))
     (args.out / "RESULTS.md").write_text(render_markdown(records, group_staleness(records)))
     print(f"wrote {json_path} and {args.out / 'RESULTS.md'}")

@@ -216,3 +216,94 @@ def test_a_group_writing_undeclared_or_non_finite_figures_fails(selftest_group, 
     out = tmp_path / "out"
     assert run.main(["--quick", "--only", "selftest", "--out", str(out)]) == 1
     assert json.loads((out / "results.json").read_text()) == []  # nothing of the broken group written
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda rs: rs[0].update(value=0.9), "met is True but its value, competitors and target give False"),
+    (lambda rs: rs[0].update(met=False), "met is False but its value, competitors and target give True"),
+    (lambda rs: rs[0].update(baseline_name="weakest"), "baseline_name is 'weakest'"),
+    (lambda rs: rs[0].update(baselines=[0.7]), "is not an object of competitor -> value"),
+    (lambda rs: rs[0].update(name=["selftest.ate_m"]), "is not a string"),
+    (lambda rs: rs[0].update(group={"g": 1}), "is not a string"),
+    (lambda rs: rs[0].update(value="0.5"), "is not a finite number"),
+    (lambda rs: rs[0].update(wall_s=None), "wall_s None is not a finite number"),
+])
+def test_status_rejects_hand_edited_verdicts_and_wrong_types(mpc_results, tmp_path, capsys, edit, message):
+    records = json.loads(mpc_results.read_text())
+    records.sort(key=lambda r: r["name"])  # record 0 = selftest.ate_m (0.5 m vs textbook 0.7 m: met)
+    edit(records)
+    bad = tmp_path / "results.json"
+    bad.write_text(json.dumps(records))
+    assert status.main(["--results", str(bad)]) == 2  # a message, not a traceback
+    err = capsys.readouterr().err
+    assert message in err and "record 0" in err
+
+
+def test_a_corrupt_results_file_stops_a_run_before_any_benchmark(selftest_group, tmp_path, monkeypatch):
+    from tests.bench import harness
+
+    calls = []
+    monkeypatch.setitem(harness.REGISTRY, "selftest", [lambda quick: calls.append(1) or _selftest(quick)])
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "results.json").write_text(json.dumps([{"name": "selftest.ate_m", "value": float("nan")}]))
+    assert run.main(["--quick", "--only", "selftest", "--out", str(out)]) == 2
+    assert calls == []  # nothing measured, and the file is left as it was for the user to mend
+    assert "NaN" in (out / "results.json").read_text()
+
+
+def test_a_figure_not_written_this_time_keeps_its_old_record(selftest_group, tmp_path, monkeypatch):
+    from tests.bench import harness
+
+    out = tmp_path / "out"
+    assert run.main(["--quick", "--only", "selftest", "--out", str(out)]) == 0
+    first = {r["name"]: r for r in json.loads((out / "results.json").read_text())}
+    # the second run's data for selftest.fps is absent: that figure keeps its record
+    monkeypatch.setitem(harness.REGISTRY, "selftest", [lambda quick: _selftest(quick)[:1]])
+    assert run.main(["--quick", "--only", "selftest", "--out", str(out)]) == 0
+    second = {r["name"]: r for r in json.loads((out / "results.json").read_text())}
+    assert set(second) == {"selftest.ate_m", "selftest.fps"}
+    assert second["selftest.fps"] == first["selftest.fps"]
+    assert second["selftest.ate_m"]["date"] == first["selftest.ate_m"]["date"]
+
+
+def test_results_md_marks_stale_rows_and_shows_each_rows_commit(mpc_results):
+    records = json.loads(mpc_results.read_text())
+    md = run.render_markdown(records, {"selftest": "changed since abc: models/mpc.py"})
+    rows = [ln for ln in md.splitlines() if ln.startswith("| `selftest.")]
+    assert len(rows) == 2
+    assert all(records[0]["commit"][:10] in ln and "**stale**" in ln for ln in rows)
+    fresh = [ln for ln in run.render_markdown(records, {}).splitlines() if ln.startswith("| `selftest.")]
+    assert len(fresh) == 2 and not any("**stale**" in ln for ln in fresh)
+
+
+def test_result_files_are_outputs_not_code(tmp_path):
+    repo = _repo(tmp_path)
+    out = repo / "tests" / "bench"
+    out.mkdir(parents=True)
+    (out / "results.json").write_text("[]")
+    for args in (["add", "-A"], ["-c", "user.email=t@t", "-c", "user.name=t", "commit", "-qm", "two"]):
+        subprocess.run(["git", *args], cwd=repo, check=True)
+    (out / "results.json").write_text("[1]")
+    assert not provenance.is_dirty(repo)  # refreshing the results does not dirty the tree
+    (repo / "models" / "m.py").write_text("X = 3\n")
+    assert provenance.dirty_files(repo) == ["models/m.py"]
+
+
+def test_code_fingerprint_follows_the_groups_files(selftest_group):
+    a = provenance.code_fingerprint("selftest")
+    assert len(a) == 16 and a == provenance.code_fingerprint("selftest")
+    selftest_group.sources.append("models/vqvae.py")
+    provenance._closure.cache_clear()
+    assert provenance.code_fingerprint("selftest") != a
+
+
+def test_the_stored_results_are_well_formed_and_rendered():
+    # the landed results.json passes the same checks as make bench-status (no staleness
+    # judgement here: a code change may make a group stale without breaking the file)
+    run.discover()
+    records = status.load_records(run.HERE / "results.json")
+    md = (run.HERE / "RESULTS.md").read_text()
+    for r in records:
+        assert f"| `{r['name']}` | {run.fmt(r['value'])} |" in md, f"RESULTS.md lacks the row of {r['name']}"
+        assert r["quick"] is False, f"{r['name']}: a quick (smoke) record in the stored results"

@@ -31,3 +31,4 @@ def test_quick_group_runs_and_writes_its_figures(group, tmp_path):
     for r in records:
         assert math.isfinite(r["value"]), r["name"]
         assert r["quick"] is True and r["group"] == group and len(r["commit"]) == 40
+        assert isinstance(r["dirty"], bool) and r["wall_s"] >= 0
