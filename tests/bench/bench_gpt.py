@@ -208,8 +208,8 @@ def _reusable_checkpoint(ckpt: Path, data: Path) -> str | None:
 @register("gpt_synth", figures=["gpt.traj_f1", "gpt.traj_accuracy", "gpt.traj_f1_mostfreq_baseline", "gpt.traj_dtw",
                                 "gpt.traj_dtw_mostfreq_baseline", "gpt.traj_dtw_cv_baseline", "gpt.next_frame_psnr",
                                 "gpt.copy_last_frame_psnr"],
-          sources=[*GPT_SOURCES, "models/gpt_eval.py", "models/trajectory_quantizer.py", "models/vqvae.py",
-                   "tests/bench/quick_data.py"])
+          # not tests/bench/quick_data.py: the quick (smoke) input never makes a stored figure
+          sources=[*GPT_SOURCES, "models/gpt_eval.py", "models/trajectory_quantizer.py", "models/vqvae.py"])
 def bench_gpt_synth(quick: bool) -> list[Figure]:
     from models.gpt_eval import evaluate_dataset, synthetic_recipe
     from models.gpt_train import train_gpt
