@@ -30,10 +30,10 @@ from pathlib import Path
 
 from tests.bench import provenance
 from tests.bench.harness import GROUPS, REGISTRY
+from tests.bench.records import REQUIRED_FIELDS, ResultsError, load_records
 
 HERE = Path(__file__).resolve().parent
-REQUIRED_FIELDS = ("name", "value", "unit", "group", "commit", "dirty", "wall_s", "met", "command", "date",
-                   "machine")
+__all__ = ["REQUIRED_FIELDS", "main", "merge", "render_markdown", "group_staleness"]
 
 
 def discover() -> None:
@@ -187,8 +187,6 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     args.out.mkdir(parents=True, exist_ok=True)
     json_path = args.out / "results.json"
-    from tests.bench.status import ResultsError, load_records
-
     try:  # checked before any benchmark runs: a corrupt file must not cost a run's results
         old = load_records(json_path)
     except ResultsError as e:
