@@ -64,7 +64,7 @@ publish: install
 
 # the synthetic-world segmenter the build uses when present (CPU budget: see autolabel/segmentation/train.py)
 segmenter: install
-	nice -n 10 $(PY) -m autolabel.segmentation.train --out work/models/segmenter-synthetic.pt $(ARGS)
+	nice -n 10 $(VENV)/bin/d3nav train-segmenter --out work/models/segmenter-synthetic.pt $(ARGS)
 
 # the world model on the built dataset (GPU used when present)
 train-gpt: install

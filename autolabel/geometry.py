@@ -50,9 +50,9 @@ def inv(T: np.ndarray) -> np.ndarray:
 def read_kitti_poses(path: Path) -> np.ndarray:
     """KITTI pose file (one line of 12 numbers, a row-major 3x4 pose, per frame) → (N, 4, 4).
 
-    Raises :class:`~pipelines.errors.MissingFileError` / :class:`~pipelines.errors.CorruptFileError`
+    Raises :class:`~pipelines.contracts.errors.MissingFileError` / :class:`~pipelines.contracts.errors.CorruptFileError`
     naming the file."""
-    from pipelines.errors import CorruptFileError, MissingFileError
+    from pipelines.contracts.errors import CorruptFileError, MissingFileError
 
     path = Path(path)
     if not path.is_file():
@@ -197,8 +197,8 @@ def evaluate(est: np.ndarray, ref: np.ndarray, fps: float | None = None, rpe_gap
 
     Frames whose estimated or reference pose is not finite (a reference with gaps) are left
     out, with a warning; the RPE then steps between the remaining frames. Fewer than 3
-    finite frames raise :class:`~pipelines.errors.PoseError`."""
-    from pipelines.errors import PoseError
+    finite frames raise :class:`~pipelines.contracts.errors.PoseError`."""
+    from pipelines.contracts.errors import PoseError
 
     est, ref = to44(est), to44(ref)
     if est.shape != ref.shape:

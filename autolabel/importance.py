@@ -2,7 +2,7 @@
 
 The tokenizer's reconstruction loss is weighted by this map (D³Nav, Figure 2), and the
 masked RMSE of DESIGN.md uses it to compare reconstructions. From a semantic mask
-``s`` (d3nav class ids, :data:`pipelines.sources.base.CLASSES`) and metric depth ``d``
+``s`` (d3nav class ids, :data:`pipelines.contracts.classes.CLASSES`) and metric depth ``d``
 (metres, 0 or non-finite = invalid):
 
 .. code-block:: text
@@ -36,7 +36,7 @@ from typing import Literal
 
 import numpy as np
 
-from pipelines.sources.base import CLASS_ID, CLASSES
+from pipelines.contracts.classes import CLASS_ID, CLASSES
 
 DEFAULT_CLASS_WEIGHTS: dict[str, float] = {
     "background": 0.15,

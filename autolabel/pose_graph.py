@@ -211,7 +211,7 @@ def integrate_gyro(imu, t0: int, t1: int) -> tuple[np.ndarray | None, int]:
 
 def clean_imu(imu, counts: dict):
     """Drop NaN samples and sort by time (both counted); returns a new stream or None."""
-    from pipelines.sources.base import ImuStream
+    from pipelines.contracts.streams import ImuStream
 
     t = np.asarray(imu.t_ns, np.int64)
     ok = np.isfinite(imu.gyro).all(1) & np.isfinite(imu.accel).all(1)

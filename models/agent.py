@@ -50,7 +50,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipelines.errors import D3navError
+from pipelines.contracts.errors import D3navError
 
 log = logging.getLogger(__name__)
 
@@ -96,7 +96,7 @@ class OdometryState:
 class CausalOdometry:
     """Frame-by-frame causal VO with a causal metric scale (see the module docstring).
 
-    ``camera``: the source frames' :class:`pipelines.sources.base.CameraModel`;
+    ``camera``: the source frames' :class:`pipelines.contracts.camera.CameraModel`;
     ``height_m`` / ``pitch_rad``: camera height over the road (m) and pitch (rad, 0 when
     unknown) that relate the camera to the body frame (:func:`autolabel.scale.body_from_camera`).
     """
@@ -318,7 +318,7 @@ class DrivingAgent:
         from models.gpt import sample_frames, sample_trajectory
         from models.vehicle import reference_from_waypoints
         from models.vqvae import to_frames, to_model
-        from pipelines.schema import build_context
+        from pipelines.contracts.schema import build_context
 
         tm: dict[str, float] = dict.fromkeys(PARTS, 0.0)
         t0 = time.perf_counter()
@@ -500,8 +500,8 @@ def drive(recording, gpt, tokenizer, quantizer, fps: float, horizon_s: float, ou
 
     from autolabel.frames import crop_plan
     from autolabel.pose_graph import clean_imu, integrate_gyro
+    from autolabel.resample import resample_indices
     from autolabel.scale import body_from_camera
-    from pipelines.stages.ingest import resample_indices
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -638,8 +638,8 @@ def load_models(gpt_ckpt: str | Path, data_dir: str | Path, tokenizer_ckpt: str 
 
     ``data_dir``: the dataset the GPT was trained on (its ``meta/info.json`` gives the
     vocabulary, fps, horizon and the tokenizer's sha256; its templates decode the
-    trajectory token). ``tokenizer_ckpt`` defaults to the checkpoint in the dataset's build
-    cache whose sha256 the dataset names (:func:`models.gpt_eval.default_tokenizer`).
+    trajectory token). ``tokenizer_ckpt``: the VQ-VAE the dataset was encoded with (checked
+    by sha256; :func:`pipelines.manifest.dataset_tokenizer` finds it in the build's cache).
     """
     from models.gpt_data import check_vocab, read_info
     from models.gpt_train import load_model
@@ -655,12 +655,8 @@ def load_models(gpt_ckpt: str | Path, data_dir: str | Path, tokenizer_ckpt: str 
                 f"checkpoint {gpt_ckpt}")
     want = (info.info.get("tokenizer") or {}).get("sha256")
     if tokenizer_ckpt is None:
-        from models.gpt_eval import default_tokenizer
-
-        tokenizer_ckpt = default_tokenizer(data_dir)
-        if tokenizer_ckpt is None:
-            raise AgentError(f"no --tokenizer given and no checkpoint with {data_dir}'s tokenizer sha256 {want} "
-                             f"in its build's cache")
+        raise AgentError(f"no tokenizer checkpoint given for {data_dir} (its meta/info.json names sha256 {want}); "
+                         "`d3nav drive` finds the build's own")
     tokenizer, _ = load_checkpoint(tokenizer_ckpt, want)
     quantizer = TrajectoryQuantizer.from_dataset(data_dir)
     horizon = float(info.info.get("horizon_s", 4.0))

@@ -3,7 +3,7 @@
 One file, read top to bottom: config and named sizes, the layout-derived positions,
 attention with a KV cache, the block, the model, the weighted loss, sampling.
 
-Sequence (DESIGN.md, built by :func:`pipelines.schema.build_sequence`)::
+Sequence (DESIGN.md, built by :func:`pipelines.contracts.schema.build_sequence`)::
 
     for each input frame:  BOS_FRAME  past_traj  img[0..T)
     then:                  BOS_TRAJ   future_traj
@@ -52,8 +52,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from pipelines.errors import D3navError
-from pipelines.schema import Vocab
+from pipelines.contracts.errors import D3navError
+from pipelines.contracts.schema import Vocab
 
 # ---------------------------------------------------------------- errors
 

@@ -12,7 +12,7 @@ tokens, -1 none = BOS_FRAME / BOS_TRAJ / EOS / PAD, which the layout fixes):
 - :class:`ShardWindows`: a dataset folder as DESIGN.md publishes it::
 
       DIR/meta/info.json          fps, T, V_img, K, token_ids
-      DIR/data/<split>-*.parquet  frame rows (pipelines.schema.frame_schema())
+      DIR/data/<split>-*.parquet  frame rows (pipelines.contracts.schema.frame_schema())
       DIR/meta/windows.parquet    optional: split, recording_id, start_frame, n_frames
 
   streamed one row group at a time (one recording's rows are buffered until the next
@@ -25,7 +25,7 @@ tokens, -1 none = BOS_FRAME / BOS_TRAJ / EOS / PAD, which the layout fixes):
 
 A window has ``n_in`` input and ``n_out`` output frames ``stride_s`` seconds apart
 (``round(stride_s * fps)`` frames; the stride must be a whole number of frames). The
-``full`` layout is DESIGN.md's (:func:`pipelines.schema.build_sequence`, padded to the
+``full`` layout is DESIGN.md's (:func:`pipelines.contracts.schema.build_sequence`, padded to the
 block size); the ``frames`` layout drops the trajectory tokens (the pre-training phase).
 """
 
@@ -41,13 +41,13 @@ import numpy as np
 import torch
 
 from models.gpt import ContextTooLongError, WorldModelError
-from pipelines.schema import Vocab, build_sequence, sequence_len
+from pipelines.contracts.schema import Vocab, build_sequence, sequence_len
 
 log = logging.getLogger(__name__)
 
 NONE, IMAGE, VIDEO, TRAJ = -1, 0, 1, 2
 
-# the frame-row columns the loader reads (a subset of pipelines.schema.frame_schema())
+# the frame-row columns the loader reads (a subset of pipelines.contracts.schema.frame_schema())
 SHARD_COLUMNS = ("recording_id", "frame_index", "image_tokens", "traj_past_token", "traj_future_token")
 INFO_KEYS = ("fps", "T", "V_img", "K", "token_ids")
 WINDOW_COLUMNS = ("split", "recording_id", "start_frame", "n_frames")
@@ -97,7 +97,7 @@ def parse_frames_sequence(vocab: Vocab, seq: np.ndarray, tokens_per_frame: int) 
 
 
 def full_components(vocab: Vocab, seq: np.ndarray, n_in: int, n_out: int, tokens_per_frame: int) -> np.ndarray:
-    """Components of a DESIGN.md-layout sequence from :func:`pipelines.schema.build_sequence`."""
+    """Components of a DESIGN.md-layout sequence from :func:`pipelines.contracts.schema.build_sequence`."""
     t = tokens_per_frame
     comp = np.full(np.asarray(seq).shape, NONE, dtype=np.int8)
     pos = 0
@@ -239,7 +239,7 @@ def check_vocab(data_vocab: Vocab, tokens_per_frame: int, model_cfg, data_name: 
 
 class ShardWindows(torch.utils.data.IterableDataset):
     """Windows of one split of a dataset folder, streamed one recording at a time through the
-    dataset's reader (:class:`pipelines.dataset_reader.DatasetReader`; ``cache_dir`` = its
+    dataset's reader (:class:`pipelines.dataset.reader.DatasetReader`; ``cache_dir`` = its
     decoded-token cache, which ``train_gpt`` keeps in ``<out>/token_cache``).
 
     Iterating yields ``(tokens (L,), components (L,))`` in shard order (recordings in
@@ -280,19 +280,19 @@ class ShardWindows(torch.utils.data.IterableDataset):
     def _check_columns(self, path: Path) -> None:
         import pyarrow.parquet as pq
 
-        from pipelines.schema import require_readable_parquet
+        from pipelines.contracts.schema import require_readable_parquet
 
         require_readable_parquet([path], DatasetError)
         names = set(pq.read_schema(path).names)
         missing = [c for c in SHARD_COLUMNS if c not in names]
         if missing:
             raise ShardSchemaError(f"{path}: missing column(s) {missing}; the loader reads {list(SHARD_COLUMNS)} "
-                                   f"(pipelines.schema.frame_schema())")
+                                   f"(pipelines.contracts.schema.frame_schema())")
 
     def _read_runs(self) -> dict[str, list[tuple[int, int]]] | None:
         import pyarrow.parquet as pq
 
-        from pipelines.schema import require_readable_parquet
+        from pipelines.contracts.schema import require_readable_parquet
 
         path = self.info.root / "meta" / "windows.parquet"
         if not path.is_file():
@@ -310,10 +310,10 @@ class ShardWindows(torch.utils.data.IterableDataset):
 
     def _recordings(self) -> Iterator[tuple[str, dict[str, np.ndarray]]]:
         """One recording at a time: (id, {column: array sorted by frame_index}), decoded by the
-        dataset's reader (:class:`pipelines.dataset_reader.DatasetReader`, with its
+        dataset's reader (:class:`pipelines.dataset.reader.DatasetReader`, with its
         decoded-token cache when ``cache_dir`` is set)."""
-        from pipelines.dataset_reader import DatasetReader
-        from pipelines.errors import DatasetError as ReaderError
+        from pipelines.contracts.errors import DatasetError as ReaderError
+        from pipelines.dataset.reader import DatasetReader
 
         reader = DatasetReader(self.info.root, self.split, n_in=1, n_out=0, prefetch=0, cache_dir=self.cache_dir)
         try:

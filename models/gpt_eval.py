@@ -72,7 +72,7 @@ from models.gpt_data import (
     check_vocab,
     full_sequence,
 )
-from pipelines.schema import Vocab
+from pipelines.contracts.schema import Vocab
 
 log = logging.getLogger(__name__)
 
@@ -179,7 +179,7 @@ def load_windows(data_dir: str | Path, split: str = "test", n_in: int = 3, n_out
         missing = [c for c in EVAL_COLUMNS if c not in names]
         if missing:
             raise ShardSchemaError(f"{f}: missing column(s) {missing}; the evaluation reads {list(EVAL_COLUMNS)} "
-                                   f"(pipelines.schema.frame_schema())")
+                                   f"(pipelines.contracts.schema.frame_schema())")
     table = pa.concat_tables([pq.read_table(f, columns=list(EVAL_COLUMNS)) for f in sw.files])
     width = table.schema.field("traj_future").type.list_size
     if width <= 0 or width % 2:
@@ -304,65 +304,6 @@ def path_metrics(pred: np.ndarray, true: np.ndarray) -> dict:
 
 
 # ---------------------------------------------------------------- tokenizer
-
-
-def default_tokenizer(data_dir: str | Path) -> Path | None:
-    """The tokenizer checkpoint ``data_dir`` was encoded with, from its build's cache, or None.
-
-    Looks in the build's workdir (``meta/build.json``'s ``config.build.workdir``, then the
-    dataset's parent folder): the manifest's tokenizer (:func:`pipelines.manifest.built_output`)
-    first, then every ``cache/tokenizer/*/tokenizer/checkpoint.pt``, and returns the first
-    whose sha256 is ``meta/info.json``'s ``tokenizer.sha256`` (any, when the dataset names
-    none). Several builds share a workdir (the manifest describes the last one only), so
-    the hash, not the manifest, decides.
-    """
-    from models.vqvae import sha256_file
-    from pipelines.manifest import built_output
-
-    root = Path(data_dir)
-    want = None
-    info_path = root / "meta" / "info.json"
-    if info_path.is_file():
-        try:
-            want = (json.loads(info_path.read_text()).get("tokenizer") or {}).get("sha256")
-        except json.JSONDecodeError:
-            pass
-    workdirs = []
-    bj = root / "meta" / "build.json"
-    if bj.is_file():
-        try:
-            wd = json.loads(bj.read_text()).get("config", {}).get("build", {}).get("workdir")
-            if wd:
-                workdirs.append(Path(wd))
-        except json.JSONDecodeError:
-            log.warning("%s is not valid JSON; looking for the tokenizer beside the dataset", bj)
-    workdirs.append(root.resolve().parent)
-
-    def sha_of(ckpt: Path) -> str:
-        side = ckpt.parent / "info.json"  # the tokenizer stage records the hash beside the file
-        try:
-            recorded = json.loads(side.read_text()).get("sha256") if side.is_file() else None
-        except json.JSONDecodeError:
-            recorded = None
-        return recorded or sha256_file(ckpt)
-
-    seen: set[Path] = set()
-    for wd in workdirs:
-        found = []
-        try:
-            found.append(built_output(wd, "tokenizer") / "checkpoint.pt")
-        except FileNotFoundError:
-            pass
-        found += sorted((wd / "cache" / "tokenizer").glob("*/tokenizer/checkpoint.pt"))
-        for p in found:
-            if p in seen or not p.is_file():
-                continue
-            seen.add(p)
-            if want is None or sha_of(p).lower() == want.lower():
-                return p
-    if seen:
-        log.warning("none of %d tokenizer checkpoints in the build cache has sha256 %s (meta/info.json)", len(seen), want)
-    return None
 
 
 def load_tokenizer(path: str | Path, info: dict, info_path: Path):
@@ -575,9 +516,8 @@ def evaluate_dataset(ckpt: str | Path, data_dir: str | Path, tokenizer_ckpt: str
     """Metrics of checkpoint ``ckpt`` on ``split`` of dataset folder ``data_dir`` (module doc).
 
     ``tokenizer_ckpt``: the VQ-VAE the dataset was encoded with (verified by sha256
-    against ``meta/info.json``); None = the build's own (:func:`default_tokenizer`) and,
-    when that is not found either, the next-frame metrics are skipped (``frames=False``
-    skips them always). ``figure``: write a Figure-4 grid PNG of ``figure_windows``
+    against ``meta/info.json``); None skips the next-frame metrics, as ``frames=False``
+    does (:func:`pipelines.manifest.dataset_tokenizer` finds the build's own). ``figure``: write a Figure-4 grid PNG of ``figure_windows``
     windows there (needs the tokenizer). The baselines are fitted on the ``train`` split's
     windows. Returns a JSON-ready dict: ``ce`` (nats), ``traj`` (F1 etc. and path metrics
     in metres per method), ``subsets`` (DTW per method on the turning / stopping windows),
@@ -619,7 +559,7 @@ def evaluate_dataset(ckpt: str | Path, data_dir: str | Path, tokenizer_ckpt: str
 
     next_frame: dict = {"skipped": "frames=False"}
     gen_s = None
-    tok_path = Path(tokenizer_ckpt) if tokenizer_ckpt is not None else (default_tokenizer(data_dir) if frames else None)
+    tok_path = None if tokenizer_ckpt is None else Path(tokenizer_ckpt)
     if frames and tok_path is None:
         next_frame["skipped"] = (f"no tokenizer: pass tokenizer_ckpt / --tokenizer (the build's tokenizer of "
                                  f"{data_dir} was not found)")
@@ -727,8 +667,11 @@ def _finite(x):
     return x
 
 
-def main(argv: list[str] | None = None) -> int:
-    """``python -m models.gpt_eval --ckpt CKPT --data DIR`` (``d3nav eval-gpt``): prints the metrics as JSON."""
+def main(argv: list[str] | None = None, find_tokenizer=None) -> int:
+    """``python -m models.gpt_eval --ckpt CKPT --data DIR`` (``d3nav eval-gpt``): prints the metrics as JSON.
+
+    ``find_tokenizer(data_dir) -> Path | None`` supplies the tokenizer when ``--tokenizer``
+    is not given (``d3nav eval-gpt`` passes the build cache's lookup)."""
     ap = argparse.ArgumentParser(
         prog="d3nav eval-gpt",
         description="Evaluate a GPT world-model checkpoint on a dataset split (default: test): CE per component, "
@@ -758,10 +701,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=None, help="also write the JSON here")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
-    from pipelines.errors import D3navError
+    from pipelines.contracts.errors import D3navError
 
+    tokenizer = args.tokenizer
+    if tokenizer is None and find_tokenizer is not None and not args.no_frames:
+        tokenizer = find_tokenizer(args.data)
     try:
-        res = evaluate_dataset(args.ckpt, args.data, args.tokenizer, args.split, args.n_in, args.n_out, args.stride,
+        res = evaluate_dataset(args.ckpt, args.data, tokenizer, args.split, args.n_in, args.n_out, args.stride,
                                args.batch_size, args.window_stride, args.max_windows, frames=not args.no_frames,
                                frame_temperature=args.temperature, top_k=args.top_k, figure=args.figure,
                                figure_windows=args.figure_windows, threads=args.threads)

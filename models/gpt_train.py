@@ -67,7 +67,7 @@ from models.gpt_data import (
     layout_len,
     read_info,
 )
-from pipelines.schema import Vocab
+from pipelines.contracts.schema import Vocab
 
 log = logging.getLogger(__name__)
 

@@ -52,8 +52,8 @@ from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
-from pipelines.errors import D3navError
-from pipelines.schema import FRAME_HEIGHT, FRAME_WIDTH
+from pipelines.contracts.errors import D3navError
+from pipelines.contracts.schema import FRAME_HEIGHT, FRAME_WIDTH
 
 if TYPE_CHECKING:  # torch is imported inside the functions that train or evaluate
     from models.vqvae import VQVAE

@@ -44,7 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipelines.errors import D3navError
+from pipelines.contracts.errors import D3navError
 
 log = logging.getLogger(__name__)
 

@@ -6,7 +6,7 @@ TorchScript export, reconstruction metrics.
 
 Contract (DESIGN.md "Frames fed to the tokenizer", "Image tokens"):
 
-- input ``x``: float32 (B, 3, 128, 256) in [-1, 1] (:func:`pipelines.schema.frame_to_model`
+- input ``x``: float32 (B, 3, 128, 256) in [-1, 1] (:func:`pipelines.contracts.schema.frame_to_model`
   of uint8 RGB); frames of another size, grey or RGBA images go through
   :func:`prepare_frames` first (the documented resize + crop of :mod:`autolabel.frames`);
 - tokens: int64 (B, T) in [0, V_img), the ``grid_h x grid_w`` grid flattened row-major
@@ -63,8 +63,8 @@ from models.tokenizer_train import (
     VQVAEConfig,
     preset,
 )
-from pipelines.fsutil import sha256_file
-from pipelines.schema import FRAME_CHANNELS, FRAME_HEIGHT, FRAME_WIDTH
+from pipelines.contracts.fsutil import sha256_file
+from pipelines.contracts.schema import FRAME_CHANNELS, FRAME_HEIGHT, FRAME_WIDTH
 
 __all__ = [
     "CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "PRESETS", "RATIO_EPS", "VARIANTS", "AttnBlock",
@@ -374,7 +374,7 @@ class VQVAE(nn.Module):
 
     def decode(self, z_q: torch.Tensor) -> torch.Tensor:
         """Quantised latents ``z_q`` (B, D, grid_h, grid_w) → frames (B, 3, 128, 256) in the model
-        range, about [-1, 1], not clipped (:func:`pipelines.schema.model_to_frame` clips and makes uint8)."""
+        range, about [-1, 1], not clipped (:func:`pipelines.contracts.schema.model_to_frame` clips and makes uint8)."""
         return self.decoder(z_q)
 
     def forward(self, x: torch.Tensor, generator: torch.Generator | None = None,

@@ -24,8 +24,8 @@ import shutil
 import uuid
 from pathlib import Path
 
+from pipelines.contracts.fsutil import fsync_tree
 from pipelines.engine import StageResult
-from pipelines.fsutil import fsync_tree
 
 log = logging.getLogger(__name__)
 

@@ -45,8 +45,8 @@ import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
-from pipelines.errors import DatasetError
-from pipelines.schema import SPLITS, Vocab, frame_block_len, sequence_len
+from pipelines.contracts.errors import DatasetError
+from pipelines.contracts.schema import SPLITS, Vocab, frame_block_len, sequence_len
 
 log = logging.getLogger(__name__)
 
@@ -853,7 +853,7 @@ def _token_layout(info: dict) -> str:
         ["PAD", str(v.pad), "pads to the block size (no loss)"],
     ]
     return (_table(["tokens", "ids", "meaning"], rows) + f"\n\nVocabulary size {v.size}. The ids are derived from "
-            "V_img and K by `pipelines.schema.Vocab` and stored in `meta/info.json` `token_ids`; read them "
+            "V_img and K by `pipelines.contracts.schema.Vocab` and stored in `meta/info.json` `token_ids`; read them "
             "from there rather than hard-coding them.")
 
 
@@ -868,7 +868,7 @@ def _sequence_layout(info: dict) -> str:
             "EOS, then PAD to the block size (PAD positions carry no loss)\n```\n\n"
             f"so the trajectory comes after one forward pass over the inputs, before any future frame is "
             f"generated. A frame block is {frame_block_len(T)} tokens (2 + T); a window of {n_in} + {n_out} "
-            f"frames is {length} tokens before padding (`pipelines.schema.sequence_len`).")
+            f"frames is {length} tokens before padding (`pipelines.contracts.schema.sequence_len`).")
 
 
 def _splits_section(info: dict) -> str:
@@ -923,7 +923,7 @@ def _snippet(repo: str, hub: bool, info: dict, labels: bool) -> str:
 def _load_section(repo: str, hub: bool, info: dict, labels: bool) -> str:
     return ("With the `datasets` library (the card's `configs` name the shards of every split):\n\n```python\n"
             + _snippet(repo, hub, info, labels) + "\n```\n\n"
-            "`pipelines.dataset_reader.DatasetReader` of d3nav streams ready-made world-model windows "
+            "`pipelines.dataset.reader.DatasetReader` of d3nav streams ready-made world-model windows "
             "(the sequence layout above) from a copy of this folder.")
 
 

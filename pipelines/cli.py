@@ -93,7 +93,7 @@ def build(
     Example: d3nav build --config my_drives.yaml --workers 2 --keep-going
     """
     _setup_logging(verbose)
-    from pipelines.errors import D3navError
+    from pipelines.contracts.errors import D3navError
     from pipelines.runner import build as run_build
 
     try:
@@ -150,7 +150,7 @@ def plan(
     Example: d3nav plan --set ingest.fps=5
     """
     _setup_logging(False)
-    from pipelines.errors import D3navError
+    from pipelines.contracts.errors import D3navError
     from pipelines.runner import plan as make_plan
 
     try:
@@ -176,7 +176,7 @@ def show_config(
     Example: d3nav show-config --set build.workers=1
     """
     from pipelines.config import dump_yaml
-    from pipelines.errors import D3navError
+    from pipelines.contracts.errors import D3navError
 
     try:
         _pipeline, cfg = _load(config, set_, [])
@@ -211,7 +211,7 @@ def publish(
     Example: d3nav publish work/dataset --to hf://datasets/me/bengaluru-synthetic --dry-run
     """
     _setup_logging(False)
-    from pipelines.errors import D3navError
+    from pipelines.contracts.errors import D3navError
     from pipelines.publish import format_result
     from pipelines.publish import publish as do_publish
 
@@ -242,7 +242,7 @@ def report(
     Example: d3nav report work/dataset --screenshot work/report.png
     """
     _setup_logging(False)
-    from pipelines.errors import D3navError
+    from pipelines.contracts.errors import D3navError
     from pipelines.report import report as make_report
     from pipelines.report import screenshot
 
@@ -258,7 +258,7 @@ def report(
 def _stage_run(workdir: Path, stage: str, recording: str, output: str | None = None) -> tuple[Path, dict]:
     """A stage's output folder of the newest build that has it (:func:`pipelines.manifest.find_run`),
     and that build's manifest; a :class:`D3navError` when there is none."""
-    from pipelines.errors import D3navError
+    from pipelines.contracts.errors import D3navError
     from pipelines.manifest import find_run
 
     try:
@@ -287,7 +287,7 @@ def eval_depth(
     import json
 
     from autolabel.depth.metrics import evaluate_recording
-    from pipelines.errors import D3navError
+    from pipelines.contracts.errors import D3navError
 
     _setup_logging(False)
     try:
@@ -319,7 +319,7 @@ def depth_cloud(
     Example: d3nav depth-cloud synth-s0001 --frame 40 --out work/cloud
     """
     from autolabel.depth.pointcloud import export_frame
-    from pipelines.errors import D3navError
+    from pipelines.contracts.errors import D3navError
 
     try:
         depth_dir = _stage_dir(workdir, "depth", recording)
@@ -366,8 +366,9 @@ def train_segmenter(ctx: typer.Context):
     """
     _setup_logging(False)
     from autolabel.segmentation.train import main as seg_main
+    from pipelines.sources.spec import open_recording
 
-    raise typer.Exit(code=seg_main(_tool_args(ctx)) or 0)
+    raise typer.Exit(code=seg_main(_tool_args(ctx), open_recording) or 0)
 
 
 @app.command("eval-segmentation")
@@ -384,12 +385,14 @@ def eval_segmentation_cmd(
     """
     import json
 
-    from autolabel.segmentation.metrics import eval_segmentation
-    from pipelines.errors import D3navError
+    from autolabel.segmentation.evaluate import eval_segmentation
+    from pipelines.contracts.errors import D3navError
+    from pipelines.sources.spec import open_recording
 
     _setup_logging(False)
     try:
-        res = eval_segmentation(recording, checkpoint=None if checkpoint is None else str(checkpoint),
+        recs = [open_recording(s, cache_dir=Path("work") / "sources") for s in recording]
+        res = eval_segmentation(recs, checkpoint=None if checkpoint is None else str(checkpoint),
                                 sha256=sha256, refine=not no_refine, max_frames=max_frames)
     except D3navError as e:
         _fail(e)
@@ -424,8 +427,9 @@ def eval_gpt(ctx: typer.Context):
     """
     _setup_logging(False)
     from models.gpt_eval import main as eval_main
+    from pipelines.manifest import dataset_tokenizer
 
-    raise typer.Exit(code=eval_main(_tool_args(ctx)) or 0)
+    raise typer.Exit(code=eval_main(_tool_args(ctx), find_tokenizer=dataset_tokenizer) or 0)
 
 
 @app.command()
@@ -454,7 +458,7 @@ def synth(
     _setup_logging(False)
     import yaml
 
-    from pipelines.errors import D3navError
+    from pipelines.contracts.errors import D3navError
     from pipelines.sources.synthetic import SyntheticRecording, WorldConfig, generate
 
     try:
@@ -501,7 +505,7 @@ def odometry(
     from autolabel.tracking import TrackerConfig
     from autolabel.vo import VOConfig
     from pipelines.config import apply_overrides, from_dict
-    from pipelines.errors import D3navError
+    from pipelines.contracts.errors import D3navError
     from pipelines.odometry import run_odometry
     from pipelines.sources.spec import open_recording
 
@@ -556,10 +560,13 @@ def drive(
     _setup_logging(False)
     from models.agent import AgentConfig, load_models
     from models.agent import drive as run_drive
-    from pipelines.errors import D3navError
+    from pipelines.contracts.errors import D3navError
+    from pipelines.manifest import dataset_tokenizer
     from pipelines.sources.spec import open_recording
 
     try:
+        if tokenizer is None:
+            tokenizer = dataset_tokenizer(data)
         cfg = AgentConfig(n_in=n_in, stride_s=stride, future_frames=future_frames, future_every_s=future_every,
                           camera_height_m=camera_height)
         g, tok, q, fps, horizon = load_models(gpt, data, tokenizer)
@@ -587,7 +594,7 @@ def eval_odometry_cmd(
     """
     import json
 
-    from pipelines.errors import D3navError
+    from pipelines.contracts.errors import D3navError
     from pipelines.odometry import eval_odometry
 
     try:

@@ -9,7 +9,7 @@ A build config is a YAML mapping with three fixed sections and one section per s
     ...
 
 Every section maps onto a frozen dataclass. Unknown keys and wrong types raise
-:class:`~pipelines.errors.ConfigError` naming the dotted key (``ingest.widht``).
+:class:`~pipelines.contracts.errors.ConfigError` naming the dotted key (``ingest.widht``).
 Overrides are ``KEY=VALUE`` strings whose value is parsed as YAML
 (``--set build.workers=2 --set depth.backend=sgbm``).
 """
@@ -28,7 +28,7 @@ from typing import Any, Literal, Union, get_args, get_origin
 
 import yaml
 
-from pipelines.errors import ConfigError
+from pipelines.contracts.errors import ConfigError
 
 # Whole-word secret key names (``hf_token``, ``api-key``, ``password``), not ``tokenizer``.
 SECRET_KEY = re.compile(r"(^|[_\-.])(token|secret|password|passwd|api_?key|credentials?)$")

@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 from pipelines.config import to_plain
-from pipelines.errors import PipelineError
+from pipelines.contracts.errors import PipelineError
 
 RAW = "recording"
 SCOPES = ("recording", "global")

@@ -166,3 +166,61 @@ def built_output(workdir: str | Path, stage: str, output: str | None = None, rec
         raise FileNotFoundError(f"{path}: output '{output or stage}' of stage '{stage}' is not in the cache "
                                 f"(cleaned? rebuild with `d3nav build`)")
     return path
+
+
+def dataset_tokenizer(data_dir: str | Path) -> Path | None:
+    """The tokenizer checkpoint ``data_dir`` was encoded with, from its build's cache, or None.
+
+    Looks in the build's workdir (``meta/build.json``'s ``config.build.workdir``, then the
+    dataset's parent folder): the manifest's tokenizer (:func:`built_output`)
+    first, then every ``cache/tokenizer/*/tokenizer/checkpoint.pt``, and returns the first
+    whose sha256 is ``meta/info.json``'s ``tokenizer.sha256`` (any, when the dataset names
+    none). Several builds share a workdir (the manifest describes the last one only), so
+    the hash, not the manifest, decides.
+    """
+    from pipelines.contracts.fsutil import sha256_file
+
+    root = Path(data_dir)
+    want = None
+    info_path = root / "meta" / "info.json"
+    if info_path.is_file():
+        try:
+            want = (json.loads(info_path.read_text()).get("tokenizer") or {}).get("sha256")
+        except json.JSONDecodeError:
+            pass
+    workdirs = []
+    bj = root / "meta" / "build.json"
+    if bj.is_file():
+        try:
+            wd = json.loads(bj.read_text()).get("config", {}).get("build", {}).get("workdir")
+            if wd:
+                workdirs.append(Path(wd))
+        except json.JSONDecodeError:
+            log.warning("%s is not valid JSON; looking for the tokenizer beside the dataset", bj)
+    workdirs.append(root.resolve().parent)
+
+    def sha_of(ckpt: Path) -> str:
+        side = ckpt.parent / "info.json"  # the tokenizer stage records the hash beside the file
+        try:
+            recorded = json.loads(side.read_text()).get("sha256") if side.is_file() else None
+        except json.JSONDecodeError:
+            recorded = None
+        return recorded or sha256_file(ckpt)
+
+    seen: set[Path] = set()
+    for wd in workdirs:
+        found = []
+        try:
+            found.append(built_output(wd, "tokenizer") / "checkpoint.pt")
+        except FileNotFoundError:
+            pass
+        found += sorted((wd / "cache" / "tokenizer").glob("*/tokenizer/checkpoint.pt"))
+        for p in found:
+            if p in seen or not p.is_file():
+                continue
+            seen.add(p)
+            if want is None or sha_of(p).lower() == want.lower():
+                return p
+    if seen:
+        log.warning("none of %d tokenizer checkpoints in the build cache has sha256 %s (meta/info.json)", len(seen), want)
+    return None

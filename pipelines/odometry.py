@@ -47,7 +47,7 @@ def run_odometry(rec, out: Path, tracker: TrackerConfig = TrackerConfig(), vo: V
                  progress: bool = False) -> dict:
     """Track and run the VO on every frame of ``rec``; write the outputs listed in the module
     docstring into ``out``; returns a summary (frames, seconds, counts, metrics)."""
-    from pipelines.errors import D3navError
+    from pipelines.contracts.errors import D3navError
 
     out = Path(out)
     if out.exists() and not out.is_dir():
@@ -101,7 +101,7 @@ def _run_odometry(rec, out: Path, tracker: TrackerConfig, vo: VOConfig, progress
     if gt is not None and len(gt) != n:
         log.warning("%s: %d ground-truth poses for %d frames; no metrics", rec.id, len(gt), n)
     elif gt is not None:
-        from pipelines.errors import PoseError
+        from pipelines.contracts.errors import PoseError
 
         try:
             m = evaluate(res.poses, gt, fps=_fps(rec.timestamps_ns))
@@ -128,7 +128,7 @@ def _fps(t_ns: np.ndarray) -> float | None:
 
 def eval_odometry(est_path: Path, gt_path: Path, fps: float | None = None) -> dict:
     """Metrics of the KITTI pose file ``est_path`` against ``gt_path`` (same frames); ``fps`` in Hz."""
-    from pipelines.errors import PoseError
+    from pipelines.contracts.errors import PoseError
 
     if fps is not None and not (np.isfinite(fps) and fps > 0):
         raise PoseError(f"--fps {fps}: expected a positive frame rate (Hz)")

@@ -58,9 +58,9 @@ from pipelines.card import (
     record_bytes,
     render_card,
 )
-from pipelines.errors import DatasetError
-from pipelines.fsutil import fsync_tree, replace_dir
-from pipelines.fsutil import sha256_file as _sha256_file
+from pipelines.contracts.errors import DatasetError
+from pipelines.contracts.fsutil import fsync_tree, replace_dir
+from pipelines.contracts.fsutil import sha256_file as _sha256_file
 
 log = logging.getLogger(__name__)
 
@@ -231,7 +231,7 @@ def publish(dir: str | Path, target: str, dry_run: bool = False, overwrite: bool
     for the builder's own recordings (see :mod:`pipelines.card`); ``manifest``: the
     build's manifest when the dataset has no ``meta/build.json`` and no manifest beside
     it; ``private``: visibility of a Hub repo created here. Raises
-    :class:`~pipelines.errors.DatasetError` with a message saying what to do.
+    :class:`~pipelines.contracts.errors.DatasetError` with a message saying what to do.
     """
     from pipelines.validate import validate_dataset
 

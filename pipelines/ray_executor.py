@@ -26,7 +26,7 @@ import logging
 import os
 from pathlib import Path
 
-from pipelines.errors import D3navError
+from pipelines.contracts.errors import D3navError
 
 log = logging.getLogger(__name__)
 

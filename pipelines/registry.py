@@ -26,7 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from pipelines.config import Config, stable_hash
-from pipelines.errors import ConfigError, SpecError
+from pipelines.contracts.errors import ConfigError, SpecError
 
 log = logging.getLogger(__name__)
 

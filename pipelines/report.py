@@ -47,8 +47,8 @@ from pathlib import Path
 import numpy as np
 
 from pipelines.card import find_manifest, load_build
-from pipelines.errors import DatasetError
-from pipelines.schema import SPLITS
+from pipelines.contracts.errors import DatasetError
+from pipelines.contracts.schema import SPLITS
 
 log = logging.getLogger(__name__)
 
@@ -547,7 +547,7 @@ def report(dir: str | Path, out_html: str | Path | None = None, *, manifest: str
     """
     import pyarrow.parquet as pq
 
-    from pipelines.schema import require_readable_parquet
+    from pipelines.contracts.schema import require_readable_parquet
 
     root, manifest = _resolve_input(Path(dir), manifest)
     info = json.loads((root / "meta" / "info.json").read_text())

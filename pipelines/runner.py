@@ -35,6 +35,7 @@ import numpy as np
 
 from pipelines.cache import Cache
 from pipelines.config import Config
+from pipelines.contracts.errors import D3navError, PipelineError, StageFailed
 from pipelines.engine import (
     RAW,
     Pipeline,
@@ -45,7 +46,6 @@ from pipelines.engine import (
     seed_for,
     select_stages,
 )
-from pipelines.errors import D3navError, PipelineError, StageFailed
 from pipelines.registry import Registry, build_registry
 
 log = logging.getLogger(__name__)

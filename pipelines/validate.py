@@ -2,18 +2,18 @@
 
 :func:`validate_dataset` returns a list of problems (empty = valid), each naming the
 file, and where it applies the recording and frame; :func:`check_dataset` raises
-:class:`~pipelines.errors.DatasetError` with all of them; :func:`main` is the command
+:class:`~pipelines.contracts.errors.DatasetError` with all of them; :func:`main` is the command
 (exit 0 when valid, 1 with the problems on stderr, 2 for a folder that is no dataset).
 
 Checks, streaming one row group at a time:
 
 - ``meta/info.json`` parses and has the keys the layout promises; its token ids equal
-  :class:`pipelines.schema.Vocab` of its ``V_img`` and ``K``;
+  :class:`pipelines.contracts.schema.Vocab` of its ``V_img`` and ``K``;
 - every file listed in ``files`` exists with its size and sha256 (a shard truncated
   or corrupted after writing fails here), no unlisted shard lies in ``data/`` or
   ``labels/``, shard names follow ``<split>-NNNNN-of-NNNNN.parquet``; Parquet page
   checksums are verified while reading;
-- shard schemas equal :func:`pipelines.schema.frame_schema` (``labels_schema``),
+- shard schemas equal :func:`pipelines.contracts.schema.frame_schema` (``labels_schema``),
   dtypes and fixed-list shapes included;
 - image tokens in ``[0, V_img)``, trajectory tokens in ``[-1, K)`` and ``-1`` exactly
   where the path is invalid; no NaN/inf in poses, speed, yaw rate, valid paths;
@@ -40,8 +40,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipelines.errors import DatasetError
-from pipelines.schema import SPLITS, Vocab, frame_schema, labels_schema
+from pipelines.contracts.errors import DatasetError
+from pipelines.contracts.schema import SPLITS, Vocab, frame_schema, labels_schema
 
 INFO_KEYS = ("fps", "T", "V_img", "K", "N_waypoints", "token_ids", "splits", "files", "trajectory_templates",
              "windows")
@@ -213,7 +213,7 @@ def validate_dataset(root: str | Path) -> list[str]:
                 continue
             diff = _schema_diff(pf.schema_arrow, schema)
             if diff:
-                pr.add("schema", f"{path}: schema differs from pipelines.schema.frame_schema(T={T}, N={N}): {diff}")
+                pr.add("schema", f"{path}: schema differs from pipelines.contracts.schema.frame_schema(T={T}, N={N}): {diff}")
                 continue
             rows_here, complete = 0, True
             for g in range(pf.num_row_groups):
@@ -407,7 +407,7 @@ def _check_labels(pr, root: Path, label_split: dict, intact: set, per_rec: dict)
                 continue
             diff = _schema_diff(pf.schema_arrow, lschema)
             if diff:
-                pr.add("schema", f"{path}: schema differs from pipelines.schema.labels_schema(): {diff}")
+                pr.add("schema", f"{path}: schema differs from pipelines.contracts.schema.labels_schema(): {diff}")
                 continue
             for g in range(pf.num_row_groups):
                 tab = pf.read_row_group(g)

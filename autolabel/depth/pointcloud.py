@@ -168,7 +168,7 @@ def export_frame(depth_dir: str | Path, frames_dir: str | Path, frame_index: int
     when the camera height is known, else in the camera frame. Returns the written paths.
     """
     from autolabel.scale import body_from_camera
-    from pipelines.errors import MissingFileError
+    from pipelines.contracts.errors import MissingFileError
 
     depth_dir, frames_dir, out_dir = Path(depth_dir), Path(frames_dir), Path(out_dir)
     for p in (depth_dir / "depth_128x256.npy", frames_dir / "frames.npy", frames_dir / "camera.json"):
@@ -176,7 +176,7 @@ def export_frame(depth_dir: str | Path, frames_dir: str | Path, frame_index: int
             raise MissingFileError(p, "needed to export a frame's point cloud")
     depth = np.load(depth_dir / "depth_128x256.npy", mmap_mode="r")
     if not 0 <= frame_index < len(depth):
-        from pipelines.errors import D3navError
+        from pipelines.contracts.errors import D3navError
 
         raise D3navError(f"frame {frame_index} out of range: the depth output has {len(depth)} frames "
                          f"(0..{len(depth) - 1})")

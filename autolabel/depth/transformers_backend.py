@@ -39,8 +39,8 @@ from pathlib import Path
 import numpy as np
 
 from autolabel.depth.base import FLAG_OK, METRIC, RELATIVE_INVERSE, DepthEstimator, Prediction, View
-from pipelines.errors import D3navError, MissingFileError
-from pipelines.fsutil import sha256_file as _sha256_file
+from pipelines.contracts.errors import D3navError, MissingFileError
+from pipelines.contracts.fsutil import sha256_file as _sha256_file
 
 log = logging.getLogger(__name__)
 

@@ -5,7 +5,7 @@ Cityscapes/IDD tree) predicts :data:`D3NAV_THING_CLASSES` directly; torchvision'
 published COCO Mask R-CNN predicts the 91 COCO categories (index 0 background, 'N/A'
 gaps included, the order of ``MaskRCNN_ResNet50_FPN_Weights.COCO_V1.meta``). A
 :class:`ClassMap` maps detector label *names* to d3nav class *names*
-(:data:`pipelines.sources.base.CLASSES`); labels it does not name are dropped.
+(:data:`pipelines.contracts.classes.CLASSES`); labels it does not name are dropped.
 
 Default COCO map (:data:`COCO_TO_D3NAV`)::
 
@@ -23,8 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipelines.errors import D3navError
-from pipelines.sources.base import CLASS_ID, CLASSES
+from pipelines.contracts.classes import CLASS_ID, CLASSES
+from pipelines.contracts.errors import D3navError
 
 # The thing classes a d3nav segmenter predicts (detector labels 1..3, in this order).
 D3NAV_THING_CLASSES: tuple[str, ...] = ("vehicle", "two_wheeler", "pedestrian")

@@ -49,8 +49,8 @@ from torch import Tensor, nn
 
 from autolabel.segmentation.classmap import D3NAV_THING_CLASSES, ClassMap, coco_labels
 from autolabel.segmentation.pointrend import PointHead, PointHeadConfig, subdivide
-from pipelines.errors import CorruptFileError, D3navError, MissingFileError
-from pipelines.fsutil import sha256_file
+from pipelines.contracts.errors import CorruptFileError, D3navError, MissingFileError
+from pipelines.contracts.fsutil import sha256_file
 
 log = logging.getLogger(__name__)
 

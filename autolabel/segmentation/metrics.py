@@ -13,7 +13,7 @@
   F = 2PR / (P + R); two empty masks score 1, one empty mask 0. Per ground-truth
   instance against its match (0 when unmatched), averaged.
 
-Masks are (H, W) bool; class ids are d3nav ids (``pipelines.sources.base.CLASS_ID``).
+Masks are (H, W) bool; class ids are d3nav ids (``pipelines.contracts.classes.CLASS_ID``).
 """
 
 from __future__ import annotations
@@ -23,9 +23,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pipelines.sources.base import CLASS_ID, CLASSES
+from pipelines.contracts.classes import CLASSES, THING_IDS
 
-THING_IDS: tuple[int, ...] = (CLASS_ID["vehicle"], CLASS_ID["two_wheeler"], CLASS_ID["pedestrian"])
 # The boundary tolerance used for reported figures, pixels at the evaluated resolution.
 BOUNDARY_TOL_PX = 1.0
 
@@ -190,7 +189,7 @@ def mean_boundary_f(preds: Sequence[np.ndarray], gts: Sequence[np.ndarray], tol_
 
 def evaluate_truths(model, truths: Sequence, inf, batch_size: int = 2, pictures: int = 0) -> dict:
     """Run ``model`` (a :class:`~autolabel.segmentation.maskrcnn.Segmenter`) on frames with
-    ground truth (:class:`~autolabel.segmentation.train.FrameTruth`) and measure it.
+    ground truth (:class:`~autolabel.segmentation.truth.FrameTruth`) and measure it.
 
     Returns ``{"metrics": SegmentationMeter.summary(), "seconds": model time,
     "samples": [(frame, classes, scores, masks, semantic, gt semantic)] for the first
@@ -218,47 +217,3 @@ def evaluate_truths(model, truths: Sequence, inf, batch_size: int = 2, pictures:
             if len(samples) < pictures:
                 samples.append((t.frame, classes, scores, masks, sem, t.semantic))
     return {"metrics": meter.summary(), "seconds": seconds, "samples": samples}
-
-
-def eval_segmentation(recordings: Sequence[str], checkpoint: str | None = None, sha256: str | None = None,
-                      out: str | None = None, refine: bool = True, max_frames: int | None = None,
-                      min_size: int = 256, max_size: int = 512, score_threshold: float = 0.5,
-                      cache_dir: str = "work/sources", coco: bool = False) -> dict:
-    """``d3nav eval-segmentation``: a checkpoint against the ground truth of recordings.
-
-    ``recordings``: specs with instance ground truth (``synthetic:seed=2001,frames=20``,
-    ``cityscapes:../shared/data/cityscapes_sample?split=val``); ``checkpoint``: ours
-    (default ``work/models/segmenter-synthetic.pt``, verified by ``sha256`` or its
-    sidecar) or torchvision's COCO file with ``coco=True``. Writes ``metrics.json`` and
-    ``overlay.png`` into ``out`` when given. Returns ``{"recordings": {id: metrics},
-    "all": metrics, "checkpoint": ..., "sha256": ...}``.
-    """
-    import json
-    from pathlib import Path
-
-    from autolabel.segmentation.maskrcnn import InferenceConfig, load_coco_maskrcnn, load_segmenter
-    from autolabel.segmentation.overlay import overlay_sheet
-    from autolabel.segmentation.train import DEFAULT_OUT, open_specs, read_truth
-
-    ckpt = checkpoint or DEFAULT_OUT
-    model, info = (load_coco_maskrcnn if coco else load_segmenter)(ckpt, sha256)
-    inf = InferenceConfig(min_size=min_size, max_size=max_size, refine=refine,
-                          score_threshold=score_threshold)
-    per, all_truths, pics = {}, [], []
-    for rec in open_specs(recordings, cache_dir):
-        n = len(rec) if max_frames is None else min(len(rec), max_frames)
-        truths = read_truth(rec, range(n))
-        res = evaluate_truths(model, truths, inf, pictures=2)
-        per[rec.id] = res["metrics"]
-        all_truths += truths
-        pics += res["samples"]
-    overall = evaluate_truths(model, all_truths, inf)["metrics"] if len(per) > 1 else next(iter(per.values()))
-    result = {"recordings": per, "all": overall, "checkpoint": str(ckpt), "sha256": info["sha256"],
-              "refine": refine, "processing": [min_size, max_size]}
-    if out is not None:
-        o = Path(out)
-        o.mkdir(parents=True, exist_ok=True)
-        (o / "metrics.json").write_text(json.dumps(result, indent=1, sort_keys=True, default=float))
-        if pics:
-            overlay_sheet(pics[:6], o / "overlay.png")
-    return result

@@ -16,8 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from autolabel.segmentation.metrics import THING_IDS
-from pipelines.sources.base import CLASSES
+from pipelines.contracts.classes import CLASSES, THING_IDS
 
 CLASS_COLOURS = np.array([
     (0, 0, 0),  # background

@@ -1,12 +1,6 @@
-"""Training the segmenter: ``python -m autolabel.segmentation.train`` (``d3nav train-segmenter``).
+"""Training the segmenter (``d3nav train-segmenter``, ``make segmenter``).
 
-Any recording with instance ground truth trains it:
-
-- synthetic world: ``rec.ground_truth.instances(i)`` (agent ids) with the class of each
-  instance taken from ``rec.ground_truth.semantic(i)`` (majority of its pixels);
-- Cityscapes / IDD (:class:`pipelines.sources.cityscapes.CityscapesRecording`):
-  ``rec.instances(i)`` + ``rec.instance_classes(i)``;
-- any other source with ``rec.instances(i)`` + ``rec.semantic(i)``.
+Any recording with instance ground truth (:mod:`~autolabel.segmentation.truth`) trains it.
 
 Frames and instance maps are resized to the processing resolution (INTER_AREA /
 nearest), instances smaller than ``min_instance_px`` pixels there or of classes the
@@ -62,7 +56,8 @@ from autolabel.segmentation.maskrcnn import (
     resize_frame,
     save_segmenter,
 )
-from pipelines.errors import ConfigError, D3navError, SourceError
+from autolabel.segmentation.truth import FrameTruth, OpenRecording, read_truth
+from pipelines.contracts.errors import ConfigError, D3navError
 
 log = logging.getLogger(__name__)
 
@@ -119,86 +114,6 @@ class RunConfig:
     progress: bool = True
     # Evaluate on at most this many held-out frames per recording (None = all).
     eval_frames: int | None = None
-
-
-# ----------------------------------------------------------------------------- ground truth
-
-
-@dataclass
-class FrameTruth:
-    """One frame with its instance ground truth at the source resolution.
-
-    ``frame`` (H, W, 3) uint8 RGB; ``ids`` (H, W) uint16 instance ids, 0 = none;
-    ``classes`` {id: d3nav class id}; ``semantic`` (H, W) uint8 d3nav ids or None.
-    """
-
-    frame: np.ndarray
-    ids: np.ndarray
-    classes: dict[int, int]
-    semantic: np.ndarray | None
-    source: str = ""
-
-
-def ground_truth_semantic(rec, index: int) -> np.ndarray | None:
-    """The best semantic ground truth: the synthetic world's full classes, else the source's."""
-    gt = getattr(rec, "ground_truth", None)
-    if gt is not None:
-        return gt.semantic(index)
-    return rec.semantic(index)
-
-
-def ground_truth_instances(rec, index: int) -> tuple[np.ndarray, dict[int, int]]:
-    """Instance ids (H, W) uint16 and {id: d3nav class id} of frame ``index``.
-
-    Raises :class:`SourceError` when the recording has no instance ground truth.
-    """
-    gt = getattr(rec, "ground_truth", None)
-    if gt is not None:
-        ids, sem = gt.instances(index), gt.semantic(index)
-    else:
-        ids = rec.instances(index)
-        if ids is None:
-            raise SourceError(None, f"recording '{rec.id}' frame {index} has no instance ground truth "
-                                    "(needs rec.instances(i): synthetic, Cityscapes/IDD gtFine)")
-        if hasattr(rec, "instance_classes"):
-            return ids, {int(k): int(v) for k, v in (rec.instance_classes(index) or {}).items()}
-        sem = rec.semantic(index)
-        if sem is None:
-            raise SourceError(None, f"recording '{rec.id}' frame {index} has instances but no classes")
-    if ids.shape != sem.shape:
-        raise SourceError(None, f"recording '{rec.id}' frame {index}: instance map {ids.shape} and "
-                                f"semantic map {sem.shape} differ")
-    return ids, majority_classes(ids, sem)
-
-
-def majority_classes(ids: np.ndarray, sem: np.ndarray) -> dict[int, int]:
-    """{instance id: most frequent class of its pixels} (id 0 skipped)."""
-    flat_ids = ids.ravel().astype(np.int64)
-    sel = flat_ids > 0
-    if not sel.any():
-        return {}
-    uid, inv = np.unique(flat_ids[sel], return_inverse=True)
-    counts = np.zeros((len(uid), 256), np.int64)
-    np.add.at(counts, (inv, sem.ravel()[sel].astype(np.int64)), 1)
-    return {int(k): int(c) for k, c in zip(uid, counts.argmax(1), strict=True)}
-
-
-def read_truth(rec, indices: Sequence[int]) -> list[FrameTruth]:
-    out = []
-    for i in indices:
-        ids, classes = ground_truth_instances(rec, int(i))
-        out.append(FrameTruth(rec.frame(int(i)), ids, classes, ground_truth_semantic(rec, int(i)),
-                              f"{rec.id}#{int(i)}"))
-    return out
-
-
-def open_specs(specs: Sequence[str], cache_dir: str | Path):
-    from pipelines.sources.spec import open_recording
-
-    return [open_recording(s, cache_dir=Path(cache_dir)) for s in specs]
-
-
-# ----------------------------------------------------------------------------- samples
 
 
 @dataclass
@@ -268,12 +183,12 @@ def to_target(img: np.ndarray, ids: np.ndarray, labels: np.ndarray):
                "masks": torch.from_numpy(masks.astype(np.uint8)).reshape(-1, *ids.shape)}
 
 
-def load_samples(specs: Sequence[str], arch: ArchConfig, cfg: TrainConfig, cache_dir, bar,
-                 ids: list[str] | None = None) -> list[Sample]:
+def load_samples(open_recording: OpenRecording, specs: Sequence[str], arch: ArchConfig, cfg: TrainConfig,
+                 cache_dir, bar, ids: list[str] | None = None) -> list[Sample]:
     """Training samples of the recordings ``specs``; their recording ids are appended to ``ids``."""
     lookup = label_lookup(arch)
     samples: list[Sample] = []
-    for rec in open_specs(specs, cache_dir):
+    for rec in (open_recording(s, cache_dir=Path(cache_dir)) for s in specs):
         if ids is not None:
             ids.append(rec.id)
         idx = range(0, len(rec), max(1, cfg.frame_stride))
@@ -324,8 +239,12 @@ def _init_model(cfg: TrainConfig) -> Segmenter:
     return model
 
 
-def train_segmenter(cfg: TrainConfig = TrainConfig(), run: RunConfig = RunConfig()) -> dict:
+def train_segmenter(open_recording: OpenRecording, cfg: TrainConfig = TrainConfig(),
+                    run: RunConfig = RunConfig()) -> dict:
     """Train (or resume, or return the finished) segmenter of ``cfg``; see the module docstring.
+
+    ``open_recording(spec, cache_dir) -> Recording`` opens the specs of ``cfg.train`` and
+    ``cfg.heldout`` (``pipelines.sources.spec.open_recording``).
 
     Returns the report written to ``<out>.json``: ``config``, ``history`` (per eval:
     step, mean losses since the last eval, held-out metrics), ``final`` metrics,
@@ -370,8 +289,8 @@ def train_segmenter(cfg: TrainConfig = TrainConfig(), run: RunConfig = RunConfig
         log.info("resuming %s at step %d", out, step)
 
     train_ids: list[str] = []
-    samples = load_samples(cfg.train, arch, cfg, run.cache_dir, bar, train_ids)
-    heldout = _heldout(cfg, run, set(train_ids))
+    samples = load_samples(open_recording, cfg.train, arch, cfg, run.cache_dir, bar, train_ids)
+    heldout = _heldout(open_recording, cfg, run, set(train_ids))
     n_inst = int(sum(len(s.labels) for s in samples))
     log.info("training on %d frames (%d instances), %d held-out frames", len(samples), n_inst,
              sum(len(v) for v in heldout.values()))
@@ -436,9 +355,11 @@ def train_segmenter(cfg: TrainConfig = TrainConfig(), run: RunConfig = RunConfig
     return rep
 
 
-def _heldout(cfg: TrainConfig, run: RunConfig, train_ids: set[str] = frozenset()) -> dict[str, list[FrameTruth]]:
+def _heldout(open_recording: OpenRecording, cfg: TrainConfig, run: RunConfig,
+             train_ids: set[str] = frozenset()) -> dict[str, list[FrameTruth]]:
     out = {}
-    for spec, rec in zip(cfg.heldout, open_specs(cfg.heldout, run.cache_dir), strict=True):
+    for spec in cfg.heldout:
+        rec = open_recording(spec, cache_dir=Path(run.cache_dir))
         if rec.id in train_ids:
             raise ConfigError("heldout", f"recording {rec.id!r} ({spec}) is also a training recording: its "
                               "metrics would be on the training data (give another recording, or --no-heldout)")
@@ -464,13 +385,13 @@ def evaluate_heldout(model: Segmenter, heldout: dict[str, list[FrameTruth]], cfg
 
 def parse_args(argv: Sequence[str] | None) -> tuple[TrainConfig, RunConfig]:
     p = argparse.ArgumentParser(
-        prog="python -m autolabel.segmentation.train",
+        prog="d3nav train-segmenter",
         description="Train the Mask R-CNN + PointRend segmenter on recordings with instance "
                     "ground truth (default: the synthetic world, the `make segmenter` model).",
-        epilog="Examples:\n  python -m autolabel.segmentation.train --out work/models/segmenter-synthetic.pt\n"
-               "  python -m autolabel.segmentation.train --train cityscapes:data/cs?split=train "
+        epilog="Examples:\n  d3nav train-segmenter --out work/models/segmenter-synthetic.pt\n"
+               "  d3nav train-segmenter --train cityscapes:data/cs?split=train "
                "--heldout cityscapes:data/cs?split=val --out work/models/seg-cs.pt\n"
-               "  python -m autolabel.segmentation.train --init maskrcnn_resnet50_fpn_coco-bf2d0c1e.pth "
+               "  d3nav train-segmenter --init maskrcnn_resnet50_fpn_coco-bf2d0c1e.pth "
                "--freeze-detector --steps 300 --out work/models/seg-coco-pointrend.pt",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     d, r = TrainConfig(), RunConfig()
@@ -509,12 +430,12 @@ def parse_args(argv: Sequence[str] | None) -> tuple[TrainConfig, RunConfig]:
     return cfg, run
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """CLI entry point; returns the exit code (1 with a one-line message on bad input)."""
+def main(argv: Sequence[str] | None, open_recording: OpenRecording) -> int:
+    """``d3nav train-segmenter``: returns the exit code (1 with a one-line message on bad input)."""
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     cfg, run = parse_args(argv)
     try:
-        rep = train_segmenter(cfg, run)
+        rep = train_segmenter(open_recording, cfg, run)
     except D3navError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
@@ -526,6 +447,3 @@ def main(argv: Sequence[str] | None = None) -> int:
           f"({run.threads} threads)")
     return 0
 
-
-if __name__ == "__main__":
-    sys.exit(main())

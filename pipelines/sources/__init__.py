@@ -4,7 +4,8 @@
 readers (and OpenCV) are imported only when a recording of their kind is opened.
 """
 
-from pipelines.sources.base import CameraModel, Recording
+from pipelines.contracts.camera import CameraModel
+from pipelines.sources.base import Recording
 from pipelines.sources.spec import SOURCES, RecordingSpec, open_recording, parse_spec
 
 __all__ = ["SOURCES", "CameraModel", "Recording", "RecordingSpec", "open_recording", "parse_spec"]

@@ -5,14 +5,9 @@ A :class:`Recording` is one continuous drive. Conventions (DESIGN.md):
 - timestamps are ``int64`` nanoseconds, strictly increasing;
 - frames are RGB ``uint8`` arrays of shape ``(H, W, 3)``, read one at a time
   (streaming: no source loads a whole video into memory);
-- the camera model is pinhole + OpenCV radial/tangential distortion
-  ``(k1, k2, p1, p2, k3)``, in pixels of the source frames;
-- camera coordinates follow OpenCV (x right, y down, z forward); poses are
-  camera-to-world 3x4 matrices in metres;
-- the IMU stream is in the vehicle body frame (x forward, y left, z up): gyro in
-  rad/s, accelerometer as specific force in m/s^2 (about +9.81 on z at rest);
-- GPS is WGS84 latitude / longitude in degrees, altitude in metres, accuracy (1-sigma
-  horizontal) in metres;
+- the camera model (:mod:`pipelines.contracts.camera`) is in pixels of the source
+  frames; poses are camera-to-world 3x4 matrices in metres;
+- sensor streams are :mod:`pipelines.contracts.streams`;
 - labels a source ships are optional and flagged in :attr:`Recording.capabilities`.
 """
 
@@ -24,6 +19,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from pipelines.contracts.camera import CameraModel
+from pipelines.contracts.streams import GpsStream, ImuStream, SpeedStream
 
 # Capability flags a recording may announce.
 CAP_GPS = "gps"
@@ -37,146 +35,12 @@ CAP_POSES = "poses"  # source-provided camera-to-world poses
 CAP_STEREO = "stereo"  # a right camera is available
 CAP_GROUND_TRUTH = "ground_truth"  # full evaluation ground truth (synthetic world)
 
-# d3nav semantic class ids (DESIGN.md). Defined here once.
-CLASSES: tuple[str, ...] = (
-    "background",
-    "road",
-    "footpath",
-    "building",
-    "vegetation",
-    "pole",
-    "vehicle",
-    "two_wheeler",
-    "pedestrian",
-    "sky",
-)
-CLASS_ID: dict[str, int] = {name: i for i, name in enumerate(CLASSES)}
-
 # The bdd layout's colour palette (Cityscapes colours for its three classes).
 BDD_PALETTE: dict[tuple[int, int, int], str] = {
     (0, 0, 0): "background",
     (0, 0, 142): "vehicle",
     (220, 20, 60): "pedestrian",
 }
-
-
-@dataclass(frozen=True)
-class CameraModel:
-    """Pinhole intrinsics in pixels plus OpenCV distortion, for frames of ``width x height``."""
-
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    width: int
-    height: int
-    dist: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
-    # Stereo baseline times fx (ORB-SLAM's ``Camera.bf``), pixels * metres; None if unknown.
-    bf: float | None = None
-
-    @property
-    def K(self) -> np.ndarray:
-        """3x3 intrinsic matrix (float64)."""
-        return np.array(
-            [[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]], dtype=np.float64
-        )
-
-    @property
-    def has_distortion(self) -> bool:
-        return any(abs(d) > 0 for d in self.dist)
-
-    def scaled(self, sx: float, sy: float, width: int, height: int) -> CameraModel:
-        """Intrinsics after resizing the image by ``(sx, sy)`` to ``width x height``.
-
-        Pixel centres convention: u' = (u + 0.5) * sx - 0.5.
-        """
-        return CameraModel(
-            fx=self.fx * sx,
-            fy=self.fy * sy,
-            cx=(self.cx + 0.5) * sx - 0.5,
-            cy=(self.cy + 0.5) * sy - 0.5,
-            width=width,
-            height=height,
-            dist=self.dist,
-            bf=None if self.bf is None else self.bf * sx,
-        )
-
-    def cropped(self, x0: int, y0: int, width: int, height: int) -> CameraModel:
-        """Intrinsics after cropping a ``width x height`` window whose top-left is ``(x0, y0)``."""
-        return CameraModel(
-            fx=self.fx,
-            fy=self.fy,
-            cx=self.cx - x0,
-            cy=self.cy - y0,
-            width=width,
-            height=height,
-            dist=self.dist,
-            bf=self.bf,
-        )
-
-    def to_dict(self) -> dict:
-        return {
-            "fx": self.fx,
-            "fy": self.fy,
-            "cx": self.cx,
-            "cy": self.cy,
-            "width": self.width,
-            "height": self.height,
-            "dist": list(self.dist),
-            "bf": self.bf,
-        }
-
-    @classmethod
-    def from_dict(cls, d: dict) -> CameraModel:
-        return cls(
-            fx=float(d["fx"]),
-            fy=float(d["fy"]),
-            cx=float(d["cx"]),
-            cy=float(d["cy"]),
-            width=int(d["width"]),
-            height=int(d["height"]),
-            dist=tuple(float(x) for x in d.get("dist", (0, 0, 0, 0, 0))),
-            bf=None if d.get("bf") is None else float(d["bf"]),
-        )
-
-
-@dataclass(frozen=True)
-class GpsStream:
-    """GPS fixes. ``t_ns`` (N,) int64; ``lat``/``lon`` (N,) float64 degrees;
-    ``alt`` (N,) float64 metres (NaN if absent); ``accuracy`` (N,) float64 metres (NaN if absent)."""
-
-    t_ns: np.ndarray
-    lat: np.ndarray
-    lon: np.ndarray
-    alt: np.ndarray
-    accuracy: np.ndarray
-
-    def __len__(self) -> int:
-        return int(self.t_ns.shape[0])
-
-
-@dataclass(frozen=True)
-class ImuStream:
-    """IMU samples in the body frame. ``t_ns`` (N,) int64; ``gyro`` (N, 3) rad/s;
-    ``accel`` (N, 3) m/s^2 specific force."""
-
-    t_ns: np.ndarray
-    gyro: np.ndarray
-    accel: np.ndarray
-
-    def __len__(self) -> int:
-        return int(self.t_ns.shape[0])
-
-
-@dataclass(frozen=True)
-class SpeedStream:
-    """Wheel speed. ``t_ns`` (N,) int64; ``speed`` (N,) float64 m/s."""
-
-    t_ns: np.ndarray
-    speed: np.ndarray
-
-    def __len__(self) -> int:
-        return int(self.t_ns.shape[0])
 
 
 @dataclass
@@ -307,7 +171,7 @@ def check_timestamps(t_ns: np.ndarray, path: Path | str, report: ReadReport | No
     Returns the boolean mask of entries kept. Raises :class:`TimestampError` on empty
     input or on a timestamp that goes backwards.
     """
-    from pipelines.errors import TimestampError
+    from pipelines.contracts.errors import TimestampError
 
     t = np.asarray(t_ns, dtype=np.int64)
     if t.size == 0:

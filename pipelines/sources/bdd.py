@@ -14,7 +14,7 @@ A recording folder ``<root>/`` (its name is the default id) holds::
                          spaces, commas or semicolons; brackets ignored)
     calib.yaml           ORB-SLAM-style calibration (:mod:`pipelines.sources.calib`)
 
-Rules (each bad input raises a typed error from :mod:`pipelines.errors`):
+Rules (each bad input raises a typed error from :mod:`pipelines.contracts.errors`):
 
 - frames are ``rgb_img/*.png`` whose stem is an integer; other files there (e.g.
   ``thumbs.db``, ``frame_a.png``) are skipped with a warning and a note in the report;
@@ -50,7 +50,15 @@ from pathlib import Path
 
 import numpy as np
 
-from pipelines.errors import CalibrationError, CorruptFileError, FrameSizeError, MissingFileError
+from pipelines.contracts.camera import CameraModel
+from pipelines.contracts.classes import CLASS_ID
+from pipelines.contracts.errors import (
+    CalibrationError,
+    CorruptFileError,
+    FrameSizeError,
+    MissingFileError,
+)
+from pipelines.contracts.streams import GpsStream, ImuStream, SpeedStream
 from pipelines.sources.base import (
     BDD_PALETTE,
     CAP_DEPTH,
@@ -60,12 +68,7 @@ from pipelines.sources.base import (
     CAP_POSES,
     CAP_SEMANTIC,
     CAP_SPEED,
-    CLASS_ID,
-    CameraModel,
-    GpsStream,
-    ImuStream,
     Recording,
-    SpeedStream,
     check_timestamps,
 )
 
@@ -159,7 +162,7 @@ class BddRecording(Recording):
             if k.startswith("traj_"):
                 key = k[len("traj_"):]
                 if key not in TRAJ_COLUMNS:
-                    from pipelines.errors import SpecError
+                    from pipelines.contracts.errors import SpecError
 
                     raise SpecError(f"unknown trajectory column key '{k}'; known: "
                                     + ", ".join("traj_" + c for c in TRAJ_COLUMNS))

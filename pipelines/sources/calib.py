@@ -37,8 +37,8 @@ from typing import Any
 import numpy as np
 import yaml
 
-from pipelines.errors import CalibrationError, MissingFileError
-from pipelines.sources.base import CameraModel
+from pipelines.contracts.camera import CameraModel
+from pipelines.contracts.errors import CalibrationError, MissingFileError
 
 log = logging.getLogger(__name__)
 

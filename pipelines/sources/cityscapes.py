@@ -77,7 +77,9 @@ from pathlib import Path
 
 import numpy as np
 
-from pipelines.errors import (
+from pipelines.contracts.camera import CameraModel
+from pipelines.contracts.classes import CLASS_ID, CLASSES
+from pipelines.contracts.errors import (
     CalibrationError,
     ConfigError,
     CorruptFileError,
@@ -85,14 +87,7 @@ from pipelines.errors import (
     MissingFileError,
     SourceError,
 )
-from pipelines.sources.base import (
-    CAP_INSTANCE,
-    CAP_SEMANTIC,
-    CLASS_ID,
-    CLASSES,
-    CameraModel,
-    Recording,
-)
+from pipelines.sources.base import CAP_INSTANCE, CAP_SEMANTIC, Recording
 from pipelines.sources.kitti import png_size, read_image, to_rgb
 from pipelines.sources.spec import list_inside, resolve_inside
 

@@ -37,7 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipelines.errors import (
+from pipelines.contracts.camera import CameraModel
+from pipelines.contracts.errors import (
     CalibrationError,
     CorruptFileError,
     FrameSizeError,
@@ -45,13 +46,7 @@ from pipelines.errors import (
     SourceError,
     TimestampError,
 )
-from pipelines.sources.base import (
-    CAP_POSES,
-    CAP_STEREO,
-    CameraModel,
-    Recording,
-    check_timestamps,
-)
+from pipelines.sources.base import CAP_POSES, CAP_STEREO, Recording, check_timestamps
 from pipelines.sources.spec import list_inside, resolve_inside
 
 log = logging.getLogger(__name__)

@@ -50,8 +50,9 @@ from pathlib import Path
 
 import numpy as np
 
-from pipelines.errors import CorruptFileError, MissingFileError, SourceError
-from pipelines.sources.base import GpsStream, ImuStream, ReadReport, SpeedStream, check_timestamps
+from pipelines.contracts.errors import CorruptFileError, MissingFileError, SourceError
+from pipelines.contracts.streams import GpsStream, ImuStream, SpeedStream
+from pipelines.sources.base import ReadReport, check_timestamps
 
 log = logging.getLogger(__name__)
 
@@ -116,10 +117,10 @@ class SensorTable:
         )
 
     def require_overlap(self, frames_t_ns: np.ndarray, slack_s: float = 5.0) -> None:
-        """Raise :class:`~pipelines.errors.TimestampError` naming the CSV when none of its streams
+        """Raise :class:`~pipelines.contracts.errors.TimestampError` naming the CSV when none of its streams
         overlaps the frames' time span (``frames_t_ns`` (N,) int64, the same clock), widened by
         ``slack_s`` seconds: a CSV in another clock or unit, not a sensor that started late."""
-        from pipelines.errors import TimestampError
+        from pipelines.contracts.errors import TimestampError
 
         spans = [(int(s.t_ns[0]), int(s.t_ns[-1])) for s in (self.gps, self.imu, self.speed)
                  if s is not None and len(s)]

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import unquote
 
-from pipelines.errors import SourceError, SpecError
+from pipelines.contracts.errors import SourceError, SpecError
 
 log = logging.getLogger(__name__)
 

@@ -54,7 +54,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipelines.errors import (
+from pipelines.contracts.camera import CameraModel
+from pipelines.contracts.errors import (
     CalibrationError,
     CorruptFileError,
     FrameSizeError,
@@ -62,17 +63,8 @@ from pipelines.errors import (
     SourceError,
     TimestampError,
 )
-from pipelines.sources.base import (
-    CAP_GPS,
-    CAP_IMU,
-    CAP_SPEED,
-    CameraModel,
-    GpsStream,
-    ImuStream,
-    Recording,
-    SpeedStream,
-    check_timestamps,
-)
+from pipelines.contracts.streams import GpsStream, ImuStream, SpeedStream
+from pipelines.sources.base import CAP_GPS, CAP_IMU, CAP_SPEED, Recording, check_timestamps
 from pipelines.sources.calib import load_calibration
 from pipelines.sources.sensors_csv import SensorTable, read_sensor_csv
 

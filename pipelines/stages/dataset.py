@@ -27,7 +27,7 @@ the stage is constructed with ``Shards(labels=("depth", "segmentation", "importa
 those label outputs; output ``dataset/``, the published layout of DESIGN.md::
 
     README.md                          minimal card: YAML front matter with configs/data_files
-    data/<split>-NNNNN-of-NNNNN.parquet  frame rows (pipelines.schema.frame_schema)
+    data/<split>-NNNNN-of-NNNNN.parquet  frame rows (pipelines.contracts.schema.frame_schema)
     labels/<split>-NNNNN-of-NNNNN.parquet  optional ``labels`` config (labels_schema)
     meta/info.json   meta/stats.json   meta/recordings.parquet
     meta/trajectory_templates.parquet  meta/windows.parquet
@@ -48,7 +48,7 @@ tokens on every frame; only runs of at least ``window_frames`` frames are listed
 frames inside a run is valid, whatever its split into input and output frames, so a
 loader of F_in + F_out frames at a stride of s frames takes every start frame with
 ``start + (F_in + F_out - 1)·s < start_frame + n_frames`` (see
-:mod:`pipelines.dataset_reader`).
+:mod:`pipelines.dataset.reader`).
 
 Bad input: a recording without a single valid trajectory (odometry failed) is written
 (its image tokens serve frames-only training) with ``traj_*_valid = false`` and tokens
@@ -73,10 +73,9 @@ from pathlib import Path
 
 import numpy as np
 
-from pipelines.engine import Stage, StageResult
-from pipelines.errors import ConfigError, DatasetError, PipelineError
-from pipelines.fsutil import fsync_tree, replace_dir, sha256_file
-from pipelines.schema import (
+from pipelines.contracts.errors import ConfigError, DatasetError, PipelineError
+from pipelines.contracts.fsutil import fsync_tree, replace_dir, sha256_file
+from pipelines.contracts.schema import (
     SPLITS,
     TRAJ_HORIZON_S,
     Vocab,
@@ -84,6 +83,7 @@ from pipelines.schema import (
     labels_schema,
     shard_name,
 )
+from pipelines.engine import Stage, StageResult
 
 log = logging.getLogger(__name__)
 

@@ -69,8 +69,8 @@ from autolabel.depth.base import (
 from autolabel.depth.boosting import BoostConfig
 from autolabel.depth.multiview import PlaneSweepConfig
 from autolabel.depth.sgbm import SGBMConfig
+from pipelines.contracts.errors import D3navError, SourceError
 from pipelines.engine import RAW, Stage, StageResult
-from pipelines.errors import D3navError, SourceError
 
 log = logging.getLogger(__name__)
 

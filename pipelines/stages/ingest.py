@@ -27,8 +27,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from autolabel.frames import apply_crop, crop_plan
+from autolabel.resample import resample_indices
+from pipelines.contracts.errors import SourceError
 from pipelines.engine import RAW, Stage, StageResult
-from pipelines.errors import SourceError
 
 
 @dataclass(frozen=True)
@@ -51,29 +52,6 @@ class IngestConfig:
             raise ValueError(f"horizon_frac={self.horizon_frac}: a fraction of the height in (0, 1)")
         if self.max_frames is not None and self.max_frames < 1:
             raise ValueError(f"max_frames={self.max_frames}: at least 1 (or null for all frames)")
-
-
-def resample_indices(t_ns: np.ndarray, fps: float, tolerance: float = 0.5):
-    """Grid ``t0 + k/fps``; returns (grid times ns, source indices, gaps).
-
-    ``t_ns`` must be strictly increasing int64 ns. Each grid time takes its nearest
-    source frame when within ``tolerance / fps`` s; a source frame is used once.
-    """
-    t = np.asarray(t_ns, dtype=np.int64)
-    period = int(round(1e9 / fps))
-    n_grid = int((t[-1] - t[0]) // period) + 1
-    grid = t[0] + period * np.arange(n_grid, dtype=np.int64)
-    pos = np.searchsorted(t, grid)
-    lo = np.clip(pos - 1, 0, len(t) - 1)
-    hi = np.clip(pos, 0, len(t) - 1)
-    nearest = np.where(np.abs(t[hi] - grid) < np.abs(grid - t[lo]), hi, lo)
-    ok = np.abs(t[nearest] - grid) <= tolerance * period
-    # a source frame serves one grid time only (the first)
-    _, first = np.unique(nearest, return_index=True)
-    once = np.zeros_like(ok)
-    once[first] = True
-    ok &= once
-    return grid[ok], nearest[ok], int((~ok).sum())
 
 
 class Ingest(Stage):
@@ -109,7 +87,7 @@ class Ingest(Stage):
         for k, (_i, img) in enumerate(ctx.bar(rec.frames([int(i) for i in src_idx]),
                                              total=len(src_idx), desc="ingest")):
             if img.shape[:2] != (cam.height, cam.width):
-                from pipelines.errors import FrameSizeError
+                from pipelines.contracts.errors import FrameSizeError
 
                 raise FrameSizeError(None, f"frame {int(src_idx[k])} of '{ctx.recording_id}' is "
                                            f"{img.shape[1]}x{img.shape[0]}, expected {cam.width}x{cam.height}")

@@ -29,8 +29,8 @@ import numpy as np
 from autolabel.geometry import write_kitti_poses
 from autolabel.pose_graph import PoseGraphConfig, PoseGraphInputs, solve
 from autolabel.scale import road_height
+from pipelines.contracts.camera import CameraModel
 from pipelines.engine import Stage, StageResult
-from pipelines.sources.base import CameraModel
 
 log = logging.getLogger(__name__)
 
@@ -39,7 +39,7 @@ def load_streams(folder):
     """GPS / IMU / speed streams written by ``ingest`` (None where absent)."""
     import pyarrow.parquet as pq
 
-    from pipelines.sources.base import GpsStream, ImuStream, SpeedStream
+    from pipelines.contracts.streams import GpsStream, ImuStream, SpeedStream
 
     gps = imu = speed = None
     if (folder / "gps.parquet").exists():

@@ -42,8 +42,8 @@ from typing import Literal
 
 import numpy as np
 
+from pipelines.contracts.errors import D3navError, SourceError
 from pipelines.engine import RAW, Stage, StageResult
-from pipelines.errors import D3navError, SourceError
 
 log = logging.getLogger(__name__)
 
@@ -148,8 +148,9 @@ def source_instances(rec, index: int, sem: np.ndarray) -> tuple[list[tuple[int, 
     """
     import cv2
 
-    from autolabel.segmentation.train import majority_classes
-    from pipelines.sources.base import CAP_INSTANCE, CLASS_ID
+    from autolabel.segmentation.truth import majority_classes
+    from pipelines.contracts.classes import CLASS_ID
+    from pipelines.sources.base import CAP_INSTANCE
 
     things = {CLASS_ID[n] for n in THING_NAMES}
     out = []
@@ -241,7 +242,7 @@ class Segmentation(Stage):
 
     # --- labellers -------------------------------------------------------------------
     def _from_source(self, ctx, rec, src_idx, writer) -> str:
-        from pipelines.sources.base import CLASS_ID
+        from pipelines.contracts.classes import CLASS_ID
 
         keep = np.zeros(256, np.uint8)
         for n in THING_NAMES:
@@ -331,7 +332,7 @@ class _Writer:
 
         from autolabel.frames import apply_crop_nearest
         from autolabel.segmentation.maskrcnn import boxes_from_masks
-        from pipelines.sources.base import CLASSES
+        from pipelines.contracts.classes import CLASSES
 
         self.shape = sem.shape
         ok, buf = cv2.imencode(".png", sem)
@@ -360,7 +361,7 @@ class _Writer:
             self.overlays.append((frame, cls, sc, masks, sem, None))
 
     def pixel_fractions(self) -> dict[str, float]:
-        from pipelines.sources.base import CLASS_ID
+        from pipelines.contracts.classes import CLASS_ID
 
         total = max(1, self.small.size)
         return {n: float((np.asarray(self.small) == CLASS_ID[n]).sum() / total) for n in THING_NAMES}

@@ -55,9 +55,9 @@ from autolabel.importance import (
     with_ground,
 )
 from models.tokenizer_train import TrainConfig, VQVAEConfig  # torch-free configs
+from pipelines.contracts.classes import CLASS_ID
+from pipelines.contracts.errors import ConfigError, D3navError
 from pipelines.engine import RAW, Stage, StageResult
-from pipelines.errors import ConfigError, D3navError
-from pipelines.sources.base import CLASS_ID
 
 log = logging.getLogger(__name__)
 

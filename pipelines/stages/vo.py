@@ -26,8 +26,8 @@ import numpy as np
 
 from autolabel.geometry import write_kitti_poses
 from autolabel.vo import FLAG_NAMES, MonoVO, VOConfig, VOResult, vo_settings
+from pipelines.contracts.camera import CameraModel
 from pipelines.engine import Stage, StageResult
-from pipelines.sources.base import CameraModel
 from pipelines.stages.tracks import per_frame
 
 

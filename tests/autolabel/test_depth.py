@@ -37,7 +37,7 @@ from autolabel.depth.multiview import (
     select_neighbours,
 )
 from autolabel.depth.pointcloud import backproject, semantic_occupancy, write_ply
-from pipelines.errors import D3navError
+from pipelines.contracts.errors import D3navError
 
 MOVING = (6, 7, 8)  # synthetic ground-truth classes vehicle, two_wheeler, pedestrian
 WORLD = {"seed": 5, "frames": 24}  # 512x256 like the default build
@@ -606,7 +606,7 @@ def _kitti_stereo(root: Path, world: RenderedWorld, n: int) -> Path:
 
 def test_stage_sgbm_on_stereo_with_a_broken_right_frame(world, tmp_path):
     from pipelines.config import load_config
-    from pipelines.errors import CorruptFileError
+    from pipelines.contracts.errors import CorruptFileError
     from pipelines.runner import build
     from pipelines.sources.kitti import KittiRecording
 

@@ -16,7 +16,7 @@ from autolabel.pose_graph import (
     solve,
 )
 from autolabel.scale import body_from_camera
-from pipelines.sources.base import GpsStream, ImuStream, SpeedStream
+from pipelines.contracts.streams import GpsStream, ImuStream, SpeedStream
 from tests.autolabel.test_trajectory import circle_path
 
 LAT0, LON0 = 12.9716, 77.5946

@@ -40,21 +40,17 @@ from autolabel.segmentation.pointrend import (
     subdivide,
     training_points,
 )
-from autolabel.segmentation.train import (
-    RunConfig,
-    TrainConfig,
-    ground_truth_instances,
-    read_truth,
-    train_segmenter,
-)
-from pipelines.errors import (
+from autolabel.segmentation.train import RunConfig, TrainConfig, train_segmenter
+from autolabel.segmentation.truth import ground_truth_instances, read_truth
+from pipelines.contracts.classes import CLASS_ID
+from pipelines.contracts.errors import (
     ConfigError,
     CorruptFileError,
     D3navError,
     MissingFileError,
     StageFailed,
 )
-from pipelines.sources.base import CLASS_ID
+from pipelines.sources.spec import open_recording
 
 VEH, TWO, PED = CLASS_ID["vehicle"], CLASS_ID["two_wheeler"], CLASS_ID["pedestrian"]
 TINY = "synthetic:seed=5,frames=6,width=256,height=128,fps=2"
@@ -85,7 +81,7 @@ def tiny_rec(cache):
 def tiny_train(out: Path, cache: Path, steps: int = 3) -> dict:
     cfg = TrainConfig(train=(TINY,), heldout=(), arch=TINY_ARCH, min_size=128, max_size=256, steps=steps,
                       warmup_steps=1)
-    return train_segmenter(cfg, RunConfig(out=str(out), cache_dir=str(cache), threads=1, progress=False))
+    return train_segmenter(open_recording, cfg, RunConfig(out=str(out), cache_dir=str(cache), threads=1, progress=False))
 
 
 @pytest.fixture(scope="module")
@@ -348,11 +344,11 @@ def test_training_resume_equals_uninterrupted(tmp_path, cache, monkeypatch):
     # a held-out recording that is also trained on would report training-data metrics
     same = TrainConfig(train=(TINY,), heldout=(TINY.replace("frames=6", "frames=3"),), arch=TINY_ARCH, steps=1)
     with pytest.raises(ConfigError, match="heldout.*'synth-s0005'.*is also a training recording"):
-        train_segmenter(same, RunConfig(out=str(tmp_path / "same.pt"), **run))
+        train_segmenter(open_recording, same, RunConfig(out=str(tmp_path / "same.pt"), **run))
     assert not (tmp_path / "same.pt").exists()
     cfg = TrainConfig(train=(TINY,), heldout=(TINY_HELDOUT,), arch=TINY_ARCH, min_size=128, max_size=256, steps=4,
                       warmup_steps=1)
-    full = train_segmenter(cfg, RunConfig(out=str(tmp_path / "a.pt"), **run))
+    full = train_segmenter(open_recording, cfg, RunConfig(out=str(tmp_path / "a.pt"), **run))
     assert [h["step"] for h in full["history"]] == [2, 4]
     assert set(full["final"]["pixel_iou"]) == {"vehicle", "two_wheeler", "pedestrian"}
     assert full["train_frames"] == 6 and full["train_instances"] > 0
@@ -369,10 +365,10 @@ def test_training_resume_equals_uninterrupted(tmp_path, cache, monkeypatch):
 
     monkeypatch.setattr(T.Segmenter, "forward_train", boom)
     with pytest.raises(KeyboardInterrupt):
-        train_segmenter(cfg, RunConfig(out=str(tmp_path / "b.pt"), **run))
+        train_segmenter(open_recording, cfg, RunConfig(out=str(tmp_path / "b.pt"), **run))
     assert (tmp_path / "b.pt.partial").is_file() and not (tmp_path / "b.pt").exists()
     monkeypatch.setattr(T.Segmenter, "forward_train", real)
-    resumed = train_segmenter(cfg, RunConfig(out=str(tmp_path / "b.pt"), **run))
+    resumed = train_segmenter(open_recording, cfg, RunConfig(out=str(tmp_path / "b.pt"), **run))
     assert not (tmp_path / "b.pt.partial").exists()
     a, _ = load_segmenter(tmp_path / "a.pt")
     b, _ = load_segmenter(tmp_path / "b.pt")
@@ -380,24 +376,24 @@ def test_training_resume_equals_uninterrupted(tmp_path, cache, monkeypatch):
         assert torch.equal(va, vb), k
     assert resumed["history"] == full["history"]
     # a finished run is not trained again; a different config refuses the partial of another
-    again = train_segmenter(cfg, RunConfig(out=str(tmp_path / "b.pt"), **run))
+    again = train_segmenter(open_recording, cfg, RunConfig(out=str(tmp_path / "b.pt"), **run))
     assert again["sha256"] == resumed["sha256"]
     (tmp_path / "c.pt.partial").write_bytes((tmp_path / "a.pt").read_bytes())
     (tmp_path / "c.pt.partial.sha256").write_text(sha(tmp_path / "a.pt") + "\n")
     with pytest.raises(CheckpointError, match="different training config"):
-        train_segmenter(cfg, RunConfig(out=str(tmp_path / "c.pt"), **run))
+        train_segmenter(open_recording, cfg, RunConfig(out=str(tmp_path / "c.pt"), **run))
 
 
 def test_train_cli_main(tmp_path, cache, capsys):
     from autolabel.segmentation.train import main
 
-    rc = main(["--out", str(tmp_path / "cli.pt"), "--train", TINY, "--no-heldout", "--steps", "1",
+    rc = main(open_recording=open_recording, argv=["--out", str(tmp_path / "cli.pt"), "--train", TINY, "--no-heldout", "--steps", "1",
                "--min-size", "128", "--max-size", "256", "--cache-dir", str(cache), "--threads", "1",
                "--no-progress", "--fpn-channels", "32"])
     assert rc == 0 and (tmp_path / "cli.pt.sha256").is_file()
     capsys.readouterr()
     assert main(["--out", str(tmp_path / "x.pt"), "--train", "kitti:/nonexistent", "--no-heldout",
-                 "--steps", "1", "--no-progress"]) == 1
+                 "--steps", "1", "--no-progress"], open_recording) == 1
     err = capsys.readouterr().err
     assert err.startswith("error: ") and "/nonexistent" in err and "Traceback" not in err
 
@@ -425,7 +421,8 @@ def test_synthetic_ground_truth_and_corrupt_label_png(tiny_rec, tmp_path):
 
 
 def test_cityscapes_sample_reader_and_metrics(cityscapes_sample, tmp_path, tiny_ckpt, cache):
-    from autolabel.segmentation.metrics import eval_segmentation, instances_from_ids
+    from autolabel.segmentation.evaluate import eval_segmentation
+    from autolabel.segmentation.metrics import instances_from_ids
     from pipelines.sources.cityscapes import CityscapesRecording
 
     rec = CityscapesRecording(cityscapes_sample, split="val")
@@ -445,14 +442,14 @@ def test_cityscapes_sample_reader_and_metrics(cityscapes_sample, tmp_path, tiny_
     e.update_instances(gm, gc, np.zeros((0, *t.ids.shape), bool), np.zeros(0))
     assert e.summary()["instance_mask_iou_mean"] == 0.0
     # the evaluation entry point runs end to end on the Cityscapes layout
-    res = eval_segmentation([f"cityscapes:{cityscapes_sample}?split=val"], str(tiny_ckpt), out=str(tmp_path / "ev"),
-                            min_size=128, max_size=256, cache_dir=str(cache))
+    res = eval_segmentation([open_recording(f"cityscapes:{cityscapes_sample}?split=val", cache_dir=cache)],
+                            str(tiny_ckpt), out=str(tmp_path / "ev"), min_size=128, max_size=256)
     assert res["all"]["frames"] == 1 and (tmp_path / "ev" / "metrics.json").is_file()
     assert (tmp_path / "ev" / "overlay.png").stat().st_size > 1000
     # ... and so does training on it (instances + instance_classes of the reader)
     cs_cfg = TrainConfig(train=(f"cityscapes:{cityscapes_sample}?split=val",), heldout=(), arch=TINY_ARCH,
                          min_size=128, max_size=256, steps=1, warmup_steps=1)
-    rep = train_segmenter(cs_cfg, RunConfig(out=str(tmp_path / "cs.pt"), cache_dir=str(cache), threads=1,
+    rep = train_segmenter(open_recording, cs_cfg, RunConfig(out=str(tmp_path / "cs.pt"), cache_dir=str(cache), threads=1,
                                             progress=False))
     assert rep["train_frames"] == 1 and rep["train_instances"] == 7
     # a corrupt label PNG in that layout is a clear error

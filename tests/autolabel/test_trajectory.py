@@ -58,7 +58,7 @@ def test_kinematics_and_gyro_integration():
     body, t = circle_path(v=8.0, yaw_rate=0.15)
     speed, yr = kinematics(body, t)
     assert np.allclose(speed[1:-1], 8.0, rtol=1e-3) and np.allclose(yr[1:-1], 0.15, rtol=1e-6)
-    from pipelines.sources.base import ImuStream
+    from pipelines.contracts.streams import ImuStream
 
     ti = np.arange(0, 2_000_000_000, 10_000_000, dtype=np.int64)
     imu = ImuStream(ti, np.tile([0.0, 0.0, 0.15], (len(ti), 1)), np.tile([0, 0, 9.81], (len(ti), 1)))

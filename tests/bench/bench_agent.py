@@ -77,8 +77,11 @@ def bench_agent(quick: bool) -> list[Figure]:
         spec = "synthetic:seed=9,frames=200"
         ckpt = REPO / GPT_CKPT
         data = REPO / DATASET
+        from pipelines.manifest import dataset_tokenizer
+
+        tok_ckpt = dataset_tokenizer(data)
         if ckpt.is_file():
-            g, tok, q, fps, horizon = load_models(ckpt, data)
+            g, tok, q, fps, horizon = load_models(ckpt, data, tok_ckpt)
             which = f"trained GPT {GPT_CKPT} ({g.num_params() / 1e6:.2f} M parameters)"
         else:
             from models.gpt_data import read_info
@@ -91,7 +94,7 @@ def bench_agent(quick: bool) -> list[Figure]:
                                          tokens_per_frame=info.tokens_per_frame)
                 torch.manual_seed(0)
                 save_checkpoint(Path(d) / "xs.pt", {"model_config": gc.to_dict(), "model": GPT(gc).state_dict()})
-                g, tok, q, fps, horizon = load_models(Path(d) / "xs.pt", data)
+                g, tok, q, fps, horizon = load_models(Path(d) / "xs.pt", data, tok_ckpt)
             which = f"randomly initialised XS GPT ({g.num_params() / 1e6:.2f} M parameters; no {GPT_CKPT})"
         cfg = AgentConfig()
         rows = pq.read_table(sorted((data / "data").glob("test-*.parquet"))[0],

@@ -11,7 +11,7 @@ world caps speeds at 15 m/s). Baseline, same run: a codebook of K random train p
 Reader: a dataset built through the engine (the ``shards`` stage on the test stand-in
 drives of ``tests/pipelines/test_dataset.py`` with T = 128, V_img = 1024, K = 256), every
 train window of 6 + 6 frames one frame apart (1563 tokens) delivered in batches of 32 by
-:class:`pipelines.dataset_reader.DatasetReader` as one trains with it, against a flat
+:class:`pipelines.dataset.reader.DatasetReader` as one trains with it, against a flat
 uint16 memmap of the same tokens (nanoGPT style: the per-frame blocks ``BOS_FRAME, past
 token, T image tokens`` as one (N, T + 2) uint16 file, the future tokens in memory),
 windows gathered from it into the same int64 sequences by the same code
@@ -203,7 +203,7 @@ def _xs_windows_per_s(batch: np.ndarray, steps: int) -> tuple[float, str]:
 
 
 def _reader_figures(quick: bool) -> list[Figure]:
-    from pipelines.dataset_reader import DatasetReader
+    from pipelines.dataset.reader import DatasetReader
 
     reps, bs = (3, 32) if quick else (10, 32)
     figs: list[Figure] = []
@@ -376,7 +376,7 @@ def _stages():
                               "dataset.reader_ratio_vs_memmap", "dataset.reader_cached_ratio_vs_memmap",
                               "dataset.reader_vs_xs_model_ratio"],
           sources=["models/trajectory_quantizer.py", "autolabel/trajectory.py", "pipelines/sources/synthetic",
-                   "pipelines/dataset_reader.py", "pipelines/stages/dataset.py", "models/gpt.py",
+                   "pipelines/dataset/reader.py", "pipelines/stages/dataset.py", "models/gpt.py",
                    "tests/pipelines/test_dataset.py"])
 def bench_dataset(quick: bool) -> list[Figure]:
     return _template_figures(quick) + _reader_figures(quick)

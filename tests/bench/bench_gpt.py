@@ -59,7 +59,7 @@ import torch
 from models.gpt import GPT, normalise_weights, sample_frames, weighted_loss
 from models.gpt_data import frames_sequence
 from models.gpt_train import CommaVQRecipe, load_model, run_commavq
-from pipelines.schema import Vocab
+from pipelines.contracts.schema import Vocab
 from tests.bench.harness import Figure, register
 from tests.conftest import SHARED_DATA
 
@@ -248,7 +248,9 @@ def bench_gpt_synth(quick: bool) -> list[Figure]:
                 (run_dir / CODE_TAG).write_text(code_fingerprint("gpt_synth") + "\n")
             source = (f"trained in this run ({why}): {summary['pretrain']['step']} + {summary['finetune']['step']} "
                       f"steps, {train_s:.0f} s")
-        res = evaluate_dataset(ckpt, data, None, "test", recipe.n_in, recipe.n_out, recipe.stride_s,
+        from pipelines.manifest import dataset_tokenizer
+
+        res = evaluate_dataset(ckpt, data, dataset_tokenizer(data), "test", recipe.n_in, recipe.n_out, recipe.stride_s,
                                max_windows=12 if quick else None, speed_repeats=1 if quick else 3, threads=2)
     tr, sub, nf, sp = res["traj"], res["subsets"], res["next_frame"], res["speed"]
     mc = res["model_config"]

@@ -51,8 +51,10 @@ def _quick_checkpoint(repo):
                       point_head=PointHeadConfig(hidden=32, layers=2, train_points=49))
     cfg = TrainConfig(train=("synthetic:seed=5,frames=6,width=256,height=128,fps=2",), heldout=(), arch=arch,
                       min_size=128, max_size=256, steps=4, warmup_steps=1)
-    train_segmenter(cfg, RunConfig(out=str(out), cache_dir=str(repo / "work" / "sources"), threads=1,
-                                   progress=False))  # a finished run is returned, not retrained
+    from pipelines.sources.spec import open_recording
+
+    train_segmenter(open_recording, cfg, RunConfig(out=str(out), cache_dir=str(repo / "work" / "sources"),
+                                                   threads=1, progress=False))  # a finished run is returned, not retrained
     return out
 
 
@@ -70,13 +72,9 @@ def bench_segmentation(quick: bool) -> list[Figure]:
         evaluate_truths,
         instances_from_ids,
     )
-    from autolabel.segmentation.train import (
-        DEFAULT_HELDOUT,
-        DEFAULT_OUT,
-        label_lookup,
-        open_specs,
-        read_truth,
-    )
+    from autolabel.segmentation.train import DEFAULT_HELDOUT, DEFAULT_OUT, label_lookup
+    from autolabel.segmentation.truth import read_truth
+    from pipelines.sources.spec import open_recording
 
     repo = _repo()
     ckpt = _quick_checkpoint(repo) if quick else repo / DEFAULT_OUT
@@ -87,7 +85,7 @@ def bench_segmentation(quick: bool) -> list[Figure]:
     model, info = load_segmenter(ckpt)
     n_frames = 6 if quick else None
     truths = []
-    for rec in open_specs(DEFAULT_HELDOUT, repo / "work" / "sources"):
+    for rec in (open_recording(s, cache_dir=repo / "work" / "sources") for s in DEFAULT_HELDOUT):
         n = len(rec) if n_frames is None else min(n_frames, len(rec))
         truths += read_truth(rec, range(n))
 

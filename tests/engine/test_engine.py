@@ -14,8 +14,8 @@ from pathlib import Path
 import pytest
 
 from pipelines.config import load_config
+from pipelines.contracts.errors import ConfigError, PipelineError, StageFailed
 from pipelines.engine import RAW, Pipeline, Stage
-from pipelines.errors import ConfigError, PipelineError, StageFailed
 from pipelines.runner import build, plan
 from tests.conftest import REPO
 from tests.engine.toy import Apply, Double, Fit, Gen, toy_config, toy_pipeline
@@ -233,7 +233,7 @@ def test_empty_split_is_an_error(tmp_path):
 
 
 def test_bad_workers_and_executor_are_errors(tmp_path):
-    from pipelines.errors import PipelineError
+    from pipelines.contracts.errors import PipelineError
 
     cfg = toy_config(tmp_path / "w")
     with pytest.raises(PipelineError, match="--executor 'bogus': expected 'local' or 'ray'"):

@@ -138,7 +138,7 @@ def test_bad_input_is_refused(recording, models, tmp_path):
 
 
 def _tiny_dataset_meta(root: Path) -> Path:
-    from pipelines.schema import Vocab
+    from pipelines.contracts.schema import Vocab
 
     v = Vocab(image_vocab=64, traj_vocab=15)
     (root / "ds" / "meta").mkdir(parents=True)

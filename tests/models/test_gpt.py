@@ -62,7 +62,7 @@ from models.gpt_train import (
     train_gpt,
     traj_prf,
 )
-from pipelines.schema import Vocab, build_sequence, frame_schema, parse_sequence
+from pipelines.contracts.schema import Vocab, build_sequence, frame_schema, parse_sequence
 
 REPO = Path(__file__).resolve().parents[2]
 V_IMG, K, T, GRID = 16, 4, 8, (2, 4)  # a small vocabulary and a 2 x 4 token grid
@@ -93,7 +93,7 @@ def tcfg(**kw) -> TrainConfig:
 def write_dataset(root: Path, recordings: dict[str, tuple[str, int]], k: int = K, seed: int = 0,
                   windows: list[tuple] | None = None, drop_column: str | None = None,
                   row_group: int = 5, edit=None) -> dict[str, dict[str, np.ndarray]]:
-    """DIR/meta/info.json + DIR/data/<split>-*.parquet (pipelines.schema.frame_schema rows);
+    """DIR/meta/info.json + DIR/data/<split>-*.parquet (pipelines.contracts.schema.frame_schema rows);
     ``recordings``: id -> (split, frames); ``edit(rid, columns)`` may change a recording's
     columns (in place) before they are written. Returns the columns written per recording."""
     import pyarrow as pa
@@ -562,7 +562,7 @@ def test_corrupt_shards_and_checkpoints_are_named(tmp_path):
     shard.write_bytes(shard.read_bytes()[:200])  # truncated: the footer is gone
     with pytest.raises(DatasetError, match=r"train-00000-of-00001.parquet: not a readable Parquet file.*d3nav validate"):
         ShardWindows(tmp_path / "ds", "train", 3, 3, stride_s=0.1)
-    from pipelines.errors import DatasetError as PipelinesDatasetError
+    from pipelines.contracts.errors import DatasetError as PipelinesDatasetError
 
     with pytest.raises(PipelinesDatasetError, match="train-00000-of-00001.parquet: not a readable Parquet file"):
         report_mod.report(tmp_path / "ds", tmp_path / "r.html")

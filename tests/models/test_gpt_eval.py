@@ -5,7 +5,6 @@ most-frequent template, and the errors on bad input (also through ``d3nav eval-g
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 from pathlib import Path
@@ -35,7 +34,7 @@ from models.gpt_train import (
     traj_prf,
 )
 from models.trajectory_quantizer import TrajectoryQuantizer
-from pipelines.schema import Vocab
+from pipelines.contracts.schema import Vocab
 
 N_WP, DT = 8, 0.5  # waypoints, seconds between them (H = 4 s)
 
@@ -72,7 +71,7 @@ def write_dataset(root: Path, recordings: dict[str, tuple[str, list[int]]], v_im
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from pipelines.schema import frame_schema
+    from pipelines.contracts.schema import frame_schema
 
     rng = np.random.default_rng(seed)
     k = len(TEMPLATES)
@@ -356,27 +355,3 @@ def test_past_token_table_by_hand():
     fut = np.array([3, 3, 1, 2, 2, 2])
     # 0 -> 3 (twice vs once), 1 -> 2, 2 -> 2, 3 never seen -> overall most frequent (2)
     assert past_token_table(past, fut, 4).tolist() == [3, 2, 2, 2]
-
-
-def test_default_tokenizer_is_found_by_its_hash(tmp_path):
-    from models.gpt_eval import default_tokenizer
-
-    ds = tmp_path / "elsewhere" / "dataset"
-    (ds / "meta").mkdir(parents=True)
-    assert default_tokenizer(ds) is None  # no build beside it
-    wd = tmp_path / "work"
-    ours, other = (wd / "cache" / "tokenizer" / k / "tokenizer" / "checkpoint.pt" for k in ("k1", "k2"))
-    for p, data in ((ours, b"ours"), (other, b"other")):
-        p.parent.mkdir(parents=True)
-        p.write_bytes(data)
-    sha = hashlib.sha256(b"ours").hexdigest()
-    # the manifest describes a later build of the same workdir, with another tokenizer
-    (wd / "manifest.json").write_text(json.dumps({"stages": [{"name": "tokenizer", "runs": [
-        {"key": "k2", "status": "ran"}]}]}))
-    (ds / "meta" / "build.json").write_text(json.dumps({"config": {"build": {"workdir": str(wd)}}}))
-    (ds / "meta" / "info.json").write_text(json.dumps({"tokenizer": {"sha256": sha}}))
-    assert default_tokenizer(ds) == ours
-    (ds / "meta" / "info.json").write_text(json.dumps({"tokenizer": {"sha256": "0" * 64}}))
-    assert default_tokenizer(ds) is None
-    (ds / "meta" / "info.json").write_text(json.dumps({}))  # no hash named: the manifest's
-    assert default_tokenizer(ds) == other

@@ -27,8 +27,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from pipelines.contracts.errors import DatasetError
 from pipelines.engine import RAW, Pipeline, Stage, StageResult
-from pipelines.errors import DatasetError
 from tests.pipelines.test_dataset import (
     K_TEST,
     V_TEST,
@@ -270,7 +270,7 @@ def test_card_parses_offline_and_every_split_loads(fast, tmp_path, monkeypatch):
 def test_card_sections_have_content_and_record_the_whole_build(fast):
     from autolabel.importance import FORMULA
     from pipelines.card import REQUIRED_SECTIONS, check_card, load_build, sections
-    from pipelines.schema import Vocab
+    from pipelines.contracts.schema import Vocab
 
     ds = fast["ds"]
     text = (ds / "README.md").read_text()
@@ -805,8 +805,8 @@ def test_projection_lands_on_the_ground_truth_road(gt):
 
     from autolabel.scale import body_from_camera
     from pipelines.card import load_build
+    from pipelines.contracts.classes import CLASS_ID
     from pipelines.report import BuildOutputs, intrinsics, project_path
-    from pipelines.sources.base import CLASS_ID
 
     ds = gt["ds"]
     rec = pq.read_table(ds / "meta/recordings.parquet").to_pylist()[0]

@@ -35,9 +35,9 @@ from models.trajectory_quantizer import (
     path_length,
     quantization_report,
 )
+from pipelines.contracts.errors import DatasetError, StageFailed
+from pipelines.contracts.schema import Vocab, build_sequence, frame_schema, labels_schema
 from pipelines.engine import RAW, Pipeline, Stage, StageResult
-from pipelines.errors import DatasetError, StageFailed
-from pipelines.schema import Vocab, build_sequence, frame_schema, labels_schema
 from pipelines.stages.dataset import (
     Shards,
     TrajectoryQuantizerStage,
@@ -377,7 +377,7 @@ def test_build_writes_the_published_layout(built):
 
     import pyarrow.parquet as pq
 
-    # one row group per recording, schema of pipelines.schema
+    # one row group per recording, schema of pipelines.contracts.schema
     pf = pq.ParquetFile(ds / "data/train-00000-of-00001.parquet")
     assert pf.num_row_groups == 4 and pf.schema_arrow.equals(frame_schema(T_TEST, 8), check_metadata=False)
     rows = pq.read_table(ds / "data/train-00000-of-00001.parquet")
@@ -444,7 +444,7 @@ def test_two_builds_give_byte_identical_datasets(built, tmp_path):
 def test_reader_windows_equal_build_sequence(built):
     import pyarrow.parquet as pq
 
-    from pipelines.dataset_reader import DatasetReader
+    from pipelines.dataset.reader import DatasetReader
 
     _, ds = built
     rows = pq.read_table(ds / "data/train-00000-of-00001.parquet").to_pylist()
@@ -779,7 +779,7 @@ def test_real_stages_end_to_end(tmp_path):
 def test_build_into_another_builds_dataset_is_refused_before_anything_runs(tmp_path):
     """A changed config building into the same build.output fails at once (not after the whole
     build) and leaves the existing dataset as it was; --overwrite replaces it."""
-    from pipelines.errors import PipelineError
+    from pipelines.contracts.errors import PipelineError
     from pipelines.runner import build
 
     p = dataset_pipeline(False)
@@ -818,7 +818,7 @@ def test_build_into_another_builds_dataset_is_refused_before_anything_runs(tmp_p
 def test_out_of_range_settings_are_refused_when_the_config_loads(tmp_path, override, message):
     from pipelines.cli import default_config_path
     from pipelines.config import load_config
-    from pipelines.errors import ConfigError
+    from pipelines.contracts.errors import ConfigError
     from pipelines.stages import default_pipeline
 
     with pytest.raises(ConfigError, match=message):

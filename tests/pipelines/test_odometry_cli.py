@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from autolabel.geometry import evaluate, read_kitti_poses, to44, write_kitti_poses
-from pipelines.errors import CorruptFileError, D3navError, MissingFileError, PoseError
+from pipelines.contracts.errors import CorruptFileError, D3navError, MissingFileError, PoseError
 
 SPEC = "synthetic:seed=3,frames=40,width=256,height=128"
 

@@ -6,7 +6,7 @@ the reader has to handle are all present at once: a recording split over two row
 groups, two recordings sharing one row group (no single-recording statistics), rows
 written out of frame order, two shard files, a split that must be skipped, and a
 vocabulary too large for uint16 frame blocks. The reference walks the runs of
-``meta/windows.parquet`` window by window with :func:`pipelines.schema.build_sequence`.
+``meta/windows.parquet`` window by window with :func:`pipelines.contracts.schema.build_sequence`.
 """
 
 from __future__ import annotations
@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipelines.errors import DatasetError
-from pipelines.schema import Vocab, build_sequence, sequence_len
+from pipelines.contracts.errors import DatasetError
+from pipelines.contracts.schema import Vocab, build_sequence, sequence_len
 
 FPS = 10.0
 T = 8
@@ -140,7 +140,7 @@ WINDOWS = [(6, 6, 0.1, 1, None), (2, 3, 0.2, 2, 64), (1, 0, 0.1, 1, None), (3, 1
 
 @pytest.mark.parametrize("n_in,n_out,stride_s,hop,block_size", WINDOWS)
 def test_reader_yields_exactly_the_reference_windows(dataset, n_in, n_out, stride_s, hop, block_size):
-    from pipelines.dataset_reader import DatasetReader
+    from pipelines.dataset.reader import DatasetReader
 
     root, v_img = dataset
     step = round(stride_s * FPS)
@@ -175,7 +175,7 @@ def test_reader_yields_exactly_the_reference_windows(dataset, n_in, n_out, strid
 
 
 def test_validation_split_and_pieces_in_memory(dataset):
-    from pipelines.dataset_reader import DatasetReader
+    from pipelines.dataset.reader import DatasetReader
 
     root, _ = dataset
     rd = DatasetReader(root, "validation", n_in=2, n_out=2, batch_tokens=4 * T)
@@ -210,7 +210,7 @@ def test_abandoned_iteration_and_errors_in_the_decoding_thread(dataset, tmp_path
 
     import pyarrow.parquet as pq
 
-    from pipelines.dataset_reader import DatasetReader
+    from pipelines.dataset.reader import DatasetReader
 
     root, _ = dataset
     rd = DatasetReader(root, "train", prefetch=2, batch_tokens=2 * T)
@@ -271,7 +271,7 @@ def test_cached_reader_gives_the_uncached_windows_cold_and_warm(dataset, tmp_pat
                                                                 stride_s, hop, block_size):
     import threading
 
-    from pipelines.dataset_reader import DatasetReader
+    from pipelines.dataset.reader import DatasetReader
 
     root, v_img = dataset
     kw = dict(n_in=n_in, n_out=n_out, stride_s=stride_s, hop=hop, block_size=block_size)
@@ -332,7 +332,7 @@ def _rewrite_image_tokens(f: Path, fn) -> None:
 def test_stale_cache_after_the_shard_is_rewritten_is_rebuilt(tmp_path, caplog):
     import logging
 
-    from pipelines.dataset_reader import DatasetReader
+    from pipelines.dataset.reader import DatasetReader
 
     root = write_dataset(tmp_path / "ds", 64)
     cache = tmp_path / "cache"
@@ -343,7 +343,7 @@ def test_stale_cache_after_the_shard_is_rewritten_is_rebuilt(tmp_path, caplog):
     assert not np.array_equal(np.stack([w[3] for w in want]), before[0])
     for reader in (rd, DatasetReader(root, "train", n_in=2, n_out=2, cache_dir=cache)):
         caplog.clear()
-        with caplog.at_level(logging.WARNING, logger="pipelines.dataset_reader"):
+        with caplog.at_level(logging.WARNING, logger="pipelines.dataset.reader"):
             got = _windows(reader)
         assert np.array_equal(got[0], np.stack([w[3] for w in want]))
         if reader is rd:  # the first reader to see the rewritten shard rebuilds its cache
@@ -357,7 +357,7 @@ def test_stale_cache_after_the_shard_is_rewritten_is_rebuilt(tmp_path, caplog):
 def test_damaged_cache_is_detected_and_rebuilt_with_a_warning(tmp_path, caplog, damage):
     import logging
 
-    from pipelines.dataset_reader import DatasetReader
+    from pipelines.dataset.reader import DatasetReader
 
     root = write_dataset(tmp_path / "ds", 64)
     cache = tmp_path / "cache"
@@ -380,7 +380,7 @@ def test_damaged_cache_is_detected_and_rebuilt_with_a_warning(tmp_path, caplog, 
     # a new reader, and the reader that wrote the cache (which sees its files changed), both rebuild it
     for reader in (DatasetReader(root, "train", n_in=3, n_out=1, cache_dir=cache), rd):
         caplog.clear()
-        with caplog.at_level(logging.WARNING, logger="pipelines.dataset_reader"):
+        with caplog.at_level(logging.WARNING, logger="pipelines.dataset.reader"):
             _assert_same(_windows(reader), want)
         if reader is not rd:
             assert expect in caplog.text and "train-00001-of-00002" in caplog.text, caplog.text
@@ -398,14 +398,14 @@ def test_damaged_cache_is_detected_and_rebuilt_with_a_warning(tmp_path, caplog, 
 def test_unwritable_cache_dir_falls_back_to_decoding_with_one_warning(tmp_path, caplog, prefetch):
     import logging
 
-    from pipelines.dataset_reader import DatasetReader
+    from pipelines.dataset.reader import DatasetReader
 
     root = write_dataset(tmp_path / "ds", 64)
     want = _windows(DatasetReader(root, "train", n_in=2, n_out=3))
     blocker = tmp_path / "a-file"
     blocker.write_text("not a folder")  # (tests run as root here, so permissions would not stop a write)
     rd = DatasetReader(root, "train", n_in=2, n_out=3, prefetch=prefetch, cache_dir=blocker / "cache")
-    with caplog.at_level(logging.WARNING, logger="pipelines.dataset_reader"):
+    with caplog.at_level(logging.WARNING, logger="pipelines.dataset.reader"):
         _assert_same(_windows(rd), want)
         _assert_same(_windows(rd), want)
     warnings = [r for r in caplog.records if r.levelno == logging.WARNING]
@@ -414,7 +414,7 @@ def test_unwritable_cache_dir_falls_back_to_decoding_with_one_warning(tmp_path, 
 
 
 def test_abandoned_cold_pass_leaves_no_partial_cache(tmp_path):
-    from pipelines.dataset_reader import DatasetReader
+    from pipelines.dataset.reader import DatasetReader
 
     root = write_dataset(tmp_path / "ds", 64)
     want = _windows(DatasetReader(root, "train", n_in=2, n_out=2))

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from autolabel.frames import apply_crop, crop_plan
-from pipelines.schema import (
+from pipelines.contracts.camera import CameraModel
+from pipelines.contracts.schema import (
     Vocab,
     build_sequence,
     frame_schema,
@@ -15,7 +16,6 @@ from pipelines.schema import (
     parse_sequence,
     sequence_len,
 )
-from pipelines.sources.base import CameraModel
 
 
 def test_vocab_ids_follow_sizes():

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from pipelines.config import load_config
+from pipelines.contracts.errors import StageFailed
 from pipelines.engine import Pipeline
-from pipelines.errors import StageFailed
 from pipelines.runner import build
 from pipelines.stages.ingest import Ingest
 from pipelines.stages.tokenizer import ImageTokens, Importance, Tokenizer
@@ -44,7 +44,7 @@ def sha(p: Path) -> str:
 
 def test_importance_map_formula_on_hand_made_labels():
     from autolabel.importance import ImportanceParams, formula, importance_map
-    from pipelines.sources.base import CLASS_ID
+    from pipelines.contracts.classes import CLASS_ID
 
     sem = np.full((9, 9), CLASS_ID["road"], np.uint8)
     sem[0, :] = CLASS_ID["sky"]
@@ -90,7 +90,7 @@ def test_importance_outputs_follow_the_ground_truth(built):
     work, report = built
     from autolabel.frames import CropPlan, apply_crop_nearest
     from autolabel.importance import ground_mask
-    from pipelines.sources.base import CLASS_ID
+    from pipelines.contracts.classes import CLASS_ID
     from pipelines.sources.spec import open_recording, parse_spec
 
     obj_w, sky_w, road_w = [], [], []

@@ -10,7 +10,8 @@ import cv2
 import numpy as np
 import pytest
 
-from pipelines.errors import (
+from pipelines.contracts.classes import CLASS_ID
+from pipelines.contracts.errors import (
     CalibrationError,
     CorruptFileError,
     FrameSizeError,
@@ -18,7 +19,6 @@ from pipelines.errors import (
     SourceError,
     TimestampError,
 )
-from pipelines.sources.base import CLASS_ID
 from pipelines.sources.bdd import BddRecording, png_size
 
 W, H = 40, 24

@@ -9,7 +9,8 @@ import cv2
 import numpy as np
 import pytest
 
-from pipelines.errors import (
+from pipelines.contracts.classes import CLASS_ID
+from pipelines.contracts.errors import (
     CalibrationError,
     CorruptFileError,
     FrameSizeError,
@@ -17,7 +18,7 @@ from pipelines.errors import (
     SourceError,
 )
 from pipelines.sources import cityscapes
-from pipelines.sources.base import CAP_INSTANCE, CAP_SEMANTIC, CLASS_ID
+from pipelines.sources.base import CAP_INSTANCE, CAP_SEMANTIC
 from pipelines.sources.cityscapes import CityscapesRecording
 
 W, H = 32, 16

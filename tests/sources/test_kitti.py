@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from pipelines.errors import (
+from pipelines.contracts.errors import (
     CalibrationError,
     CorruptFileError,
     FrameSizeError,

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from pipelines.errors import SpecError
+from pipelines.contracts.errors import SpecError
 from pipelines.sources import SOURCES, RecordingSpec, open_recording, parse_spec
 from pipelines.sources.cityscapes import CityscapesRecording
 from pipelines.sources.kitti import KittiRecording

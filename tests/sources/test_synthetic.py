@@ -13,8 +13,8 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from pipelines.errors import MissingFileError, SpecError
-from pipelines.sources.base import CLASS_ID
+from pipelines.contracts.classes import CLASS_ID
+from pipelines.contracts.errors import MissingFileError, SpecError
 from pipelines.sources.synthetic import (
     GENERATOR_VERSION,
     SyntheticRecording,

@@ -16,7 +16,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-from pipelines.errors import SpecError
+from pipelines.contracts.errors import SpecError
 
 # Bump whenever the generated files change for the same parameters.
 GENERATOR_VERSION = "1.1.0"

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipelines.sources.base import CLASSES
+from pipelines.contracts.classes import CLASSES
 
 # display colours of the d3nav classes (RGB 0-255)
 CLASS_COLOURS = np.array([

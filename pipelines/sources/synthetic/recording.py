@@ -15,16 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from pipelines.errors import MissingFileError
-from pipelines.sources.base import (
-    CAP_GPS,
-    CAP_GROUND_TRUTH,
-    CAP_IMU,
-    CAP_SPEED,
-    GpsStream,
-    ImuStream,
-    SpeedStream,
-)
+from pipelines.contracts.errors import MissingFileError
+from pipelines.contracts.streams import GpsStream, ImuStream, SpeedStream
+from pipelines.sources.base import CAP_GPS, CAP_GROUND_TRUTH, CAP_IMU, CAP_SPEED
 from pipelines.sources.bdd import BddRecording, read_png
 from pipelines.sources.synthetic.config import WorldConfig, check_rec_id, default_id, spec_identity
 
@@ -76,7 +69,7 @@ class GroundTruth:
         return self._png("depth", index).astype(np.float32) / np.float32(1000.0)
 
     def semantic(self, index: int) -> np.ndarray:
-        """Class ids (H, W) uint8 (:data:`pipelines.sources.base.CLASSES`)."""
+        """Class ids (H, W) uint8 (:data:`pipelines.contracts.classes.CLASSES`)."""
         return self._png("semantic", index)
 
     def instances(self, index: int) -> np.ndarray:

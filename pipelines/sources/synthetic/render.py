@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipelines.sources.base import CLASS_ID
+from pipelines.contracts.classes import CLASS_ID
 from pipelines.sources.synthetic import textures as tx
 from pipelines.sources.synthetic.agents import Traffic, posed_mesh
 from pipelines.sources.synthetic.config import WorldConfig

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipelines.sources.base import CLASS_ID
+from pipelines.contracts.classes import CLASS_ID
 from pipelines.sources.synthetic import meshes as mh
 from pipelines.sources.synthetic.config import WorldConfig
 from pipelines.sources.synthetic.road import Road

@@ -18,7 +18,7 @@ Layout of ``<out>/<id>/`` (frames named by their integer timestamp in millisecon
                           Camera.mount_height m, Camera.mount_pitch rad)
     gt/poses.txt          KITTI: 12 numbers per frame, camera-to-world 3x4, row-major
     gt/depth/<ms>.png     z-depth, uint16 millimetres; 0 = sky or beyond 65.535 m
-    gt/semantic/<ms>.png  uint8 class ids (pipelines.sources.base.CLASSES)
+    gt/semantic/<ms>.png  uint8 class ids (pipelines.contracts.classes.CLASSES)
     gt/instance/<ms>.png  uint16 agent ids, 0 = none (ids are stable across frames)
     gt/agents.parquet     one row per agent per frame: frame, timestamp_ns, agent_id,
                           class_id, kind, centre_x/y/z, size_l/w/h, yaw, active, parked,
@@ -48,7 +48,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipelines.sources.base import CLASS_ID, CLASSES
+from pipelines.contracts.classes import CLASS_ID, CLASSES
 from pipelines.sources.synthetic.config import (
     GENERATOR_VERSION,
     WorldConfig,

@@ -231,13 +231,13 @@ def shard_name(split: str, index: int, count: int) -> str:
 
 
 def require_readable_parquet(paths, error: type[Exception] | None = None) -> None:
-    """Raise ``error`` (default :class:`~pipelines.errors.DatasetError`) naming the first of
+    """Raise ``error`` (default :class:`~pipelines.contracts.errors.DatasetError`) naming the first of
     ``paths`` whose Parquet footer cannot be read (a truncated or overwritten shard), before
     any reader trips on it."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from pipelines.errors import DatasetError
+    from pipelines.contracts.errors import DatasetError
 
     for p in paths:
         try:

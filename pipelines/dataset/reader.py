@@ -4,11 +4,11 @@ Reads a dataset as the ``shards`` stage writes it (or a published copy of it)::
 
     DIR/meta/info.json        fps, T, V_img, K, token_ids, files
     DIR/meta/windows.parquet  runs: split, recording_id, start_frame, n_frames
-    DIR/data/<split>-*.parquet  frame rows (pipelines.schema.frame_schema)
+    DIR/data/<split>-*.parquet  frame rows (pipelines.contracts.schema.frame_schema)
 
 A window is ``n_in`` input and ``n_out`` output frames ``stride_s`` seconds apart
 (``step = stride_s · fps`` frames, a whole number), laid out by
-:func:`pipelines.schema.build_sequence` (DESIGN.md: per input frame ``BOS_FRAME
+:func:`pipelines.contracts.schema.build_sequence` (DESIGN.md: per input frame ``BOS_FRAME
 past_traj img[0..T)``, then ``BOS_TRAJ future_traj`` of the last input frame, then the
 output frames, ``EOS``, ``PAD`` to ``block_size``). Windows are cut from the runs of
 ``meta/windows.parquet`` (every frame of a run is contiguous in time with valid
@@ -82,8 +82,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipelines.errors import DatasetError
-from pipelines.schema import SPLITS, Vocab, sequence_len
+from pipelines.contracts.errors import DatasetError
+from pipelines.contracts.schema import SPLITS, Vocab, sequence_len
 
 log = logging.getLogger(__name__)
 

@@ -1,0 +1,1 @@
+"""The dataset format: layout, writer, reader, validation, card and publishing."""

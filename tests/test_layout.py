@@ -1,0 +1,114 @@
+"""The package layout rule, read from the imports (AST): contracts at the bottom, the
+algorithms in ``autolabel/`` and ``models/`` below the DAG.
+
+``pipelines/contracts/`` (errors, schema and token ids, file helpers, camera and sensor
+streams, classes) imports nothing else of the project. ``autolabel/`` and ``models/``
+import each other and the packages in :data:`ALGORITHMS_MAY_IMPORT` (the contracts and
+the dataset format, through which models read datasets), never the engine, runner,
+stages, manifest, cache or sources, not even through the dataset modules they use.
+Function-level imports count too: a lazy import is still a dependency.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+PROJECT = ("autolabel", "models", "pipelines", "dataset_cards")
+
+# The one written-down allowance: what the algorithm packages may import of pipelines/.
+ALGORITHMS_MAY_IMPORT = ("pipelines.contracts", "pipelines.dataset")
+
+
+def project_files() -> list[Path]:
+    return sorted(p for pkg in PROJECT for p in (REPO / pkg).rglob("*.py"))
+
+
+def module_name(path: Path) -> str:
+    parts = list(path.relative_to(REPO).with_suffix("").parts)
+    if parts[-1] == "__init__":
+        parts = parts[:-1]
+    return ".".join(parts)
+
+
+def imports_of(path: Path) -> list[tuple[int, str]]:
+    """(line, imported module) of every import in ``path`` that names a project package."""
+    tree = ast.parse(path.read_text(), str(path))
+    pkg = module_name(path).rsplit(".", 1)[0] if path.name != "__init__.py" else module_name(path)
+    out = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            out += [(node.lineno, a.name) for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:  # relative: resolve against the file's package
+                base = pkg.split(".")[: len(pkg.split(".")) - node.level + 1]
+                mod = ".".join(base + ([node.module] if node.module else []))
+            else:
+                mod = node.module or ""
+            out.append((node.lineno, mod))
+    return [(ln, m) for ln, m in out if m.split(".")[0] in PROJECT]
+
+
+def _within(mod: str, prefix: str) -> bool:
+    return mod == prefix or mod.startswith(prefix + ".")
+
+
+def test_contracts_import_nothing_else_of_the_project():
+    bad = [f"{p.relative_to(REPO)}:{ln} imports {m}"
+           for p in (REPO / "pipelines" / "contracts").rglob("*.py")
+           for ln, m in imports_of(p) if not _within(m, "pipelines.contracts") and m != "pipelines"]
+    assert not bad, "pipelines/contracts must stay at the bottom:\n" + "\n".join(bad)
+
+
+def test_algorithms_import_only_contracts_of_the_dag():
+    allowed = ("autolabel", "models", *ALGORITHMS_MAY_IMPORT)
+    bad = [f"{p.relative_to(REPO)}:{ln} imports {m}"
+           for pkg in ("autolabel", "models") for p in (REPO / pkg).rglob("*.py")
+           for ln, m in imports_of(p) if not any(_within(m, a) for a in allowed)]
+    assert not bad, ("autolabel/ and models/ may import only " + ", ".join(allowed) + ":\n" + "\n".join(bad))
+
+
+def _graph() -> dict[str, set[str]]:
+    """module -> the project modules it imports (a ``from pkg import name`` of a submodule
+    counts as importing that submodule)."""
+    files = {module_name(p): p for p in project_files()}
+    graph: dict[str, set[str]] = {}
+    for mod, path in files.items():
+        deps = set()
+        tree = ast.parse(path.read_text(), str(path))
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Import):
+                deps |= {a.name for a in node.names if a.name in files}
+            elif isinstance(node, ast.ImportFrom) and not node.level and node.module:
+                if node.module in files:
+                    deps.add(node.module)
+                deps |= {f"{node.module}.{a.name}" for a in node.names if f"{node.module}.{a.name}" in files}
+        # importing a module runs its parent packages' __init__ first
+        parts = mod.split(".")
+        deps |= {".".join(parts[:i]) for i in range(1, len(parts))} & files.keys()
+        graph[mod] = deps - {mod}
+    return graph
+
+
+def test_nothing_the_algorithms_reach_is_dag():
+    graph = _graph()
+    allowed = ("autolabel", "models", "dataset_cards", *ALGORITHMS_MAY_IMPORT)
+    bad = []
+    for start in sorted(m for m in graph if m.split(".")[0] in ("autolabel", "models")):
+        seen, todo, via = {start}, [start], {start: None}
+        while todo:
+            m = todo.pop()
+            for d in sorted(graph[m]):
+                if d not in seen:
+                    seen.add(d)
+                    via[d] = m
+                    todo.append(d)
+        for m in sorted(seen):
+            if m != "pipelines" and not any(_within(m, a) for a in allowed):  # pipelines/__init__ is the version
+                chain, x = [], m
+                while x is not None:
+                    chain.append(x)
+                    x = via[x]
+                bad.append(" <- ".join(chain))
+    assert not bad, "autolabel/ and models/ reach the DAG through:\n" + "\n".join(sorted(set(bad)))
