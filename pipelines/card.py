@@ -42,10 +42,10 @@ import logging
 import os
 import re
 import uuid
-from dataclasses import dataclass
 from pathlib import Path
 
 from pipelines.contracts.errors import DatasetError
+from pipelines.contracts.licence import LICENCE_ID_RE, Licence
 from pipelines.contracts.schema import SPLITS, Vocab, frame_block_len, sequence_len
 
 log = logging.getLogger(__name__)
@@ -71,43 +71,9 @@ HF_TASK_CATEGORIES = frozenset({
 })
 SIZE_BINS = ((1_000, "n<1K"), (10_000, "1K<n<10K"), (100_000, "10K<n<100K"), (1_000_000, "100K<n<1M"),
              (10_000_000, "1M<n<10M"), (100_000_000, "10M<n<100M"), (1_000_000_000, "100M<n<1B"))
-LICENCE_ID_RE = re.compile(r"^[a-z0-9][a-z0-9.+\-]*$")
 
 
 # ================================================================ licences
-
-
-@dataclass(frozen=True)
-class Licence:
-    """A licence as the card's front matter writes it (Hugging Face ids)."""
-
-    id: str  # `license`: a Hugging Face licence id ("cc-by-4.0"), "other" or "unknown"
-    name: str | None = None  # `license_name` (with "other")
-    link: str | None = None  # `license_link`
-    text: str = ""  # one sentence for the Licence section
-
-    @classmethod
-    def coerce(cls, value, source: str) -> Licence:
-        """From a licence id string, a mapping (license, license_name, license_link, text) or a Licence."""
-        if isinstance(value, Licence):
-            lic = value
-        elif isinstance(value, str):
-            lic = cls(value.strip().lower(), text=f"declared by the dataset's builder for its `{source}` recordings")
-        elif isinstance(value, dict):
-            unknown = set(value) - {"license", "license_name", "license_link", "text"}
-            if unknown or "license" not in value:
-                raise DatasetError(f"licence of source '{source}': expected a licence id or a mapping with keys "
-                                   f"license, license_name, license_link, text; got {value!r}")
-            lic = cls(str(value["license"]).strip().lower(), value.get("license_name"), value.get("license_link"),
-                      value.get("text") or f"declared by the dataset's builder for its `{source}` recordings")
-        else:
-            raise DatasetError(f"licence of source '{source}': expected a licence id string, got {value!r}")
-        if not LICENCE_ID_RE.match(lic.id):
-            raise DatasetError(f"licence of source '{source}': {lic.id!r} is not a Hugging Face licence id "
-                               "(lower case, e.g. cc-by-4.0, cc-by-nc-sa-3.0, mit, other)")
-        if lic.id == "other" and not lic.name:
-            raise DatasetError(f"licence of source '{source}': 'other' needs a license_name (and a license_link)")
-        return lic
 
 
 SOURCE_LICENCES: dict[str, Licence | None] = {

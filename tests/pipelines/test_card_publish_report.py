@@ -371,7 +371,8 @@ def test_card_is_deterministic_and_recovers_values_the_manifest_redacted(fast, t
 
 
 def test_licences_follow_the_sources():
-    from pipelines.card import Licence, licences_for
+    from pipelines.card import licences_for
+    from pipelines.contracts.licence import Licence
 
     assert licences_for(["synthetic"])[0].id == "cc-by-4.0"
     assert licences_for(["kitti", "kitti"])[0].id == "cc-by-nc-sa-3.0"
