@@ -208,8 +208,9 @@ def seed_for(base_seed: int, recording: str | None, stage: str) -> int:
 
 
 @dataclass(frozen=True)
-class Task:
-    """One run of a stage: a (stage, recording) pair, recording None for global stages."""
+class Run:
+    """One run of a stage by its cache key: a (stage, recording) pair, recording None for
+    global stages."""
 
     stage: str
     recording: str | None
@@ -218,6 +219,24 @@ class Task:
     @property
     def label(self) -> str:
         return f"{self.stage}[{self.recording}]" if self.recording else self.stage
+
+
+@dataclass(frozen=True)
+class Task(Run):
+    """A run to consider, with the runs it reads: ``inputs`` maps each input name to the
+    producing :class:`Run` (``{recording: Run}`` for a global stage reading a per-recording
+    output), resolved once by the :class:`Planner`."""
+
+    inputs: dict[str, Run | dict[str, Run]] = field(default_factory=dict, compare=False, hash=False)
+
+    def input_runs(self) -> list[Run]:
+        """Every distinct run this task reads, in input order."""
+        out: list[Run] = []
+        for v in self.inputs.values():
+            for u in (v.values() if isinstance(v, dict) else (v,)):
+                if u not in out:
+                    out.append(u)
+        return out
 
 
 class Planner:
@@ -236,6 +255,23 @@ class Planner:
             return self.registry.ids
         return self.registry.split_ids(*stage.splits)
 
+    def upstream_runs(self, stage: Stage, recording: str | None,
+                      exclude: frozenset[str] = frozenset()) -> dict[str, Run | dict[str, Run]]:
+        """``{producer name: its Run}`` that a run of ``stage`` reads, in input order: the
+        global producer's run, the same recording's run, or (a global stage reading a
+        per-recording output) ``{recording: Run}`` over its splits, minus ``exclude``.
+        The one place where scopes decide which runs a stage reads."""
+        out: dict[str, Run | dict[str, Run]] = {}
+        for p in self.pipeline.upstream(stage):
+            if p.scope == "global":
+                out[p.name] = Run(p.name, None, self.key(p, None, exclude))
+            elif stage.scope == "recording":
+                out[p.name] = Run(p.name, recording, self.key(p, recording, exclude))
+            else:
+                recs = [r for r in self.recordings_for(stage, p) if r not in exclude]
+                out[p.name] = {r: Run(p.name, r, self.key(p, r, exclude)) for r in recs}
+        return out
+
     def key(self, stage: Stage, recording: str | None, exclude: frozenset[str] = frozenset()) -> str:
         memo = (stage.name, recording)
         if not exclude and memo in self._keys:
@@ -249,23 +285,26 @@ class Planner:
         extra = stage.key_material(self.config.stages[stage.name], self.base_dir)
         if extra is not None:
             parts.append(["extra", extra])
-        for p in self.pipeline.upstream(stage):
-            if p.scope == "global":
-                parts.append([p.name, self.key(p, None, exclude)])
-            elif stage.scope == "recording":
-                parts.append([p.name, self.key(p, recording, exclude)])
+        for name, run in self.upstream_runs(stage, recording, exclude).items():
+            if isinstance(run, dict):
+                parts.append([name, [[r, u.key] for r, u in run.items()]])
             else:
-                recs = [r for r in self.recordings_for(stage, p) if r not in exclude]
-                parts.append([p.name, [[r, self.key(p, r, exclude)] for r in recs]])
+                parts.append([name, run.key])
         k = digest(*parts)[:24]
         if not exclude:
             self._keys[memo] = k
         return k
 
+    def task(self, stage: Stage, recording: str | None, exclude: frozenset[str] = frozenset()) -> Task:
+        """The task of ``stage`` on ``recording`` (None: global) with its input runs."""
+        up = self.upstream_runs(stage, recording, exclude)
+        inputs = {name: up[self.pipeline.producer[name].name] for name in stage.inputs if name != RAW}
+        return Task(stage.name, recording, self.key(stage, recording, exclude), inputs)
+
     def tasks(self, stage: Stage, exclude: frozenset[str] = frozenset()) -> list[Task]:
         if stage.scope == "global":
-            return [Task(stage.name, None, self.key(stage, None, exclude))]
-        return [Task(stage.name, r, self.key(stage, r, exclude)) for r in self.registry.ids if r not in exclude]
+            return [self.task(stage, None, exclude)]
+        return [self.task(stage, r, exclude) for r in self.registry.ids if r not in exclude]
 
 
 def select_stages(pipeline: Pipeline, only=(), from_=(), force=()) -> tuple[list[Stage], set[str]]:

@@ -27,6 +27,7 @@ import os
 from pathlib import Path
 
 from pipelines.contracts.errors import D3navError
+from pipelines.tasks import TaskOutcome, run_task
 
 log = logging.getLogger(__name__)
 
@@ -58,8 +59,6 @@ class RayPool:
             else:
                 ray.init(num_cpus=self.workers, **kwargs)
             self.started = True
-        from pipelines.runner import run_task
-
         self._ray = ray
         self._gpus = ray.cluster_resources().get("GPU", 0) > 0
         self._remote = ray.remote(max_retries=MAX_RETRIES, retry_exceptions=False)(run_task)
@@ -72,12 +71,8 @@ class RayPool:
         return False
 
     def run(self, jobs: list[tuple], progress: bool, desc: str, inline: bool):
-        from pipelines.runner import run_task
-
         if inline:
             return [run_task(*j, progress=False) for j in jobs]
-        from pipelines.runner import TaskOutcome
-
         task_of = {}
         for j in jobs:
             stage = j[0]
