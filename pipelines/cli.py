@@ -435,7 +435,7 @@ def eval_gpt(ctx: typer.Context):
 @app.command()
 def sources():
     """List the recording sources and their spec syntax."""
-    from pipelines.sources.spec import SOURCES
+    from pipelines.sources.kinds import SOURCES
 
     for kind, desc in SOURCES.items():
         typer.echo(f"{kind:<12}{desc}")

@@ -1,11 +1,15 @@
-"""Recording sources: one reader per layout, all implementing :class:`Recording`.
+"""Recording sources: one reader per layout, all implementing :class:`~.base.Recording`.
 
-``open_recording("kitti:sequences/06")`` parses a spec and opens the reader it names;
-readers (and OpenCV) are imported only when a recording of their kind is opened.
+``pipelines.sources.spec.open_recording("kitti:sequences/06")`` parses a spec and opens
+the reader it names. Each reader module declares its kind (``KIND``, a
+:class:`~.base.SourceKind`: spec form, parameters, opener, licence, citation, the card's
+words); :mod:`.kinds` lists the reader modules and answers ``source_kind(name)``. A new
+source is its reader module plus its test, and one entry in ``kinds.READERS``.
+Readers import OpenCV only when they decode, so the table is cheap to load.
+
+Modules below the readers: :mod:`.base` (the interface and the declaration),
+:mod:`.paths` (containment), :mod:`.images` (PNG / image helpers), :mod:`.calib`,
+:mod:`.sensors_csv`.
+
+This package imports nothing itself: importing one reader does not load the others.
 """
-
-from pipelines.contracts.camera import CameraModel
-from pipelines.sources.base import Recording
-from pipelines.sources.spec import SOURCES, RecordingSpec, open_recording, parse_spec
-
-__all__ = ["SOURCES", "CameraModel", "Recording", "RecordingSpec", "open_recording", "parse_spec"]

@@ -1,4 +1,4 @@
-"""The one interface every recording source implements.
+"""The one interface every recording source implements, and the declaration it makes.
 
 A :class:`Recording` is one continuous drive. Conventions (DESIGN.md):
 
@@ -9,18 +9,24 @@ A :class:`Recording` is one continuous drive. Conventions (DESIGN.md):
   frames; poses are camera-to-world 3x4 matrices in metres;
 - sensor streams are :mod:`pipelines.contracts.streams`;
 - labels a source ships are optional and flagged in :attr:`Recording.capabilities`.
+
+Each reader module also declares its kind (:class:`SourceKind`, named ``KIND``): the
+spec parser, ``d3nav sources`` and the dataset card read everything about a source
+from that declaration (:mod:`pipelines.sources.kinds` lists the reader modules).
 """
 
 from __future__ import annotations
 
 import abc
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 
 from pipelines.contracts.camera import CameraModel
+from pipelines.contracts.licence import Licence
 from pipelines.contracts.streams import GpsStream, ImuStream, SpeedStream
 
 # Capability flags a recording may announce.
@@ -194,3 +200,55 @@ def check_timestamps(t_ns: np.ndarray, path: Path | str, report: ReadReport | No
         if report is not None:
             report.dropped_duplicate_timestamps += dup
     return keep
+
+
+# --- the declaration every reader module makes --------------------------------------------
+
+# Types a spec parameter can be declared with; the parser checks values against them.
+# "path": relative to the recording folder and kept inside it (pipelines.sources.paths);
+# "positive" / "float": a number (> 0 for positive); "bool": one of the words below.
+PARAM_TYPES = ("path", "str", "float", "positive", "bool")
+TRUE_WORDS = ("1", "true", "yes", "on")
+FALSE_WORDS = ("0", "false", "no", "off")
+
+
+class SpecView(Protocol):
+    """What an opener reads of a :class:`pipelines.sources.spec.RecordingSpec` (readers do
+    not import the spec parser: it imports them, through their declarations)."""
+
+    kind: str
+    path: str | None
+    params: tuple[tuple[str, str], ...]
+    id: str | None
+
+    def get(self, key: str, default: str | None = None) -> str | None: ...
+
+    def to_text(self) -> str: ...
+
+
+@dataclass(frozen=True, eq=False)
+class SourceKind:
+    """Everything the project knows about one kind of recording source.
+
+    ``open(spec, path, cache_dir)`` opens a recording: ``path`` is the spec's path
+    resolved against the caller's base folder (None for a kind without a path),
+    ``cache_dir`` where generated recordings go.
+    """
+
+    name: str  # the spec's ``kind:`` (lower case)
+    help: str  # one line for ``d3nav sources``
+    form: str  # the accepted spec form, listed in every spec error
+    words: str  # the dataset card's words for its recordings
+    params: Mapping[str, str] | None  # parameter -> one of PARAM_TYPES; None: free-form (the reader checks)
+    open: Callable[..., Recording]  # open(spec: SpecView, path, cache_dir), see above
+    required: tuple[str, ...] = ()  # parameters the spec must give
+    columns: bool = False  # takes sensor CSV column mappings ``col.NAME=HEADER``
+    path: bool = True  # the spec names a file or folder (else ``kind:key=value,key=value``)
+    licence: Licence | None = None  # None: the user's own recordings, declared per build
+    citation: str | None = None  # the dataset card's reference for its recordings
+
+    def __post_init__(self) -> None:
+        bad = [f"{k}: {t}" for k, t in (self.params or {}).items() if t not in PARAM_TYPES]
+        if bad or not set(self.required) <= set(self.params or {}):
+            raise ValueError(f"source kind '{self.name}': parameter types must be among "
+                             f"{PARAM_TYPES}, required parameters declared; got {bad or self.required}")

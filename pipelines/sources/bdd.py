@@ -69,13 +69,16 @@ from pipelines.sources.base import (
     CAP_SEMANTIC,
     CAP_SPEED,
     Recording,
+    SourceKind,
+    SpecView,
     check_timestamps,
 )
+from pipelines.sources.images import PNG_SIGNATURE, read_png
+from pipelines.sources.paths import list_inside, param_path, resolve_inside
+from pipelines.sources.sensors_csv import read_sensor_csv, spec_columns
 
 log = logging.getLogger(__name__)
 
-PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-PNG_IEND = b"IEND\xaeB`\x82"
 PALETTE_TOLERANCE = 40  # max L1 distance (sum over channels) to snap to a palette colour
 TRAJ_COLUMNS = {"timestamp": "Timestamp", "x": "x", "y": "y", "z": "z", "rot": "rot"}
 _INT_STEM = re.compile(r"^[0-9]+$")
@@ -96,24 +99,6 @@ def png_size(path: Path) -> tuple[int, int]:
     return int(w), int(h)
 
 
-def read_png(path: Path, flags: int) -> np.ndarray:
-    """Decode a PNG with OpenCV; CorruptFileError naming the file if truncated or broken."""
-    import cv2
-
-    try:
-        data = path.read_bytes()
-    except OSError as e:
-        raise CorruptFileError(path, f"cannot read the file: {e}") from e
-    if not data.startswith(PNG_SIGNATURE):
-        raise CorruptFileError(path, "not a PNG file")
-    if PNG_IEND not in data[-64:]:
-        raise CorruptFileError(path, "truncated PNG (no IEND chunk at the end)")
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
-    if img is None:
-        raise CorruptFileError(path, "OpenCV cannot decode this PNG")
-    return img
-
-
 class BddRecording(Recording):
     """A ``bdd``-layout recording folder (see the module docstring).
 
@@ -132,14 +117,11 @@ class BddRecording(Recording):
     def __init__(self, root: Path | str, calib: Path | str | None = None,
                  columns: dict[str, str] | None = None, rec_id: str | None = None):
         super().__init__()
-        from pipelines.sources.spec import resolve_inside
-
         self.root = Path(root)
         if not self.root.is_dir():
             raise MissingFileError(self.root, "recording folder not found (expected a bdd folder "
                                    "with rgb_img/<ms>.png frames)")
         self.id = rec_id or self.root.resolve().name
-        self._resolve_inside = resolve_inside
         sensor_cols, traj_cols = self._split_columns(columns)
         self._files: list[Path] = []
         self._read_frames()
@@ -172,8 +154,6 @@ class BddRecording(Recording):
         return sensor, traj
 
     def _list(self, folder: Path, suffixes: tuple[str, ...], what: str) -> list[Path]:
-        from pipelines.sources.spec import list_inside
-
         return list_inside(folder, self.root, suffixes, what=what)
 
     def _read_frames(self) -> None:
@@ -233,7 +213,7 @@ class BddRecording(Recording):
 
         path = self._find_calibration(calib)
         if calib is None:
-            path = self._resolve_inside(path, self.root, what="calibration YAML")
+            path = resolve_inside(path, self.root, what="calibration YAML")
         cam, extras = load_calibration(path, fallback_size=self._size)
         if (cam.width, cam.height) != self._size:
             raise CalibrationError(path, f"calibration is for {cam.width}x{cam.height} frames but the "
@@ -274,8 +254,6 @@ class BddRecording(Recording):
         return None
 
     def _read_sensors(self, columns: dict[str, str]):
-        from pipelines.sources.sensors_csv import read_sensor_csv
-
         path = self._sensor_csv_path()
         if path is None:
             return None, None, None
@@ -307,7 +285,7 @@ class BddRecording(Recording):
             if len(cands) != 1:
                 return None
             path = cands[0]
-        self._resolve_inside(path, self.root, what="trajectory CSV")
+        resolve_inside(path, self.root, what="trajectory CSV")
         try:
             with open(path, newline="", encoding="utf-8-sig") as f:
                 reader = csv.reader(f)
@@ -511,3 +489,25 @@ def _align_poses(t: np.ndarray, pos: np.ndarray, rot: np.ndarray, frames_t: np.n
         log.warning(msg)
         report.notes.append(msg)
     return out
+
+
+# --- the declaration -----------------------------------------------------------------------
+
+
+def _open(spec: SpecView, path: Path, cache_dir: Path) -> BddRecording:
+    return BddRecording(
+        path, calib=param_path(spec, "calib", path), columns=spec_columns(spec), rec_id=spec.id
+    )
+
+
+KIND = SourceKind(
+    name="bdd",
+    help="Bengaluru Driving Dataset folder: rgb_img/<ms>.png, <id>.csv, calibration YAML "
+    "(bdd:DIR?calib=calib.yaml)",
+    form="bdd:DIR[?calib=YAML]",
+    words="Bengaluru Driving Dataset-layout recordings (phone video with GPS / IMU)",
+    params={"calib": "path"},
+    columns=True,
+    open=_open,
+    licence=None,  # the user's own recordings: the licence is declared per build
+)

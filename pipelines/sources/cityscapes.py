@@ -87,9 +87,10 @@ from pipelines.contracts.errors import (
     MissingFileError,
     SourceError,
 )
-from pipelines.sources.base import CAP_INSTANCE, CAP_SEMANTIC, Recording
-from pipelines.sources.kitti import png_size, read_image, to_rgb
-from pipelines.sources.spec import list_inside, resolve_inside
+from pipelines.contracts.licence import Licence
+from pipelines.sources.base import CAP_INSTANCE, CAP_SEMANTIC, Recording, SourceKind, SpecView
+from pipelines.sources.images import png_size, read_image, to_rgb
+from pipelines.sources.paths import list_inside, resolve_inside
 
 log = logging.getLogger(__name__)
 
@@ -501,3 +502,37 @@ class CityscapesRecording(Recording):
     def files(self) -> list[Path]:
         out = list(self._images) + [p for p in self._semantic + self._instance if p is not None]
         return sorted(out + self._jsons)
+
+
+# --- the declaration -----------------------------------------------------------------------
+
+
+def _open(spec: SpecView, path: Path, cache_dir: Path) -> CityscapesRecording:
+    return CityscapesRecording(
+        path,
+        split=spec.get("split"),
+        city=spec.get("city"),
+        rec_id=spec.id,
+        label_set=spec.get("labels", "auto"),
+    )
+
+
+KIND = SourceKind(
+    name="cityscapes",
+    help="Cityscapes / IDD tree: leftImg8bit/<split>/<city>/, gtFine/ labels "
+    "(cityscapes:DIR?split=val)",
+    form="cityscapes:DIR[?split=val][&city=NAME]",
+    words="Cityscapes-layout image sequences",
+    params={"split": "str", "city": "str", "labels": "str"},
+    open=_open,
+    licence=Licence(
+        "other",
+        name="cityscapes-terms",
+        link="https://www.cityscapes-dataset.com/license/",
+        text="derived from Cityscapes-layout data (Cityscapes or IDD), whose terms allow "
+        "non-commercial research and teaching use only and forbid redistributing the images; "
+        "check that your use of the derived tokens and labels is covered",
+    ),
+    citation='Cordts, M. et al. "The Cityscapes Dataset for Semantic Urban Scene '
+    'Understanding". CVPR 2016.',
+)

@@ -24,9 +24,6 @@ A mismatch between the number of images, times and poses raises
 :class:`TimestampError` (times) or :class:`CorruptFileError` (poses, right camera)
 naming the files and the counts. Exact duplicate timestamps drop the later frame (and
 its pose) with a warning; timestamps going backwards raise :class:`TimestampError`.
-
-This module also holds the small image helpers the image-folder sources share
-(:func:`png_size`, :func:`read_image`, :func:`to_rgb`).
 """
 
 from __future__ import annotations
@@ -46,12 +43,19 @@ from pipelines.contracts.errors import (
     SourceError,
     TimestampError,
 )
-from pipelines.sources.base import CAP_POSES, CAP_STEREO, Recording, check_timestamps
-from pipelines.sources.spec import list_inside, resolve_inside
+from pipelines.contracts.licence import Licence
+from pipelines.sources.base import (
+    CAP_POSES,
+    CAP_STEREO,
+    Recording,
+    SourceKind,
+    SpecView,
+    check_timestamps,
+)
+from pipelines.sources.images import png_size, read_image, to_rgb
+from pipelines.sources.paths import list_inside, resolve_inside
 
 log = logging.getLogger(__name__)
-
-_PNG_SIG = b"\x89PNG\r\n\x1a\n"
 
 # left camera folder -> (right camera folder, left P row, right P row)
 CAMERAS: dict[str, tuple[str, str, str]] = {
@@ -62,57 +66,6 @@ CAMERAS: dict[str, tuple[str, str, str]] = {
 _UNLABELLED_ROWS = ("P0", "P1", "P2", "P3", "Tr")
 KITTI_FPS = 10.0  # assumed when times.txt is absent
 KITTI_CAMERA_HEIGHT_M = 1.65  # KITTI's sensor setup: cameras 1.65 m above the road
-
-
-# --- image helpers shared by the image-folder sources ------------------------------------
-
-
-def png_size(path: Path) -> tuple[int, int]:
-    """``(width, height)`` of a PNG from its IHDR header, without decoding.
-
-    Raises :class:`CorruptFileError` when the file is not a PNG (bad signature or header).
-    """
-    try:
-        with open(path, "rb") as f:
-            head = f.read(24)
-    except OSError as e:
-        raise CorruptFileError(path, f"cannot read: {e}") from e
-    if len(head) < 24 or head[:8] != _PNG_SIG or head[12:16] != b"IHDR":
-        raise CorruptFileError(
-            path, "not a PNG file (bad signature or header); expected a PNG image"
-        )
-    w, h = int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
-    if w == 0 or h == 0:
-        raise CorruptFileError(path, f"PNG header says {w}x{h}; expected a non-empty image")
-    return w, h
-
-
-def read_image(path: Path, flags: int | None = None) -> np.ndarray:
-    """Decode an image with OpenCV (``IMREAD_UNCHANGED`` by default), as stored (BGR order).
-
-    Raises :class:`MissingFileError` if absent, :class:`CorruptFileError` if undecodable.
-    """
-    import cv2
-
-    if not path.is_file():
-        raise MissingFileError(path, "image not found")
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED if flags is None else flags)
-    if img is None:
-        raise CorruptFileError(path, "cannot decode the image (truncated or corrupt file)")
-    return img
-
-
-def to_rgb(img: np.ndarray, path: Path) -> np.ndarray:
-    """OpenCV-decoded image (grey, BGR or BGRA, 8-bit) -> RGB uint8 (H, W, 3), contiguous."""
-    if img.dtype != np.uint8:
-        raise CorruptFileError(path, f"expected an 8-bit image, found {img.dtype}")
-    if img.ndim == 2:
-        return np.repeat(img[:, :, None], 3, axis=2)
-    if img.ndim == 3 and img.shape[2] == 3:
-        return np.ascontiguousarray(img[:, :, ::-1])
-    if img.ndim == 3 and img.shape[2] == 4:
-        return np.ascontiguousarray(img[:, :, 2::-1])
-    raise CorruptFileError(path, f"unexpected image shape {img.shape}; expected grey or colour")
 
 
 def _frame_key(p: Path) -> tuple[int, str]:
@@ -433,3 +386,30 @@ class KittiRecording(Recording):
         out = list(self._left) + list(self._right or []) + [self._calib_path]
         out += [p for p in (self._times_path, self._poses_path) if p is not None]
         return sorted(out)
+
+
+# --- the declaration -----------------------------------------------------------------------
+
+
+def _open(spec: SpecView, path: Path, cache_dir: Path) -> KittiRecording:
+    return KittiRecording(path, rec_id=spec.id, camera=spec.get("camera", "auto"))
+
+
+KIND = SourceKind(
+    name="kitti",
+    help="KITTI odometry sequence: image_0/ or image_l/, calib.txt, times.txt, "
+    "optional poses.txt (kitti:DIR)",
+    form="kitti:DIR[?camera=image_0]",
+    words="KITTI odometry sequences",
+    params={"camera": "str"},
+    open=_open,
+    licence=Licence(
+        "cc-by-nc-sa-3.0",
+        link="https://www.cvlibs.net/datasets/kitti/",
+        text="derived from the KITTI odometry benchmark, whose data are licensed Creative "
+        "Commons Attribution-NonCommercial-ShareAlike 3.0: non-commercial use only, "
+        "derivatives share alike, attribution to Geiger et al.",
+    ),
+    citation='Geiger, A., Lenz, P., Urtasun, R. "Are we ready for Autonomous Driving? The '
+    'KITTI Vision Benchmark Suite". CVPR 2012.',
+)

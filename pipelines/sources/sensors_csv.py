@@ -52,7 +52,8 @@ import numpy as np
 
 from pipelines.contracts.errors import CorruptFileError, MissingFileError, SourceError
 from pipelines.contracts.streams import GpsStream, ImuStream, SpeedStream
-from pipelines.sources.base import ReadReport, check_timestamps
+from pipelines.sources.base import ReadReport, SpecView, check_timestamps
+from pipelines.sources.paths import resolve_inside
 
 log = logging.getLogger(__name__)
 
@@ -76,6 +77,12 @@ TIME_UNITS: dict[str, int] = {"s": 1_000_000_000, "ms": 1_000_000, "us": 1_000, 
 
 _GYRO = ("gyro_x", "gyro_y", "gyro_z")
 _ACCEL = ("accel_x", "accel_y", "accel_z")
+
+
+def spec_columns(spec: SpecView) -> dict[str, str] | None:
+    """A spec's ``col.<logical>=<header>`` parameters as a column mapping; None without any."""
+    cols = {k[4:]: v for k, v in spec.params if k.startswith("col.")}
+    return cols or None
 
 
 @dataclass
@@ -200,8 +207,6 @@ def read_sensor_csv(
     """
     path = Path(path)
     if root is not None:
-        from pipelines.sources.spec import resolve_inside
-
         resolve_inside(path, Path(root), what="sensor CSV")
     if not path.is_file():
         raise MissingFileError(path, "sensor CSV not found")

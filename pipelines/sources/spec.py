@@ -13,77 +13,36 @@ e.g. the folder or file name). Percent escapes (``%3F`` for ``?``, ``%26`` for `
 ``%25`` for ``%``) are decoded in paths and values, so any path can be written;
 :meth:`RecordingSpec.to_text` writes them where needed and round-trips.
 
-Containment: a spec cannot reach outside the folder it names. Path parameters
-(``calib``, ``csv``) given as *relative* paths are resolved against the recording
-folder (for ``video``: the video's folder) and must stay inside it after following
-symlinks, else :class:`SpecError` naming the parameter. An *absolute* parameter path
-is the user's explicit choice and is used as given. Readers apply the same rule to
-the files they discover by listing a folder (:func:`resolve_inside`): a file inside
-the recording folder that is a symlink to somewhere outside it is refused with a
-:class:`SourceError`.
+Each kind's parameters, form and opener come from its reader's declaration
+(:mod:`pipelines.sources.kinds`); containment of path parameters is
+:mod:`pipelines.sources.paths`.
 """
 
 from __future__ import annotations
 
-import logging
-import os
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import unquote
 
-from pipelines.contracts.errors import SourceError, SpecError
+from pipelines.contracts.errors import SpecError
+from pipelines.sources.base import FALSE_WORDS, TRUE_WORDS
+from pipelines.sources.kinds import KINDS, source_kind
+from pipelines.sources.sensors_csv import DEFAULT_COLUMNS
 
-log = logging.getLogger(__name__)
-
-# kind -> one-line description, for the CLI's help.
-SOURCES: dict[str, str] = {
-    "bdd": "Bengaluru Driving Dataset folder: rgb_img/<ms>.png, <id>.csv, calibration YAML "
-    "(bdd:DIR?calib=calib.yaml)",
-    "video": "any video OpenCV decodes + ORB-SLAM calibration YAML + optional sensor CSV "
-    "(video:FILE?calib=cam.yaml&csv=sensors.csv&fps=10)",
-    "kitti": "KITTI odometry sequence: image_0/ or image_l/, calib.txt, times.txt, "
-    "optional poses.txt (kitti:DIR)",
-    "cityscapes": "Cityscapes / IDD tree: leftImg8bit/<split>/<city>/, gtFine/ labels "
-    "(cityscapes:DIR?split=val)",
-    "synthetic": "the built-in procedural unstructured-traffic world (synthetic:seed=3,frames=300)",
-}
-
-FORMS = (
-    "bdd:DIR[?calib=YAML]",
-    "video:FILE?calib=YAML[&csv=CSV][&fps=10]",
-    "kitti:DIR[?camera=image_0]",
-    "cityscapes:DIR[?split=val][&city=NAME]",
-    "synthetic:seed=3,frames=300  (or synthetic:?seed=3&frames=300)",
+_FORMS_TEXT = (
+    "accepted forms: "
+    + "; ".join(kind.form for kind in KINDS.values())
+    + "; every kind also takes id=NAME"
 )
-_FORMS_TEXT = "accepted forms: " + "; ".join(FORMS) + "; every kind also takes id=NAME"
-
-# Accepted parameters per kind and their types. ``None``: free-form (validated by the reader).
-_PARAMS: dict[str, dict[str, str] | None] = {
-    "bdd": {"calib": "path"},
-    "video": {
-        "calib": "path",
-        "csv": "path",
-        "fps": "positive",
-        "source_fps": "positive",
-        "offset_ms": "float",
-        "strict": "bool",
-    },
-    "kitti": {"camera": "str"},
-    "cityscapes": {"split": "str", "city": "str", "labels": "str"},
-    "synthetic": None,
-}
-_REQUIRED: dict[str, tuple[str, ...]] = {"video": ("calib",)}
 # Kinds whose sensor CSV column mapping can be given as ``col.<logical>=<header>``.
-_COLUMN_KINDS = ("bdd", "video")
+_COLUMN_KINDS = tuple(name for name, kind in KINDS.items() if kind.columns)
 
 _KIND_RE = re.compile(r"^([A-Za-z][A-Za-z0-9_]*):(.*)$", re.S)
 _KEY_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_.]*$")
 # Ids become file and folder names: no path separators or control characters, not "." / "..".
 _ID_BAD = re.compile(r"[/\\\x00-\x1f\x7f]")
-_TRUE = ("1", "true", "yes", "on")
-_FALSE = ("0", "false", "no", "off")
 
 
 def _escape(s: str, chars: str) -> str:
@@ -126,8 +85,9 @@ class RecordingSpec:
         items = list(self.params) + ([("id", self.id)] if self.id is not None else [])
         items.sort()
         q = [f"{_escape(k, '')}={_escape(v, '&=,?#')}" for k, v in items]
-        if self.kind == "synthetic":
-            return "synthetic:" + ",".join(q)
+        kind = KINDS.get(self.kind)
+        if kind is not None and not kind.path:
+            return f"{self.kind}:" + ",".join(q)
         text = f"{self.kind}:{_escape(self.path or '', '?#')}"
         return text + ("?" + "&".join(q) if q else "")
 
@@ -137,7 +97,7 @@ def _fail(text: str, why: str) -> SpecError:
 
 
 def _check_value(text: str, kind: str, key: str, value: str) -> None:
-    schema = _PARAMS[kind]
+    schema = KINDS[kind].params
     if key.startswith("col."):
         if kind not in _COLUMN_KINDS:
             raise _fail(
@@ -145,8 +105,6 @@ def _check_value(text: str, kind: str, key: str, value: str) -> None:
                 f"'{key}': column mappings (col.NAME=HEADER) apply to "
                 f"{' and '.join(_COLUMN_KINDS)} only",
             )
-        from pipelines.sources.sensors_csv import DEFAULT_COLUMNS
-
         logical = key[4:]
         if logical not in DEFAULT_COLUMNS:
             raise _fail(
@@ -170,7 +128,7 @@ def _check_value(text: str, kind: str, key: str, value: str) -> None:
             raise _fail(text, f"'{key}={value}' must be a number") from None
         if typ == "positive" and not x > 0:
             raise _fail(text, f"'{key}={value}' must be a positive number")
-    elif typ == "bool" and value.lower() not in _TRUE + _FALSE:
+    elif typ == "bool" and value.lower() not in TRUE_WORDS + FALSE_WORDS:
         raise _fail(text, f"'{key}={value}' must be true or false")
 
 
@@ -183,16 +141,16 @@ def parse_spec(text: str) -> RecordingSpec:
     if m is None:
         raise _fail(text, "expected 'kind:' in front")
     kind, rest = m.group(1).lower(), m.group(2)
-    if kind not in SOURCES:
+    if kind not in KINDS:
         raise SpecError(
             f"unknown recording kind '{kind}' in {text!r}; known kinds: "
-            f"{', '.join(sorted(SOURCES))}; {_FORMS_TEXT}"
+            f"{', '.join(sorted(KINDS))}; {_FORMS_TEXT}"
         )
-    if kind == "synthetic":
+    if not KINDS[kind].path:
         if rest.startswith("?"):
             query, seps = rest[1:], "&"
         elif "?" in rest:
-            raise _fail(text, "synthetic takes no path, only parameters")
+            raise _fail(text, f"{kind} takes no path, only parameters")
         else:
             query, seps = rest, ",&"
         path = None
@@ -228,82 +186,10 @@ def parse_spec(text: str) -> RecordingSpec:
             continue
         _check_value(text, kind, k, v)
         params[k] = v
-    for k in _REQUIRED.get(kind, ()):
+    for k in KINDS[kind].required:
         if k not in params:
             raise _fail(text, f"{kind} needs the parameter '{k}='")
     return RecordingSpec(kind=kind, path=path, params=tuple(sorted(params.items())), id=rec_id)
-
-
-# --- containment ---------------------------------------------------------------------------
-
-
-def _is_inside(real: Path, root_real: Path) -> bool:
-    return real == root_real or root_real in real.parents
-
-
-def resolve_inside(path: Path | str, root: Path | str, what: str = "file") -> Path:
-    """Resolve ``path`` (symlinks followed) and check it lies inside ``root``.
-
-    Returns the resolved path. Raises :class:`SourceError` naming the file when it
-    escapes ``root`` (e.g. a symlink inside the recording folder pointing outside it).
-    """
-    path, root = Path(path), Path(root)
-    real, root_real = path.resolve(), root.resolve()
-    if not _is_inside(real, root_real):
-        raise SourceError(
-            path,
-            f"{what} resolves to {real}, outside the recording folder "
-            f"{root_real}; copy it into the folder instead of linking to it",
-        )
-    return real
-
-
-def list_inside(
-    folder: Path, root: Path, suffixes: tuple[str, ...], what: str = "file"
-) -> list[Path]:
-    """Files in ``folder`` whose name ends with one of ``suffixes``, sorted by name.
-
-    ``folder`` itself and every symlinked entry must resolve inside ``root``
-    (:func:`resolve_inside`); entries that are not files are skipped.
-    """
-    resolve_inside(folder, root, what=f"folder of {what}s")
-    out: list[Path] = []
-    with os.scandir(folder) as it:
-        for e in it:
-            if not e.name.endswith(suffixes):
-                continue
-            if e.is_symlink():
-                resolve_inside(e.path, root, what=what)
-            if e.is_file():
-                out.append(Path(e.path))
-    out.sort(key=lambda p: p.name)
-    return out
-
-
-def _param_path(spec: RecordingSpec, key: str, folder: Path) -> Path | None:
-    """Parameter ``key`` as a path: relative ones resolved in ``folder`` and kept inside it."""
-    value = spec.get(key)
-    if value is None:
-        return None
-    p = Path(value).expanduser()
-    if p.is_absolute():
-        log.info(
-            "spec %s: parameter %s=%s is an absolute path, used as given", spec.kind, key, value
-        )
-        return p
-    real, root_real = (folder / p).resolve(), folder.resolve()
-    if not _is_inside(real, root_real):
-        raise SpecError(
-            f"parameter '{key}={value}' of spec {spec.to_text()!r} resolves to {real}, outside the "
-            f"recording folder {root_real}; a relative path must stay inside that folder "
-            "(give an absolute path to use a file elsewhere)"
-        )
-    return real
-
-
-def _columns(spec: RecordingSpec) -> dict[str, str] | None:
-    cols = {k[4:]: v for k, v in spec.params if k.startswith("col.")}
-    return cols or None
 
 
 def open_recording(
@@ -346,52 +232,8 @@ def open_recording(
         path = Path(spec.path).expanduser()
         if not path.is_absolute():
             path = base / path
-    if path is None and spec.kind != "synthetic":
+    kind = source_kind(spec.kind)
+    if path is None and kind.path:
         raise SpecError(f"spec {spec.to_text()!r} needs a path; {_FORMS_TEXT}")
-
-    if spec.kind == "video":
-        from pipelines.sources.video import VideoRecording
-
-        strict = spec.get("strict")
-        offset = spec.get("offset_ms")
-        return VideoRecording(
-            path,
-            calib=_param_path(spec, "calib", path.parent),
-            sensors_csv=_param_path(spec, "csv", path.parent),
-            fps=None if spec.get("fps") is None else float(spec.get("fps")),
-            columns=_columns(spec),
-            rec_id=spec.id,
-            source_fps=None if spec.get("source_fps") is None else float(spec.get("source_fps")),
-            sensor_offset_ms=None if offset is None else float(offset),
-            strict=True if strict is None else strict.lower() in _TRUE,
-        )
-    if spec.kind == "kitti":
-        from pipelines.sources.kitti import KittiRecording
-
-        return KittiRecording(path, rec_id=spec.id, camera=spec.get("camera", "auto"))
-    if spec.kind == "cityscapes":
-        from pipelines.sources.cityscapes import CityscapesRecording
-
-        return CityscapesRecording(
-            path,
-            split=spec.get("split"),
-            city=spec.get("city"),
-            rec_id=spec.id,
-            label_set=spec.get("labels", "auto"),
-        )
-    if spec.kind == "bdd":
-        from pipelines.sources.bdd import BddRecording
-
-        return BddRecording(
-            path, calib=_param_path(spec, "calib", path), columns=_columns(spec), rec_id=spec.id
-        )
-    if spec.kind == "synthetic":
-        from pipelines.sources.synthetic import open_synthetic
-
-        cache = Path(cache_dir) if cache_dir is not None else base / ".d3nav_cache"
-        # Values stay strings: WorldConfig.from_params coerces and validates them (the
-        # registry builds its identity from the same dict).
-        return open_synthetic(dict(spec.params), cache, rec_id=spec.id)
-    raise SpecError(
-        f"unknown recording kind '{spec.kind}'; known kinds: {', '.join(sorted(SOURCES))}"
-    )
+    cache = Path(cache_dir) if cache_dir is not None else base / ".d3nav_cache"
+    return kind.open(spec, path, cache)

@@ -64,9 +64,19 @@ from pipelines.contracts.errors import (
     TimestampError,
 )
 from pipelines.contracts.streams import GpsStream, ImuStream, SpeedStream
-from pipelines.sources.base import CAP_GPS, CAP_IMU, CAP_SPEED, Recording, check_timestamps
+from pipelines.sources.base import (
+    CAP_GPS,
+    CAP_IMU,
+    CAP_SPEED,
+    TRUE_WORDS,
+    Recording,
+    SourceKind,
+    SpecView,
+    check_timestamps,
+)
 from pipelines.sources.calib import load_calibration
-from pipelines.sources.sensors_csv import SensorTable, read_sensor_csv
+from pipelines.sources.paths import param_path
+from pipelines.sources.sensors_csv import SensorTable, read_sensor_csv, spec_columns
 
 log = logging.getLogger(__name__)
 
@@ -460,3 +470,43 @@ class VideoRecording(Recording):
         d = super().describe()
         d.update(source_frames=self.source_frames, container_fps=self.container_fps, fps=self.fps)
         return d
+
+
+# --- the declaration -----------------------------------------------------------------------
+
+
+def _open(spec: SpecView, path: Path, cache_dir: Path) -> VideoRecording:
+    strict = spec.get("strict")
+    offset = spec.get("offset_ms")
+    return VideoRecording(
+        path,
+        calib=param_path(spec, "calib", path.parent),
+        sensors_csv=param_path(spec, "csv", path.parent),
+        fps=None if spec.get("fps") is None else float(spec.get("fps")),
+        columns=spec_columns(spec),
+        rec_id=spec.id,
+        source_fps=None if spec.get("source_fps") is None else float(spec.get("source_fps")),
+        sensor_offset_ms=None if offset is None else float(offset),
+        strict=True if strict is None else strict.lower() in TRUE_WORDS,
+    )
+
+
+KIND = SourceKind(
+    name="video",
+    help="any video OpenCV decodes + ORB-SLAM calibration YAML + optional sensor CSV "
+    "(video:FILE?calib=cam.yaml&csv=sensors.csv&fps=10)",
+    form="video:FILE?calib=YAML[&csv=CSV][&fps=10]",
+    words="video files with calibration and optional sensor logs",
+    params={
+        "calib": "path",
+        "csv": "path",
+        "fps": "positive",
+        "source_fps": "positive",
+        "offset_ms": "float",
+        "strict": "bool",
+    },
+    required=("calib",),
+    columns=True,
+    open=_open,
+    licence=None,  # the user's own recordings: the licence is declared per build
+)

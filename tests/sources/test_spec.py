@@ -2,16 +2,17 @@
 
 from __future__ import annotations
 
-import sys
-import types
 from pathlib import Path
 
 import pytest
 
 from pipelines.contracts.errors import SpecError
-from pipelines.sources import SOURCES, RecordingSpec, open_recording, parse_spec
+from pipelines.sources import bdd
 from pipelines.sources.cityscapes import CityscapesRecording
+from pipelines.sources.kinds import SOURCES
 from pipelines.sources.kitti import KittiRecording
+from pipelines.sources.spec import RecordingSpec, open_recording, parse_spec
+from pipelines.sources.synthetic import recording as synthetic
 from pipelines.sources.video import VideoRecording
 from tests.sources.test_cityscapes import TWO_CITIES, make_tree
 from tests.sources.test_kitti import make_kitti
@@ -158,7 +159,7 @@ def test_param_escaping_its_folder_is_refused(tmp_path):
     assert len(open_recording("video:drive/v.avi?calib=inner.yaml", base_dir=tmp_path)) == 3
 
 
-def test_bdd_and_synthetic_dispatch_lazily(tmp_path, monkeypatch):
+def test_bdd_and_synthetic_dispatch(tmp_path, monkeypatch):
     calls = {}
 
     class FakeBdd:
@@ -169,14 +170,8 @@ def test_bdd_and_synthetic_dispatch_lazily(tmp_path, monkeypatch):
         calls["synthetic"] = (params, cache_dir, rec_id)
         return "synthetic-recording"
 
-    monkeypatch.setitem(
-        sys.modules, "pipelines.sources.bdd", types.SimpleNamespace(BddRecording=FakeBdd)
-    )
-    monkeypatch.setitem(
-        sys.modules,
-        "pipelines.sources.synthetic",
-        types.SimpleNamespace(open_synthetic=fake_open_synthetic),
-    )
+    monkeypatch.setattr(bdd, "BddRecording", FakeBdd)
+    monkeypatch.setattr(synthetic, "open_synthetic", fake_open_synthetic)
     (tmp_path / "blr").mkdir()
     (tmp_path / "blr" / "cam.yaml").write_text("x")
     open_recording("bdd:blr?calib=cam.yaml&col.latitude=Lat&id=b1", base_dir=tmp_path)

@@ -16,9 +16,18 @@ from pathlib import Path
 import numpy as np
 
 from pipelines.contracts.errors import MissingFileError
+from pipelines.contracts.licence import Licence
 from pipelines.contracts.streams import GpsStream, ImuStream, SpeedStream
-from pipelines.sources.base import CAP_GPS, CAP_GROUND_TRUTH, CAP_IMU, CAP_SPEED
-from pipelines.sources.bdd import BddRecording, read_png
+from pipelines.sources.base import (
+    CAP_GPS,
+    CAP_GROUND_TRUTH,
+    CAP_IMU,
+    CAP_SPEED,
+    SourceKind,
+    SpecView,
+)
+from pipelines.sources.bdd import BddRecording
+from pipelines.sources.images import read_png
 from pipelines.sources.synthetic.config import WorldConfig, check_rec_id, default_id, spec_identity
 
 log = logging.getLogger(__name__)
@@ -170,3 +179,29 @@ def open_synthetic(params: dict, cache_dir: Path | str, rec_id: str | None = Non
         log.info("generating synthetic recording %s into %s", rid, folder)
         final = generate(cfg, folder, rid, replace=False)
     return SyntheticRecording(final, rec_id=rid)
+
+
+# --- the declaration -----------------------------------------------------------------------
+
+
+def _open(spec: SpecView, path: None, cache_dir: Path) -> SyntheticRecording:
+    # Values stay strings: WorldConfig.from_params coerces and validates them (the
+    # registry builds its identity from the same dict).
+    return open_synthetic(dict(spec.params), cache_dir, rec_id=spec.id)
+
+
+KIND = SourceKind(
+    name="synthetic",
+    help="the built-in procedural unstructured-traffic world (synthetic:seed=3,frames=300)",
+    form="synthetic:seed=3,frames=300  (or synthetic:?seed=3&frames=300)",
+    words="d3nav's procedural synthetic world of unstructured traffic: ray-cast 3-D scenes, "
+    "no real camera data",
+    params=None,  # WorldConfig.from_params checks them
+    path=False,
+    open=_open,
+    licence=Licence(
+        "cc-by-4.0",
+        text="rendered by d3nav's procedural world of unstructured traffic; the generated data "
+        "are released under Creative Commons Attribution 4.0",
+    ),
+)

@@ -22,8 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+import pipelines.sources.synthetic.textures as tx
 from pipelines.contracts.classes import CLASS_ID
-from pipelines.sources.synthetic import textures as tx
 from pipelines.sources.synthetic.agents import Traffic, posed_mesh
 from pipelines.sources.synthetic.config import WorldConfig
 from pipelines.sources.synthetic.ego import EgoTrack

@@ -16,8 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+import pipelines.sources.synthetic.meshes as mh
 from pipelines.contracts.classes import CLASS_ID
-from pipelines.sources.synthetic import meshes as mh
 from pipelines.sources.synthetic.config import WorldConfig
 from pipelines.sources.synthetic.road import Road
 from pipelines.sources.synthetic.textures import M, srgb
