@@ -29,6 +29,7 @@ def _track_all(rec, indices=None):
 
 SOURCES = ["autolabel/tracking.py", "autolabel/vo.py", "autolabel/geometry.py", "autolabel/pose_graph.py",
            "autolabel/kiss.py", "autolabel/scale.py", "autolabel/trajectory.py", "pipelines/sources/kitti.py",
+           "pipelines/sources/images.py",
            "pipelines/sources/synthetic", "pipelines/stages/tracks.py", "pipelines/stages/vo.py",
            "pipelines/stages/pose_graph.py", "pipelines/odometry.py"]
 

@@ -213,7 +213,7 @@ def _encode_speed(model, frames: np.ndarray) -> tuple[float, float, float]:
     optional=["tokenizer.kitti06_psnr", "tokenizer.cityscapes_psnr"],  # when ../shared/data has the samples
     sources=["models/vqvae.py", "models/tokenizer_train.py", "autolabel/importance.py", "autolabel/frames.py",
              "pipelines/stages/ingest.py", "pipelines/stages/tokenizer.py", "pipelines/sources/synthetic",
-             "pipelines/sources/kitti.py", "pipelines/sources/cityscapes.py"])
+             "pipelines/sources/kitti.py", "pipelines/sources/cityscapes.py", "pipelines/sources/images.py"])
 def bench_tokenizer(quick: bool) -> list[Figure]:
     from models.tokenizer_train import FrameSet
 
