@@ -13,7 +13,8 @@ Modules, in the order a world is made:
 - :mod:`.textures`, :mod:`.render`: procedural textures, shading, ray casting;
 - :mod:`.sensors`: GPS / IMU / wheel-speed streams;
 - :mod:`.writer`: :func:`generate`; :mod:`.recording`: :class:`SyntheticRecording`,
-  :func:`open_synthetic`; :mod:`.preview`: :func:`preview.contact_sheet`.
+  :func:`open_synthetic` and the ``synthetic`` kind's declaration (``KIND``);
+  :mod:`.preview`: :func:`preview.contact_sheet`.
 
 Example::
 
