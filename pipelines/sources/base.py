@@ -246,6 +246,7 @@ class SourceKind:
     path: bool = True  # the spec names a file or folder (else ``kind:key=value,key=value``)
     licence: Licence | None = None  # None: the user's own recordings, declared per build
     citation: str | None = None  # the dataset card's reference for its recordings
+    order: int = 100  # position in ``d3nav sources`` and in the forms a spec error lists (then name)
 
     def __post_init__(self) -> None:
         bad = [f"{k}: {t}" for k, t in (self.params or {}).items() if t not in PARAM_TYPES]

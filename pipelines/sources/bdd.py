@@ -510,4 +510,5 @@ KIND = SourceKind(
     columns=True,
     open=_open,
     licence=None,  # the user's own recordings: the licence is declared per build
+    order=10,
 )

@@ -535,4 +535,5 @@ KIND = SourceKind(
     ),
     citation='Cordts, M. et al. "The Cityscapes Dataset for Semantic Urban Scene '
     'Understanding". CVPR 2016.',
+    order=40,
 )

@@ -412,4 +412,5 @@ KIND = SourceKind(
     ),
     citation='Geiger, A., Lenz, P., Urtasun, R. "Are we ready for Autonomous Driving? The '
     'KITTI Vision Benchmark Suite". CVPR 2012.',
+    order=30,
 )

@@ -204,4 +204,5 @@ KIND = SourceKind(
         text="rendered by d3nav's procedural world of unstructured traffic; the generated data "
         "are released under Creative Commons Attribution 4.0",
     ),
+    order=50,
 )
