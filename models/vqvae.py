@@ -1,8 +1,9 @@
 """The VQ-VAE frame tokenizer: a 3x128x256 RGB frame <-> an 8x16 grid of codebook indices.
 
-One file, top to bottom: errors, the config and its presets, input preparation, the
-building blocks, the EMA vector quantizer, the model, the loss, checkpoints (sha256),
-TorchScript export, reconstruction metrics.
+One file, top to bottom: input preparation, the building blocks, the EMA vector
+quantizer, the model, the loss, checkpoints (sha256), TorchScript export, reconstruction
+metrics. The config, its presets and the errors are in the torch-free
+:mod:`models.vqvae_config`.
 
 Contract (DESIGN.md "Frames fed to the tokenizer", "Image tokens"):
 
@@ -49,30 +50,22 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-# Errors, the config and its presets live in the torch-free models.tokenizer_train (so a
-# build's config loads without importing torch); they are re-exported here.
-from models.tokenizer_train import (
+from models.vqvae_config import (
     CHECKPOINT_FORMAT,
     CHECKPOINT_VERSION,
-    PRESETS,
-    VARIANTS,
     CheckpointHashError,
     CheckpointMismatchError,
     TokenizerError,
-    TrainingDivergedError,
     VQVAEConfig,
-    preset,
 )
 from pipelines.contracts.fsutil import sha256_file
 from pipelines.contracts.schema import FRAME_CHANNELS, FRAME_HEIGHT, FRAME_WIDTH
 
 __all__ = [
-    "CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "PRESETS", "RATIO_EPS", "VARIANTS", "AttnBlock",
-    "CheckpointHashError", "CheckpointMismatchError", "Decoder", "EMAVectorQuantizer", "Encoder",
-    "IndexDecoder", "IndexEncoder", "ReconMetrics", "ResBlock", "TokenizerError", "TrainingDivergedError",
-    "VQInfo", "VQVAE", "VQVAEConfig", "check_config", "checkpoint_bytes", "export_torchscript",
-    "load_checkpoint", "prepare_frames", "preset", "read_checkpoint", "reconstruction_loss",
-    "save_checkpoint", "sha256_file", "to_frames", "to_model", "write_atomic",
+    "RATIO_EPS", "AttnBlock", "Decoder", "EMAVectorQuantizer", "Encoder", "IndexDecoder", "IndexEncoder",
+    "ReconMetrics", "ResBlock", "VQInfo", "VQVAE", "check_config", "checkpoint_bytes", "export_torchscript",
+    "load_checkpoint", "prepare_frames", "read_checkpoint", "reconstruction_loss", "save_checkpoint", "to_frames",
+    "to_model", "write_atomic",
 ]
 
 # ---------------------------------------------------------------- input preparation

@@ -54,7 +54,8 @@ from autolabel.importance import (
     importance_map,
     with_ground,
 )
-from models.tokenizer_train import TrainConfig, VQVAEConfig  # torch-free configs
+from models.tokenizer_train import TrainConfig  # torch-free configs
+from models.vqvae_config import VQVAEConfig
 from pipelines.contracts.classes import CLASS_ID
 from pipelines.contracts.errors import ConfigError, D3navError
 from pipelines.engine import RAW, Stage, StageResult

@@ -158,7 +158,7 @@ def _train(name: str, data: dict, train_ids: list[str], importance: bool, steps:
     import torch
 
     from models.tokenizer_train import TrainConfig, train_tokenizer
-    from models.vqvae import preset
+    from models.vqvae_config import preset
     from pipelines.config import stable_hash
     from tests.bench.provenance import code_fingerprint
 
@@ -211,8 +211,8 @@ def _encode_speed(model, frames: np.ndarray) -> tuple[float, float, float]:
     "tokenizer.psnr_gain_vs_downsample_db", "tokenizer.codebook_usage", "tokenizer.perplexity", "tokenizer.encode_fps",
     "tokenizer.encode_gflop_per_frame", "tokenizer.cpu_matmul_gflops"],
     optional=["tokenizer.kitti06_psnr", "tokenizer.cityscapes_psnr"],  # when ../shared/data has the samples
-    sources=["models/vqvae.py", "models/tokenizer_train.py", "autolabel/importance.py", "autolabel/frames.py",
-             "pipelines/stages/ingest.py", "pipelines/stages/tokenizer.py", "pipelines/sources/synthetic",
+    sources=["models/vqvae.py", "models/vqvae_config.py", "models/tokenizer_train.py", "autolabel/importance.py",
+             "autolabel/frames.py", "pipelines/stages/ingest.py", "pipelines/stages/tokenizer.py", "pipelines/sources/synthetic",
              "pipelines/sources/kitti.py", "pipelines/sources/cityscapes.py"])
 def bench_tokenizer(quick: bool) -> list[Figure]:
     from models.tokenizer_train import FrameSet

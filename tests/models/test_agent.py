@@ -14,9 +14,9 @@ import torch
 from models.agent import AgentConfig, AgentError, CausalOdometry, DrivingAgent, drive, load_models
 from models.gpt import GPT, GPTConfig
 from models.sim import arc_templates
-from models.tokenizer_train import preset
 from models.trajectory_quantizer import TrajectoryQuantizer
 from models.vqvae import VQVAE
+from models.vqvae_config import preset
 
 SPEC = "synthetic:seed=31,frames=60,width=256,height=128"
 HORIZON = 2.0  # a short past horizon keeps the recording short: 20 frames + the window

@@ -19,22 +19,24 @@ from models.tokenizer_train import (
 )
 from models.vqvae import (
     VQVAE,
-    CheckpointHashError,
-    CheckpointMismatchError,
     EMAVectorQuantizer,
     ReconMetrics,
-    TokenizerError,
-    TrainingDivergedError,
-    VQVAEConfig,
     export_torchscript,
     load_checkpoint,
     prepare_frames,
-    preset,
     save_checkpoint,
-    sha256_file,
     to_frames,
     to_model,
 )
+from models.vqvae_config import (
+    CheckpointHashError,
+    CheckpointMismatchError,
+    TokenizerError,
+    TrainingDivergedError,
+    VQVAEConfig,
+    preset,
+)
+from pipelines.contracts.fsutil import sha256_file
 
 
 @pytest.fixture(autouse=True, scope="module")

@@ -175,7 +175,8 @@ class TinyTokenizer(Stage):
         import torch
         import torch.nn.functional as F
 
-        from models.vqvae import VQVAE, preset, save_checkpoint, to_model
+        from models.vqvae import VQVAE, save_checkpoint, to_model
+        from models.vqvae_config import preset
 
         frames = np.concatenate([np.load(d / "frames.npy") for _r, d in sorted(ctx.inputs("frames").items())])
         model = VQVAE(preset("tiny"))
