@@ -641,8 +641,8 @@ def load_models(gpt_ckpt: str | Path, data_dir: str | Path, tokenizer_ckpt: str 
     trajectory token). ``tokenizer_ckpt``: the VQ-VAE the dataset was encoded with (checked
     by sha256; :func:`pipelines.manifest.dataset_tokenizer` finds it in the build's cache).
     """
+    from models.gpt_checkpoint import load_model
     from models.gpt_data import check_vocab, read_info
-    from models.gpt_train import load_model
     from models.trajectory_quantizer import TrajectoryQuantizer
     from models.vqvae import load_checkpoint
 

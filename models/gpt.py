@@ -30,7 +30,7 @@ Positions (our choice, documented): every token gets
   cell's recent tokens to the position that predicts the cell lets the tied output
   head score "keep it or move to a similar code" from the first layer, where a model
   trained on a thousand frames would otherwise have to discover the lookup through
-  attention first (measured on commaVQ: see ``models/gpt_train.py``). It is causal:
+  attention first (measured on commaVQ: see ``models/commavq.py``). It is causal:
   every looked-up token lies in an earlier frame block.
 
 All of these are computed from the token ids themselves (:func:`layout_positions`),
@@ -149,6 +149,19 @@ class GPTConfig:
     def arch_diff(self, other: GPTConfig) -> dict[str, tuple]:
         """Architecture fields that differ: ``{name: (self's, other's)}``."""
         return {k: (getattr(self, k), getattr(other, k)) for k in ARCH_FIELDS if getattr(self, k) != getattr(other, k)}
+
+
+def grid_of(info: dict, tokens_per_frame: int) -> tuple[int, int]:
+    """Token grid: ``info["grid"]`` when the dataset states it, else the 1:2 aspect of the
+    128x256 frames (T = 128 → 8 x 16, T = 512 → 16 x 32)."""
+    if "grid" in info:
+        h, w = (int(x) for x in info["grid"])
+    else:
+        h = int(round(math.sqrt(tokens_per_frame / 2)))
+        w = tokens_per_frame // max(h, 1)
+    if h * w != tokens_per_frame:
+        raise WorldModelError(f"meta/info.json: T={tokens_per_frame} is not a {h}x{w} grid; state 'grid': [h, w]")
+    return h, w
 
 
 # ---------------------------------------------------------------- positions from the layout

@@ -6,23 +6,23 @@ default: recordings never used to fit a model or to choose a checkpoint), with t
 baselines measured in the same call:
 
 - **cross-entropy** per loss component (image / video / trajectory, nats per token) and
-  perplexity, teacher-forced (:func:`models.gpt_train.evaluate`);
+  perplexity, teacher-forced (:func:`models.gpt_loop.evaluate`);
 - **trajectory token**: the future-trajectory template of the window's last input
   frame, predicted greedily after one KV-cached forward pass over the input frames
   (:func:`models.gpt.sample_trajectory`). Macro precision / recall / F1 over templates
-  (:func:`models.gpt_train.traj_prf`) against the row's ``traj_future_token``; the
+  (:func:`models.traj_metrics.traj_prf`) against the row's ``traj_future_token``; the
   decoded template path against the row's ``traj_future`` (metres, ego frame at t): mean
-  DTW (:func:`models.gpt_train.dtw`), ADE and FDE (mean / final waypoint distance);
+  DTW (:func:`models.traj_metrics.dtw`), ADE and FDE (mean / final waypoint distance);
 - **baselines** of the trajectory: the most frequent future template of the training
-  windows (F1 and DTW; :func:`models.gpt_train.most_frequent_paths`); constant-velocity
-  extrapolation of the row's ``traj_past`` (:func:`models.gpt_train.constant_velocity_paths`:
-  the last past step repeated) and its yaw-rate variant (:func:`constant_turn_rate_paths`:
+  windows (F1 and DTW; :func:`models.traj_baselines.most_frequent_paths`); constant-velocity
+  extrapolation of the row's ``traj_past`` (:func:`models.traj_baselines.constant_velocity_paths`:
+  the last past step repeated) and its yaw-rate variant (:func:`models.traj_baselines.constant_turn_rate_paths`:
   constant speed and constant turn rate from the last two past steps); two more that
   need no images: the count table "future template given the last input frame's past
-  template" (:func:`past_token_table`) and the training windows' mean future path; the
+  template" (:func:`models.traj_baselines.past_token_table`) and the training windows' mean future path; the
   path baselines' nearest templates are scored as tokens too (F1, accuracy); and the
   ground-truth template itself (the quantization floor of any token predictor);
-- **subsets** of the ground truth (:func:`motion_subsets`): *turning* = the heading of
+- **subsets** of the ground truth (:func:`models.traj_metrics.motion_subsets`): *turning* = the heading of
   the true future path's last segment differs from the current heading (x forward) by
   more than ``turn_deg`` (15 deg); *stopping* = the speed over the true path's last
   segment is below ``stop_mps`` (1 m/s; stopped vehicles are included); DTW of every
@@ -36,16 +36,14 @@ baselines measured in the same call:
   not the tokenizer; baseline: copying the last input frame (decoded the same way). The
   dataset holds tokens, not RGB frames, so the comparison with real frames is not made
   here (the driving agent's Figure-4 grids show them). Optionally a Figure-4 PNG grid
-  (:func:`write_figure`);
+  (:func:`models.next_frame.write_figure`);
 - **speed**: trajectory predictions/s and next frames/s, batched over the split and for
   one window (batch 1, the agent's case, with one torch thread by default).
 
-Windows are cut exactly as :class:`models.gpt_data.ShardWindows` cuts them (the same runs
-of ``meta/windows.parquet``, the same order; a test checks the token sequences are equal)
-but keep each window's float paths, so :class:`EvalWindows` is both the source of the
-teacher-forced CE and the table of ground truth. The window shape (``n_in``, ``n_out``,
-``stride_s``) is not stored in a checkpoint: pass the values the model was trained with
-(``d3nav train-gpt``'s defaults 3, 3, 0.5 s are the defaults here).
+The windows (:class:`models.eval_windows.EvalWindows`) keep each window's float paths
+beside its tokens. The window shape (``n_in``, ``n_out``, ``stride_s``) is not stored in
+a checkpoint: pass the values the model was trained with (``d3nav train-gpt``'s defaults
+3, 3, 0.5 s are the defaults here).
 
 ``main(argv)`` is the command line (``d3nav eval-gpt``).
 """
@@ -58,327 +56,26 @@ import logging
 import math
 import sys
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
-from models.gpt import WorldModelError
-from models.gpt_data import (
-    DatasetError,
-    ShardSchemaError,
-    ShardWindows,
-    VocabMismatchError,
-    check_vocab,
-    full_sequence,
+from models.eval_windows import EvalWindows, batched, load_windows
+from models.gpt import GPT, WorldModelError, sample_frames, sample_trajectory
+from models.gpt_data import DatasetError, VocabMismatchError, check_vocab
+from models.next_frame import load_tokenizer, next_frame_metrics
+from models.traj_baselines import (
+    constant_turn_rate_paths,
+    constant_velocity_paths,
+    most_frequent_paths,
+    past_token_table,
 )
-from pipelines.contracts.schema import Vocab
+from models.traj_metrics import motion_subsets, path_metrics, template_paths, traj_prf
 
 log = logging.getLogger(__name__)
 
-# the frame-row columns the evaluation reads (models.gpt_data.SHARD_COLUMNS plus the float paths)
-EVAL_COLUMNS = ("recording_id", "frame_index", "image_tokens", "traj_past_token", "traj_future_token",
-                "traj_future", "traj_past", "traj_future_valid")
 DEFAULT_LOSS_WEIGHTS = (0.1, 0.3, 0.6)  # only when a checkpoint carries no train_config
-
-
-class TokenizerMismatchError(WorldModelError):
-    """The tokenizer given for decoding is not the one the dataset was encoded with."""
-
-
-# ---------------------------------------------------------------- windows with their ground truth
-
-
-@dataclass
-class EvalWindows:
-    """The windows of one split, as arrays (W windows, F = n_in + n_out frames, N waypoints).
-
-    ``tokens`` (W, L) int64 and ``components`` (W, L) int8: DESIGN.md layout of each
-    window (unpadded, L = its own length); ``image_tokens`` (W, F, T); ``past_tokens``
-    (W, F) past-trajectory templates per frame; ``future_token`` (W,) the last input
-    frame's future template; ``future_path`` / ``past_path`` (W, N, 2) that frame's
-    ``traj_future`` / ``traj_past`` in metres (ego frame at t, x forward, y left; past
-    oldest first); ``recording`` (W,) ids and ``frame`` (W,) the last input frame's index.
-    Indexing gives ``(tokens, components)`` as the training sources do.
-    """
-
-    vocab: Vocab
-    n_in: int
-    n_out: int
-    step: int  # frames between window frames
-    waypoint_dt: float  # seconds between waypoints (horizon / N)
-    tokens: np.ndarray
-    components: np.ndarray
-    image_tokens: np.ndarray
-    past_tokens: np.ndarray
-    future_token: np.ndarray
-    future_path: np.ndarray
-    past_path: np.ndarray
-    recording: np.ndarray
-    frame: np.ndarray
-
-    def __len__(self) -> int:
-        return int(self.tokens.shape[0])
-
-    def __getitem__(self, i: int) -> tuple[np.ndarray, np.ndarray]:
-        return self.tokens[i], self.components[i]
-
-    @property
-    def seq_len(self) -> int:
-        return int(self.tokens.shape[1])
-
-    @property
-    def context_len(self) -> int:
-        """Tokens of the input frame blocks (up to and excluding BOS_TRAJ)."""
-        return self.n_in * (2 + self.image_tokens.shape[2])
-
-    def context(self, templates: np.ndarray | None = None, device="cpu"):
-        """(W, P) torch prefixes: the input frame blocks, and with ``templates`` (W,) also
-        ``BOS_TRAJ`` and that future-trajectory token (the prefix of the output frames)."""
-        import torch
-
-        ctx = self.tokens[:, :self.context_len]
-        if not (self.tokens[:, self.context_len] == self.vocab.bos_traj).all():
-            raise WorldModelError("window layout: BOS_TRAJ is not after the input frames (DESIGN.md layout)")
-        if templates is not None:
-            extra = np.stack([np.full(len(ctx), self.vocab.bos_traj),
-                              np.asarray(templates, np.int64) + self.vocab.traj_offset], 1)
-            ctx = np.concatenate([ctx, extra], 1)
-        return torch.from_numpy(np.ascontiguousarray(ctx, dtype=np.int64)).to(device)
-
-    def subset(self, idx: np.ndarray) -> EvalWindows:
-        idx = np.asarray(idx, dtype=np.int64)
-        arrays = {k: getattr(self, k)[idx] for k in ("tokens", "components", "image_tokens", "past_tokens",
-                                                      "future_token", "future_path", "past_path", "recording",
-                                                      "frame")}
-        return EvalWindows(self.vocab, self.n_in, self.n_out, self.step, self.waypoint_dt, **arrays)
-
-
-def _fixed_list(col, width: int, dtype) -> np.ndarray:
-    """A pyarrow fixed-size-list column → (rows, width) array."""
-    flat = col.combine_chunks().flatten().to_numpy(zero_copy_only=False)
-    return np.asarray(flat, dtype=dtype).reshape(-1, width)
-
-
-def load_windows(data_dir: str | Path, split: str = "test", n_in: int = 3, n_out: int = 3, stride_s: float = 0.5,
-                 window_stride: int = 1, max_windows: int | None = None) -> EvalWindows:
-    """Every window of ``split`` (``n_in`` + ``n_out`` frames ``stride_s`` seconds apart,
-    starts ``window_stride`` frames apart) with its ground-truth paths.
-
-    ``max_windows`` keeps that many, evenly spaced over the split (deterministic).
-    Raises :class:`ShardSchemaError` naming the shard when a column is missing and
-    :class:`DatasetError` when the split has no window.
-    """
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    sw = ShardWindows(data_dir, split, n_in, n_out, stride_s, "full", window_stride=window_stride)
-    info, vocab, t = sw.info, sw.vocab, sw.info.tokens_per_frame
-    for f in sw.files:
-        names = set(pq.read_schema(f).names)
-        missing = [c for c in EVAL_COLUMNS if c not in names]
-        if missing:
-            raise ShardSchemaError(f"{f}: missing column(s) {missing}; the evaluation reads {list(EVAL_COLUMNS)} "
-                                   f"(pipelines.contracts.schema.frame_schema())")
-    table = pa.concat_tables([pq.read_table(f, columns=list(EVAL_COLUMNS)) for f in sw.files])
-    width = table.schema.field("traj_future").type.list_size
-    if width <= 0 or width % 2:
-        raise ShardSchemaError(f"{sw.files[0]}: traj_future is not a fixed-size list of 2N floats (x1, y1, ...)")
-    n_wp = width // 2
-    horizon = float(info.info.get("horizon_s", 4.0))
-    rid = np.asarray(table.column("recording_id").to_pylist(), dtype=object)
-    cols = {
-        "frame_index": table.column("frame_index").to_numpy().astype(np.int64),
-        "image_tokens": _fixed_list(table.column("image_tokens"), t, np.int64),
-        "traj_past_token": table.column("traj_past_token").to_numpy().astype(np.int64),
-        "traj_future_token": table.column("traj_future_token").to_numpy().astype(np.int64),
-        "traj_future": _fixed_list(table.column("traj_future"), width, np.float64).reshape(-1, n_wp, 2),
-        "traj_past": _fixed_list(table.column("traj_past"), width, np.float64).reshape(-1, n_wp, 2),
-        "traj_future_valid": np.asarray(table.column("traj_future_valid").to_numpy(zero_copy_only=False), bool),
-    }
-
-    out: dict[str, list] = {k: [] for k in ("tokens", "components", "image_tokens", "past_tokens", "future_token",
-                                            "future_path", "past_path", "recording", "frame")}
-    order = list(dict.fromkeys(rid.tolist()))  # recordings in shard order, as ShardWindows streams them
-    for r in order:
-        rows = np.flatnonzero(rid == r)
-        rows = rows[np.argsort(cols["frame_index"][rows], kind="stable")]
-        for loc in sw.window_rows(r, cols["frame_index"][rows]):
-            idx = rows[loc]
-            past, last = cols["traj_past_token"][idx], idx[n_in - 1]
-            fut = int(cols["traj_future_token"][last])
-            if past.min() < 0 or fut < 0 or not cols["traj_future_valid"][last]:
-                if sw.runs is not None:
-                    raise DatasetError(f"meta/windows.parquet lists frame {int(cols['frame_index'][idx[0]])} of "
-                                       f"recording {r!r} as valid, but a trajectory of the window is invalid")
-                continue
-            img = cols["image_tokens"][idx]
-            if img.min() < 0 or img.max() >= vocab.image_vocab:
-                raise DatasetError(f"recording {r!r}: image tokens in [{img.min()}, {img.max()}] outside "
-                                   f"[0, V_img={vocab.image_vocab})")
-            seq, comp = full_sequence(vocab, img, past, fut, n_in, None)
-            for k, v in (("tokens", seq), ("components", comp), ("image_tokens", img), ("past_tokens", past),
-                         ("future_token", fut), ("future_path", cols["traj_future"][last]),
-                         ("past_path", cols["traj_past"][last]), ("recording", r),
-                         ("frame", int(cols["frame_index"][last]))):
-                out[k].append(v)
-    if not out["tokens"]:
-        raise DatasetError(f"{sw.info.root}: the {split} split has no window of {n_in}+{n_out} frames "
-                           f"{stride_s} s apart with valid trajectories")
-    w = EvalWindows(vocab, n_in, n_out, sw.step, horizon / n_wp,
-                    **{k: np.stack(v) if k in ("tokens", "components", "image_tokens", "past_tokens", "future_path",
-                                               "past_path") else np.asarray(v) for k, v in out.items()})
-    if max_windows is not None and max_windows < len(w):
-        w = w.subset(np.unique(np.linspace(0, len(w) - 1, max(1, max_windows)).round().astype(np.int64)))
-    return w
-
-
-def past_token_table(past: np.ndarray, future: np.ndarray, k: int) -> np.ndarray:
-    """Baseline: the most frequent future template after each past template (K,) in the
-    training pairs ``past`` (M,) → ``future`` (M,); past templates never seen get the overall
-    most frequent future template (the count-table baseline of the trajectory token)."""
-    counts = np.zeros((k, k), np.int64)
-    np.add.at(counts, (np.asarray(past, np.int64), np.asarray(future, np.int64)), 1)
-    overall = int(np.bincount(np.asarray(future, np.int64), minlength=k).argmax())
-    return np.where(counts.sum(1) > 0, counts.argmax(1), overall)
-
-
-# ---------------------------------------------------------------- trajectory baselines and subsets
-
-
-def constant_turn_rate_paths(past: np.ndarray) -> np.ndarray:
-    """Baseline: constant speed and constant turn rate from the last two past steps.
-
-    ``past`` (B, N, 2), oldest first, at t − H … t − H/N in the ego frame at t (origin =
-    now). The last step (past[-1] → origin) gives the speed and heading θ; the turn per
-    step Δθ is the heading change from the step before it (past[-2] → past[-1]), wrapped
-    to (−π, π]. Future waypoint k = Σ_{j=1..k} |step| (cos, sin)(θ + j Δθ), metres, (B, N, 2).
-    With Δθ = 0 it equals :func:`models.gpt_train.constant_velocity_paths`.
-    """
-    p = np.asarray(past, dtype=np.float64)
-    if p.ndim != 3 or p.shape[1] < 2 or p.shape[2] != 2:
-        raise WorldModelError(f"past paths must be (B, N >= 2, 2), got {p.shape}")
-    last = -p[:, -1]  # origin - past[-1]
-    prev = p[:, -1] - p[:, -2]
-    theta = np.arctan2(last[:, 1], last[:, 0])
-    dtheta = np.angle(np.exp(1j * (theta - np.arctan2(prev[:, 1], prev[:, 0]))))
-    # a near-zero step has no heading: no turn then
-    dtheta = np.where((np.linalg.norm(prev, axis=1) > 1e-3) & (np.linalg.norm(last, axis=1) > 1e-3), dtheta, 0.0)
-    speed = np.linalg.norm(last, axis=1)  # metres per waypoint interval
-    j = np.arange(1, p.shape[1] + 1, dtype=np.float64)[None]
-    ang = theta[:, None] + j * dtheta[:, None]
-    steps = speed[:, None, None] * np.stack([np.cos(ang), np.sin(ang)], -1)
-    return np.cumsum(steps, axis=1)
-
-
-def motion_subsets(future: np.ndarray, waypoint_dt: float, turn_deg: float = 15.0,
-                   stop_mps: float = 1.0) -> dict[str, np.ndarray]:
-    """Boolean masks (B,) of the *turning* and *stopping* ground-truth futures.
-
-    ``future`` (B, N, 2) metres at t + dt … t + N dt (``waypoint_dt`` = dt seconds).
-    turning: the last segment (waypoint N−1 → N; from the origin when N = 1) heads more
-    than ``turn_deg`` away from the current heading (+x), counted only while that segment
-    moves at ``stop_mps`` or more (a standing vehicle has no heading); stopping: that
-    segment's speed is below ``stop_mps`` m/s (vehicles already standing included).
-    """
-    f = np.asarray(future, dtype=np.float64)
-    prev = f[:, -2] if f.shape[1] >= 2 else np.zeros_like(f[:, -1])
-    seg = f[:, -1] - prev
-    speed = np.linalg.norm(seg, axis=1) / waypoint_dt
-    heading = np.degrees(np.abs(np.arctan2(seg[:, 1], seg[:, 0])))
-    stopping = speed < stop_mps
-    turning = ~stopping & (heading > turn_deg)
-    return {"turning": turning, "stopping": stopping, "turning_or_stopping": turning | stopping}
-
-
-def path_metrics(pred: np.ndarray, true: np.ndarray) -> dict:
-    """Mean DTW, ADE and FDE (metres) of paths (B, N, 2) against the true paths."""
-    from models.gpt_train import dtw
-
-    pred, true = np.asarray(pred, np.float64), np.asarray(true, np.float64)
-    if len(pred) == 0:
-        return {"dtw_m": None, "ade_m": None, "fde_m": None}
-    d = np.linalg.norm(pred - true, axis=-1)
-    return {"dtw_m": float(np.mean([dtw(a, b) for a, b in zip(pred, true, strict=True)])),
-            "ade_m": float(d.mean()), "fde_m": float(d[:, -1].mean())}
-
-
-# ---------------------------------------------------------------- tokenizer
-
-
-def load_tokenizer(path: str | Path, info: dict, info_path: Path):
-    """The VQ-VAE of ``path``, checked against the dataset: sha256 (``info["tokenizer"]``),
-    codebook size V_img and tokens per frame T. Raises :class:`TokenizerMismatchError`."""
-    from models.vqvae import load_checkpoint, sha256_file
-
-    path = Path(path)
-    if not path.is_file():
-        raise TokenizerMismatchError(f"tokenizer checkpoint {path} does not exist")
-    want = (info.get("tokenizer") or {}).get("sha256")
-    got = sha256_file(path)
-    if want and got != want.lower():
-        raise TokenizerMismatchError(f"tokenizer checkpoint {path} has sha256 {got}, but {info_path} says the dataset "
-                                     f"was encoded with {want}: its decoder would not invert these tokens")
-    if not want:
-        log.warning("%s names no tokenizer sha256: %s is used unverified", info_path, path)
-    model, _ = load_checkpoint(path, got)
-    if model.cfg.codebook_size != int(info["V_img"]) or model.cfg.tokens != int(info["T"]):
-        raise TokenizerMismatchError(f"tokenizer {path} has codebook {model.cfg.codebook_size} and T="
-                                     f"{model.cfg.tokens}, {info_path} says V_img={info['V_img']}, T={info['T']}")
-    return model
-
-
-def decode_tokens(tokenizer, tokens: np.ndarray, batch: int = 32) -> np.ndarray:
-    """(B, T) image tokens → (B, 3, 128, 256) float32 images in [-1, 1] (clipped)."""
-    import torch
-
-    out = []
-    with torch.no_grad():
-        for a in range(0, len(tokens), batch):
-            x = torch.from_numpy(np.asarray(tokens[a:a + batch], dtype=np.int64))
-            out.append(tokenizer.decode_indices(x).clamp(-1, 1).numpy())
-    return np.concatenate(out) if out else np.zeros((0, 3, 128, 256), np.float32)
-
-
-def image_errors(pred: np.ndarray, target: np.ndarray) -> dict:
-    """PSNR (dB, per frame then averaged over frames with a finite value) and RMSE of
-    intensities in [0, 1] between images (B, 3, H, W) in [-1, 1]."""
-    from models.gpt_train import psnr
-
-    per = [psnr(a, b) for a, b in zip(pred, target, strict=True)]
-    finite = [x for x in per if math.isfinite(x)]
-    rmse = [float(np.sqrt(np.mean((np.asarray(a, np.float64) - b) ** 2))) / 2.0 for a, b in zip(pred, target,
-                                                                                                    strict=True)]
-    return {"psnr_db": float(np.mean(finite)) if finite else None, "rmse": float(np.mean(rmse)) if rmse else None,
-            "identical_frames": int(len(per) - len(finite))}
-
-
-def write_figure(path: str | Path, inputs: np.ndarray, pred: np.ndarray, truth: np.ndarray,
-                 labels: list[str], row_labels: list[str] | None = None) -> Path:
-    """A Figure-4 style grid PNG: one row per window, the input frames, the predicted next
-    frame and the ground truth. ``inputs`` (R, n_in, 3, H, W), ``pred`` / ``truth``
-    (R, 3, H, W), all in [-1, 1]; ``labels``: the column titles."""
-    from PIL import Image, ImageDraw
-
-    tiles = np.concatenate([inputs, pred[:, None], truth[:, None]], axis=1)  # (R, C, 3, H, W)
-    r, c, _, h, w = tiles.shape
-    if len(labels) != c:
-        raise WorldModelError(f"{len(labels)} column labels for {c} columns")
-    head, gap = 16, 2
-    canvas = Image.new("RGB", (c * (w + gap) - gap, head + r * (h + gap) - gap), (255, 255, 255))
-    draw = ImageDraw.Draw(canvas)
-    for j, text in enumerate(labels):
-        draw.text((j * (w + gap) + 4, 2), text, fill=(0, 0, 0))
-    for i in range(r):
-        for j in range(c):
-            u8 = ((np.clip(tiles[i, j], -1, 1) + 1) * 127.5).round().astype(np.uint8).transpose(1, 2, 0)
-            canvas.paste(Image.fromarray(u8), (j * (w + gap), head + i * (h + gap)))
-        if row_labels:
-            draw.text((4, head + i * (h + gap) + 2), row_labels[i], fill=(255, 255, 0))
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    canvas.save(path)
-    return path
 
 
 # ---------------------------------------------------------------- the evaluation
@@ -399,12 +96,6 @@ def _check_model(model, ckpt: Path, windows: EvalWindows) -> None:
                                   f"max_frames={model.cfg.max_frames}")
 
 
-def _batched(fn, x, batch_size: int):
-    import torch
-
-    return torch.cat([fn(x[a:a + batch_size]) for a in range(0, x.shape[0], batch_size)])
-
-
 def predict_trajectories(model, win: EvalWindows, batch_size: int = 32) -> tuple[np.ndarray, float]:
     """Greedy future template (W,) of every window after one KV-cached pass over its input
     frames, and the seconds it took."""
@@ -412,7 +103,7 @@ def predict_trajectories(model, win: EvalWindows, batch_size: int = 32) -> tuple
 
     ctx = win.context()
     t0 = time.perf_counter()
-    pred = _batched(lambda x: sample_trajectory(model, x, temperature=0.0), ctx, batch_size).cpu().numpy()
+    pred = batched(lambda x: sample_trajectory(model, x, temperature=0.0), ctx, batch_size).cpu().numpy()
     return pred, time.perf_counter() - t0
 
 
@@ -422,8 +113,6 @@ def trajectory_metrics(pred: np.ndarray, win: EvalWindows, train: EvalWindows, q
     per subset: DTW of every method) for predicted templates ``pred`` (W,) on ``win``,
     the baselines fitted on the ``train`` windows; ``quant``: the dataset's
     :class:`models.trajectory_quantizer.TrajectoryQuantizer`."""
-    from models.gpt_train import constant_velocity_paths, most_frequent_paths, traj_prf
-
     n, k, true, n_in = len(win), quant.K, win.future_token, win.n_in
     templates = quant.templates.reshape(k, -1, 2).astype(np.float64)
     if templates.shape[1] != win.future_path.shape[1]:
@@ -464,48 +153,6 @@ def trajectory_metrics(pred: np.ndarray, win: EvalWindows, train: EvalWindows, q
     return traj, subsets
 
 
-def next_frame_metrics(model, win: EvalWindows, pred: np.ndarray, tokenizer, fps: float, batch_size: int = 32,
-                       temperature: float = 0.0, top_k: int | None = None, seed: int = 0,
-                       figure: str | Path | None = None, figure_windows: int = 4) -> tuple[dict, float]:
-    """The first output frame generated after the input frames, BOS_TRAJ and the predicted
-    template ``pred`` (W,), decoded and compared with the decoded ground truth, against
-    copying the last (and the first) input frame; optionally the Figure-4 grid. Returns
-    (metrics, seconds of generation)."""
-    import torch
-
-    from models.gpt import sample_frames
-
-    n, n_in = len(win), win.n_in
-    prefix = win.context(pred)
-    g = torch.Generator(device=prefix.device).manual_seed(seed)
-    t0 = time.perf_counter()
-    gen = _batched(lambda x: sample_frames(model, x, 1, temperature=temperature, top_k=top_k, generator=g)[:, 0],
-                   prefix, batch_size).cpu().numpy()
-    gen_s = time.perf_counter() - t0
-    gt_tok, last_tok, first_tok = (win.image_tokens[:, j] for j in (n_in, n_in - 1, 0))
-    img_pred, img_gt, img_last = (decode_tokens(tokenizer, x, batch_size) for x in (gen, gt_tok, last_tok))
-    dt = win.step / fps
-    out = {
-        "skipped": None, "horizon_s": dt,
-        "sampling": "greedy" if temperature <= 0 else f"temperature {temperature}, top_k {top_k}",
-        "target": "decoded ground-truth tokens of the first output frame",
-        "real_frames": "not compared: the dataset's shards hold tokens, not RGB frames",
-        "model": {**image_errors(img_pred, img_gt), "token_accuracy": float(np.mean(gen == gt_tok))},
-        "copy_last": {**image_errors(img_last, img_gt), "token_accuracy": float(np.mean(last_tok == gt_tok))},
-    }
-    if n_in > 1:  # copying an older frame: how fast the scene changes
-        out["copy_first"] = {**image_errors(decode_tokens(tokenizer, first_tok, batch_size), img_gt),
-                             "token_accuracy": float(np.mean(first_tok == gt_tok)), "age_s": n_in * dt}
-    if figure is not None:
-        rows = np.unique(np.linspace(0, n - 1, max(1, min(figure_windows, n))).round().astype(np.int64))
-        inputs = np.stack([decode_tokens(tokenizer, win.image_tokens[rows, j], batch_size) for j in range(n_in)], 1)
-        labels = [f"input t{-(n_in - 1 - j) * dt:+.1f} s" if j < n_in - 1 else "input t" for j in range(n_in)]
-        labels += [f"predicted t+{dt:.1f} s", f"ground truth t+{dt:.1f} s"]
-        rl = [f"{win.recording[i]} #{win.frame[i]}" for i in rows]
-        out["figure"] = str(write_figure(figure, inputs, img_pred[rows], img_gt[rows], labels, rl))
-    return out, gen_s
-
-
 def evaluate_dataset(ckpt: str | Path, data_dir: str | Path, tokenizer_ckpt: str | Path | None = None,
                      split: str = "test", n_in: int = 3, n_out: int = 3, stride_s: float = 0.5,
                      batch_size: int = 32, window_stride: int = 1, max_windows: int | None = None,
@@ -526,8 +173,9 @@ def evaluate_dataset(ckpt: str | Path, data_dir: str | Path, tokenizer_ckpt: str
     """
     import torch
 
+    from models.gpt_checkpoint import load_checkpoint, load_model
     from models.gpt_data import read_info
-    from models.gpt_train import evaluate, load_checkpoint, load_model, throughput
+    from models.gpt_loop import evaluate
     from models.trajectory_quantizer import TemplateError, TrajectoryQuantizer
 
     if threads:
@@ -604,53 +252,27 @@ def evaluate_dataset(ckpt: str | Path, data_dir: str | Path, tokenizer_ckpt: str
 
 
 def template_paths_of(templates: np.ndarray, ids: np.ndarray) -> np.ndarray:
-    """Template ids (B,) → paths (B, N, 2) metres (:func:`models.gpt_train.template_paths`)."""
-    from models.gpt_train import template_paths
-
+    """Template ids (B,) → paths (B, N, 2) metres (:func:`models.traj_metrics.template_paths`)."""
     return template_paths(templates, ids).astype(np.float64)
 
 
-# ---------------------------------------------------------------- the synthetic dataset's recipe
+# ---------------------------------------------------------------- speed
 
 
-def synthetic_recipe(quick: bool = False):
-    """The :class:`models.gpt_train.GPTTrainConfig` of the GPT trained on the default
-    synthetic build (6 train recordings of 200 frames at 10 Hz, 570 windows of 3 + 3 frames
-    0.5 s apart, 783 tokens each), for a CPU budget of at most 30 min of wall time on two
-    shared cores: size ``cpu`` (4 layers x 128, ~1.0 M parameters), 150 pre-training steps
-    then 150 fine-tuning steps of 16 windows, each phase capped by ``max_time_s`` (10 + 15
-    min). No dropout: attention dropout makes PyTorch's CPU attention fall back to the math
-    kernel (8x slower per step, measured) and the data are too few for the steps it would
-    cost; held-out selection of ``best.pt`` on the validation split guards against
-    over-fitting (with 350 fine-tuning steps the held-out loss was best at step 100 and rose
-    after it). Fine-tuning weights the trajectory loss 0.6 (its tokens are 0.9 % of a
-    window). ``quick``: size ``tiny``, a few steps (benchmark smoke runs). The same recipe as
-    a file: ``python -m models.gpt_train --data work/dataset --out work/gpt-synth --config
-    recipe.json`` with these fields.
-
-    Measured (2026-12-12, 2-core machine, ``nice -n 5``, the default build of this commit's
-    stages): 5 min 35 s wall in all (pre-training 150 steps in 146 s, held-out best 4.882 at
-    step 100; fine-tuning 150 steps in 179 s, held-out best 4.579 at step 150; 10 min 16 s with
-    the test suite running beside it). Test-split figures: ``tests/bench/RESULTS.md`` (group
-    ``gpt_synth``).
-    """
-    from models.gpt_train import GPTTrainConfig, TrainConfig
-
-    common = dict(batch_size=16, weight_decay=0.1, eval_batch_size=32, threads=2, seed=0, progress=False)
-    if quick:
-        common.update(batch_size=4)
-        return GPTTrainConfig(size="tiny", dropout=0.0, history_frames=3,
-                              pretrain=TrainConfig(max_steps=3, lr=2e-3, warmup_steps=1, loss_weights=(0.3, 0.7, 0.0),
-                                                   eval_interval=3, checkpoint_interval=3, eval_batches=1,
-                                                   max_time_s=120, **common),
-                              finetune=TrainConfig(max_steps=8, lr=2e-3, warmup_steps=2, loss_weights=(0.1, 0.3, 0.6),
-                                                   eval_interval=4, checkpoint_interval=4, eval_batches=1,
-                                                   max_time_s=180, **common))
-    return GPTTrainConfig(size="cpu", n_in=3, n_out=3, stride_s=0.5, dropout=0.0, history_frames=3,
-                          pretrain=TrainConfig(max_steps=150, lr=2e-3, warmup_steps=10, loss_weights=(0.3, 0.7, 0.0),
-                                               eval_interval=50, checkpoint_interval=50, max_time_s=600, **common),
-                          finetune=TrainConfig(max_steps=150, lr=1e-3, warmup_steps=10, loss_weights=(0.1, 0.3, 0.6),
-                                               eval_interval=25, checkpoint_interval=25, max_time_s=900, **common))
+@torch.no_grad()
+def throughput(model: GPT, context: torch.Tensor, what: str = "frame", n: int = 1, use_cache: bool = True,
+               repeats: int = 1) -> float:
+    """Frames/s of next-frame generation (``what='frame'``: ``n`` frames after ``context``)
+    or predictions/s of the trajectory token (``what='traj'``), over batch and repeats."""
+    fn = {"frame": lambda: sample_frames(model, context, n, temperature=1.0, use_cache=use_cache,
+                                         generator=torch.Generator(device=context.device).manual_seed(0)),
+          "traj": lambda: sample_trajectory(model, context, use_cache=use_cache)}[what]
+    fn()  # warm-up
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        fn()
+    dt = time.perf_counter() - t0
+    return context.shape[0] * repeats * (n if what == "frame" else 1) / dt
 
 
 # ---------------------------------------------------------------- command line

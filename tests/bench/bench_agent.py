@@ -48,7 +48,8 @@ def _gt_past(recording, fps_t_ns: np.ndarray, horizon_s: float, n: int = 8):
 
 
 @register("agent", figures=["agent.fps", "agent.past_path_ade_m"],
-          sources=["models/agent.py", "models/gpt.py", "models/vqvae.py", "models/mpc.py",
+          sources=["models/agent.py", "models/gpt.py", "models/gpt_checkpoint.py", "models/vqvae.py",
+                   "models/vqvae_config.py", "models/mpc.py",
                    "models/trajectory_quantizer.py", "autolabel/tracking.py", "autolabel/vo.py",
                    "pipelines/sources/synthetic"])
 def bench_agent(quick: bool) -> list[Figure]:
@@ -63,9 +64,9 @@ def bench_agent(quick: bool) -> list[Figure]:
     work = REPO / "work"
     if quick:
         from models.sim import arc_templates
-        from models.tokenizer_train import preset
         from models.trajectory_quantizer import TrajectoryQuantizer
         from models.vqvae import VQVAE
+        from models.vqvae_config import preset
 
         spec, horizon, fps = "synthetic:seed=31,frames=60,width=256,height=128", 2.0, 10.0
         torch.manual_seed(0)
@@ -88,7 +89,7 @@ def bench_agent(quick: bool) -> list[Figure]:
 
             info = read_info(data)
             with tempfile.TemporaryDirectory() as d:
-                from models.gpt_train import save_checkpoint
+                from models.gpt_checkpoint import save_checkpoint
 
                 gc = GPTConfig.from_size("XS", image_vocab=info.vocab.image_vocab, traj_vocab=info.vocab.traj_vocab,
                                          tokens_per_frame=info.tokens_per_frame)

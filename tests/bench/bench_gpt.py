@@ -56,9 +56,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from models.commavq import CommaVQRecipe, run_commavq
 from models.gpt import GPT, normalise_weights, sample_frames, weighted_loss
+from models.gpt_checkpoint import load_model
 from models.gpt_data import frames_sequence
-from models.gpt_train import CommaVQRecipe, load_model, run_commavq
 from pipelines.contracts.schema import Vocab
 from tests.bench.harness import Figure, register
 from tests.conftest import SHARED_DATA
@@ -118,7 +119,8 @@ def generation_times(model: GPT, prefix: torch.Tensor, repeats: int = 1) -> tupl
     return out[0], out[1]
 
 
-GPT_SOURCES = ["models/gpt.py", "models/gpt_train.py", "models/gpt_data.py"]
+GPT_SOURCES = ["models/gpt.py", "models/gpt_train.py", "models/gpt_loop.py", "models/gpt_checkpoint.py",
+               "models/commavq.py", "models/gpt_data.py"]
 
 
 @register("gpt", figures=["gpt.commavq_heldout_ce", "gpt.commavq_bigram_baseline_ce", "gpt.kv_cache_speedup",
@@ -183,8 +185,8 @@ def _reusable_checkpoint(ckpt: Path, data: Path) -> str | None:
     trained by this benchmark on the current code (its group's code fingerprint), be a
     fine-tuned model with the dataset's vocabulary and be newer than the dataset."""
     from models.gpt import GPTConfig, WorldModelError
+    from models.gpt_checkpoint import load_checkpoint
     from models.gpt_data import check_vocab, read_info
-    from models.gpt_train import load_checkpoint
     from tests.bench.provenance import code_fingerprint
 
     if not ckpt.is_file():
@@ -209,10 +211,12 @@ def _reusable_checkpoint(ckpt: Path, data: Path) -> str | None:
                                 "gpt.traj_dtw_mostfreq_baseline", "gpt.traj_dtw_cv_baseline", "gpt.next_frame_psnr",
                                 "gpt.copy_last_frame_psnr"],
           # not tests/bench/quick_data.py: the quick (smoke) input never makes a stored figure
-          sources=[*GPT_SOURCES, "models/gpt_eval.py", "models/trajectory_quantizer.py", "models/vqvae.py"])
+          sources=[*GPT_SOURCES, "models/gpt_eval.py", "models/eval_windows.py", "models/next_frame.py",
+                   "models/traj_metrics.py", "models/traj_baselines.py", "models/trajectory_quantizer.py",
+                   "models/vqvae.py", "models/vqvae_config.py"])
 def bench_gpt_synth(quick: bool) -> list[Figure]:
-    from models.gpt_eval import evaluate_dataset, synthetic_recipe
-    from models.gpt_train import train_gpt
+    from models.gpt_eval import evaluate_dataset
+    from models.gpt_train import synthetic_recipe, train_gpt
 
     if quick:  # a smoke run on the small quick dataset, never the reported figures
         from tests.bench.quick_data import quick_dataset

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import torch
 
+from models.commavq import CountTable, choose_alpha, per_position_unigram_ce
 from models.gpt import (
     GPT,
     ConfigMismatchError,
@@ -27,6 +28,7 @@ from models.gpt import (
     sample_trajectory,
     weighted_loss,
 )
+from models.gpt_checkpoint import load_checkpoint
 from models.gpt_data import (
     IMAGE,
     NONE,
@@ -41,27 +43,12 @@ from models.gpt_data import (
     frames_sequence,
     parse_frames_sequence,
 )
-from models.gpt_train import (
-    CountTable,
-    GPTTrainConfig,
-    TrainConfig,
-    choose_alpha,
-    constant_velocity_paths,
-    dtw,
-    evaluate,
-    load_checkpoint,
-    main,
-    mean_dtw,
-    most_frequent_paths,
-    per_position_unigram_ce,
-    predicted_frame_psnr,
-    psnr,
-    template_paths,
-    throughput,
-    train,
-    train_gpt,
-    traj_prf,
-)
+from models.gpt_eval import throughput
+from models.gpt_loop import TrainConfig, evaluate, train
+from models.gpt_train import GPTTrainConfig, main, train_gpt
+from models.next_frame import predicted_frame_psnr, psnr
+from models.traj_baselines import constant_velocity_paths, most_frequent_paths
+from models.traj_metrics import dtw, mean_dtw, template_paths, traj_prf
 from pipelines.contracts.schema import Vocab, build_sequence, frame_schema, parse_sequence
 
 REPO = Path(__file__).resolve().parents[2]
@@ -576,7 +563,7 @@ def test_corrupt_shards_and_checkpoints_are_named(tmp_path):
 
 
 def test_commavq_token_files_are_checked(tmp_path):
-    from models.gpt_train import run_commavq
+    from models.commavq import run_commavq
 
     with pytest.raises(WorldModelError, match=r"nope.npy: not found; expected commaVQ tokens"):
         run_commavq(tmp_path / "nope.npy", tmp_path / "out")

@@ -13,26 +13,16 @@ import numpy as np
 import pytest
 import torch
 
+from models.eval_windows import load_windows
 from models.gpt import GPT, GPTConfig, WorldModelError
+from models.gpt_checkpoint import save_checkpoint
 from models.gpt_data import ShardSchemaError, ShardWindows, VocabMismatchError
-from models.gpt_eval import (
-    TokenizerMismatchError,
-    constant_turn_rate_paths,
-    evaluate_dataset,
-    image_errors,
-    load_windows,
-    main,
-    motion_subsets,
-    path_metrics,
-)
-from models.gpt_train import (
-    GPTTrainConfig,
-    TrainConfig,
-    constant_velocity_paths,
-    save_checkpoint,
-    train_gpt,
-    traj_prf,
-)
+from models.gpt_eval import evaluate_dataset, main
+from models.gpt_loop import TrainConfig
+from models.gpt_train import GPTTrainConfig, train_gpt
+from models.next_frame import TokenizerMismatchError, image_errors
+from models.traj_baselines import constant_turn_rate_paths, constant_velocity_paths
+from models.traj_metrics import motion_subsets, path_metrics, traj_prf
 from models.trajectory_quantizer import TrajectoryQuantizer
 from pipelines.contracts.schema import Vocab
 
@@ -142,8 +132,9 @@ def save_gpt(path: Path, cfg: GPTConfig, seed: int = 0) -> Path:
 
 
 def save_tokenizer(path: Path, codebook: int = 16) -> str:
-    from models.vqvae import VQVAE, preset
+    from models.vqvae import VQVAE
     from models.vqvae import save_checkpoint as save_vq
+    from models.vqvae_config import preset
 
     torch.manual_seed(0)
     model = VQVAE(preset("tiny", codebook_size=codebook))
@@ -313,8 +304,9 @@ def test_bad_input_is_named(tmp_path):
     # a tokenizer the dataset was not encoded with
     tok2 = tmp_path / "tok2.pt"
     torch.manual_seed(1)
-    from models.vqvae import VQVAE, preset
+    from models.vqvae import VQVAE
     from models.vqvae import save_checkpoint as save_vq
+    from models.vqvae_config import preset
 
     save_vq(VQVAE(preset("tiny", codebook_size=16, code_dim=4)), tok2)
     with pytest.raises(TokenizerMismatchError, match=f"tok2.pt has sha256 .* was encoded with {sha}"):
@@ -349,7 +341,7 @@ def test_command_line(tmp_path, capsys):
 
 
 def test_past_token_table_by_hand():
-    from models.gpt_eval import past_token_table
+    from models.traj_baselines import past_token_table
 
     past = np.array([0, 0, 0, 1, 1, 2])
     fut = np.array([3, 3, 1, 2, 2, 2])
