@@ -32,17 +32,22 @@ Outputs (``VOResult``): per frame the final (windowed) camera-to-world pose, the
 **causal** pose (what was known at that frame, data up to it only), a quality flag, the
 number of tracked and inlier points; the landmarks in world coordinates. Poses are up
 to one global scale (the first initialisation baseline is 1).
+
+Settings: :class:`autolabel.vo_config.VOConfig`; projection, triangulation and the
+textbook frame-to-frame baseline: :mod:`autolabel.two_view`.
 """
 
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
 from autolabel.geometry import inv
+from autolabel.two_view import common_tracks, project, triangulate
+from autolabel.vo_config import VOConfig
 
 log = logging.getLogger(__name__)
 
@@ -57,94 +62,6 @@ DYNAMIC = 6  # pose estimated, but a large part of the tracks moves independentl
 FLAG_NAMES = {OK: "ok", INIT: "init", STATIONARY: "stationary", REINIT: "reinit", LOST: "lost",
               NO_FEATURES: "no_features", DYNAMIC: "dynamic"}
 VALID_FLAGS = (OK, STATIONARY, REINIT, DYNAMIC)
-
-
-@dataclass(frozen=True)
-class VOConfig:
-    # RANSAC threshold (pixels) and confidence of the essential matrix and PnP.
-    ransac_px: float = 1.0
-    ransac_confidence: float = 0.999
-    pnp_px: float = 2.0
-    # Median track displacement (pixels, at 1000 px focal length) that makes a keyframe.
-    kf_parallax_px: float = 12.0
-    # Median displacement needed to initialise a map (a longer first baseline).
-    init_parallax_px: float = 40.0
-    # Also a keyframe when fewer than this fraction of the landmarks remain tracked.
-    kf_min_tracked: float = 0.5
-    # Median flow below this (pixels at 1000 px focal length) = the camera did not move.
-    stationary_px: float = 0.25
-    # Minimum features to do anything, inliers to accept an initialisation / a PnP pose.
-    min_features: int = 30
-    min_init_inliers: int = 60
-    min_pnp_inliers: int = 25
-    # Minimum triangulation angle (degrees) and max reprojection error (pixels) of landmarks.
-    min_tri_angle_deg: float = 0.6
-    max_reproj_px: float = 2.0
-    # Sliding window: keyframes optimised jointly; landmarks per optimisation.
-    window: int = 6
-    max_ba_landmarks: int = 200
-    ba_iterations: int = 4
-    pixel_sigma: float = 1.0
-    huber_k: float = 1.345
-    # Final smoothing: one batch bundle adjustment over all keyframes of each map
-    # (the causal estimate never sees it).
-    final_ba: bool = True
-    final_ba_iterations: int = 4
-    final_max_landmarks: int = 2000
-    # ... and at least this many per keyframe (long recordings need more to hold the scale).
-    final_landmarks_per_kf: int = 20
-    # Initialisation when one motion does not explain most tracks (a big moving object):
-    # fit a second essential matrix to the outliers and keep the more forward motion.
-    forward_prior: bool = True
-    # A frame whose tracks disagree with its pose (Sampson error > 2 px) beyond this
-    # fraction is flagged DYNAMIC.
-    dynamic_fraction: float = 0.3
-    # Ground-plane scale: with the camera pitch known, the camera's height over the road is
-    # constant, so the map's scale drift shows as a changing road height. At each keyframe
-    # the window (poses and landmarks) is rescaled towards the height measured at the start
-    # (median of the first ``road_scale_init`` keyframe heights) by ``road_scale_gain`` of the
-    # log-ratio of it to the median of the last ``road_scale_history`` heights, when that
-    # ratio is off by more than ``road_scale_deadband``.
-    road_scale: bool = True
-    road_scale_init: int = 3
-    road_scale_history: int = 5
-    road_scale_gain: float = 0.5
-    road_scale_deadband: float = 0.01
-    # With the scale held by the road, the final bundle adjustment keeps each keyframe-to-
-    # keyframe distance of the windowed estimate within this relative sigma (soft range
-    # factors): reprojections alone leave the scale free to drift back.
-    final_range_sigma: float = 0.02
-    # road-height landmarks must reproject within this many pixels of their track
-    road_reproj_px: float = 4.0
-    # Moving objects: a new landmark must also reproject within ``max_reproj_px`` in every
-    # other window keyframe that saw its track (a point on an independently moving object
-    # is triangulated consistently from two views, rarely from three); a landmark that is
-    # off its track by more than ``strike_px`` and ``strike_rel`` times the frame's median
-    # reprojection error in ``strikes`` tracked frames in a row is removed; a track whose
-    # landmark was removed ``ban_after`` times is never triangulated again. (A fixed 3 px,
-    # banning at once, struck ~2900 landmarks on the 51 KITTI06 frames: median ATE over
-    # perturbed runs 0.12 m against 0.040 m with these settings.)
-    multiview_check: bool = True
-    strike_px: float = 3.0
-    strike_rel: float = 3.0
-    ban_after: int = 2
-    strikes: int = 2
-    # Also a keyframe when fewer than this many landmarks remain tracked (open terrain in a
-    # sharp turn: the median parallax stays small while the map runs out of view).
-    kf_min_landmarks: int = 150
-
-    def __post_init__(self):
-        if self.window < 3:
-            raise ValueError(f"window={self.window}: the sliding window needs at least 3 keyframes")
-        for name in ("ransac_px", "pnp_px", "kf_parallax_px", "init_parallax_px", "max_reproj_px", "pixel_sigma",
-                     "huber_k", "strike_px", "road_reproj_px"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name}={getattr(self, name)}: must be positive")
-        for name in ("max_ba_landmarks", "ba_iterations", "min_features", "min_init_inliers", "min_pnp_inliers"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name}={getattr(self, name)}: must be at least 1")
-        if not 0 < self.ransac_confidence < 1:
-            raise ValueError(f"ransac_confidence={self.ransac_confidence}: a probability in (0, 1)")
 
 
 @dataclass
@@ -215,23 +132,11 @@ class MonoVO:
         return cv2.undistortPoints(pts.reshape(-1, 1, 2).astype(np.float64), self.K, self.dist,
                                    P=self.K).reshape(-1, 2)
 
-    def _project(self, T_c2w: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        Tcw = inv(T_c2w)
-        Xc = X @ Tcw[:3, :3].T + Tcw[:3, 3]
-        z = Xc[:, 2]
-        uv = (Xc[:, :2] / np.maximum(z, 1e-9)[:, None]) * [self.K[0, 0], self.K[1, 1]] + [self.K[0, 2], self.K[1, 2]]
-        return uv, z
-
-    @staticmethod
-    def _common(a_ids, a_pts, b_ids, b_pts):
-        _, ia, ib = np.intersect1d(a_ids, b_ids, assume_unique=True, return_indices=True)
-        return a_ids[ia], a_pts[ia], b_pts[ib]
-
     def _median_flow(self, k0: int, ids: np.ndarray, pts: np.ndarray) -> tuple[float, int]:
         if k0 not in self.obs:
             return 0.0, 0
         i0, p0 = self.obs[k0]
-        _, a, b = self._common(i0, p0, ids, pts)
+        _, a, b = common_tracks(i0, p0, ids, pts)
         if len(a) == 0:
             return 0.0, 0
         return float(np.median(np.linalg.norm(a - b, axis=1))) / self.px_scale, len(a)
@@ -254,7 +159,7 @@ class MonoVO:
         _, X, uv_t = self._tracked(*self.obs[k])
         if len(X) < 15:
             return float("nan")
-        uv, z = self._project(pose, X)
+        uv, z = project(self.K, pose, X)
         ok = (z > 0) & (np.linalg.norm(uv - uv_t, axis=1) <= self.cfg.road_reproj_px)
         if ok.sum() < 15:
             return float("nan")
@@ -305,23 +210,6 @@ class MonoVO:
                 self.steps = (self.steps + [step])[-20:]
             self.velocity = inv(self.last_pose) @ pose
         self.last_pose = pose.copy()
-
-    def _triangulate(self, T1: np.ndarray, T2: np.ndarray, p1: np.ndarray, p2: np.ndarray):
-        """Triangulate pixel correspondences seen from c2w poses T1, T2; returns (X (M,3), ok (M,))."""
-        P1 = self.K @ inv(T1)[:3]
-        P2 = self.K @ inv(T2)[:3]
-        Xh = cv2.triangulatePoints(P1, P2, p1.T.astype(np.float64), p2.T.astype(np.float64))
-        X = (Xh[:3] / np.where(np.abs(Xh[3]) < 1e-12, 1e-12, Xh[3])).T
-        uv1, z1 = self._project(T1, X)
-        uv2, z2 = self._project(T2, X)
-        e = np.maximum(np.linalg.norm(uv1 - p1, axis=1), np.linalg.norm(uv2 - p2, axis=1))
-        r1 = X - T1[:3, 3]
-        r2 = X - T2[:3, 3]
-        cosang = np.sum(r1 * r2, 1) / np.maximum(np.linalg.norm(r1, axis=1) * np.linalg.norm(r2, axis=1), 1e-12)
-        ang = np.degrees(np.arccos(np.clip(cosang, -1, 1)))
-        ok = (z1 > 0) & (z2 > 0) & (e < self.cfg.max_reproj_px) & (ang > self.cfg.min_tri_angle_deg)
-        ok &= np.isfinite(X).all(1)
-        return X, ok
 
     # ------------------------------------------------------------------ main entry
     def process(self, k: int, ids: np.ndarray, pts: np.ndarray) -> int:
@@ -380,7 +268,7 @@ class MonoVO:
             self._record(k, flag, self.ref_pose, n_common)
             return flag
         i0, p0 = self.obs[self.ref]
-        cid, a, b = self._common(i0, p0, ids, pts)
+        cid, a, b = common_tracks(i0, p0, ids, pts)
         hyp = self._relative_motion(a, b)
         if hyp is None:
             # enough parallax but no consistent motion: start again from this frame, whose
@@ -401,7 +289,7 @@ class MonoVO:
         T_k_ref[:3, 3] = t.ravel() * scale
         T_ref = self.ref_pose
         T_k = T_ref @ inv(T_k_ref)
-        X, ok = self._triangulate(T_ref, T_k, a[inl], b[inl])
+        X, ok = triangulate(self.K, T_ref, T_k, a[inl], b[inl], cfg.max_reproj_px, cfg.min_tri_angle_deg)
         if ok.sum() < cfg.min_init_inliers // 2:
             self._record(k, INIT if not self.reinit_pending else LOST, self.ref_pose, n_common)
             return self.frames[-1]["flag"]
@@ -471,7 +359,7 @@ class MonoVO:
         if kf not in self.obs:
             return 0.0
         i0, p0 = self.obs[kf]
-        _, a, b = self._common(i0, p0, ids, pts)
+        _, a, b = common_tracks(i0, p0, ids, pts)
         if len(a) == 0:
             return 0.0
         R = (inv(T) @ self.poses[kf])[:3, :3]  # kf camera -> current camera
@@ -485,7 +373,7 @@ class MonoVO:
         i0, p0 = self.obs.get(kf, self.kf_obs.get(kf, (None, None)))
         if i0 is None:
             return 0.0
-        _, a, b = self._common(i0, p0, ids, pts)
+        _, a, b = common_tracks(i0, p0, ids, pts)
         if len(a) < 20:
             return 0.0
         rel = inv(T) @ self.poses[kf]  # kf camera -> k camera
@@ -576,7 +464,7 @@ class MonoVO:
         hid, X, uv_t = self._tracked(ids, pts)
         if not len(hid):
             return
-        uv, z = self._project(T, X)
+        uv, z = project(self.K, T, X)
         err = np.linalg.norm(uv - uv_t, axis=1)
         thr = max(cfg.strike_px, cfg.strike_rel * float(np.median(err[z > 0]))) if (z > 0).any() else cfg.strike_px
         off = (z <= 0) | (err > thr)
@@ -619,7 +507,8 @@ class MonoVO:
             ia, ib = ia[sel], ib[sel]
             if len(ia) == 0:
                 continue
-            X, ok = self._triangulate(self.poses[kf], self.poses[k], p0[ia], todo_pts[ib])
+            X, ok = triangulate(self.K, self.poses[kf], self.poses[k], p0[ia], todo_pts[ib], self.cfg.max_reproj_px,
+                                self.cfg.min_tri_angle_deg)
             if self.cfg.multiview_check:
                 for other in win:
                     if other == kf or other not in self.kf_obs:
@@ -628,7 +517,7 @@ class MonoVO:
                     _, ja, jb = np.intersect1d(oi, todo_ids[ib], assume_unique=True, return_indices=True)
                     if len(ja) == 0:
                         continue
-                    uv, z = self._project(self.poses[other], X[jb])
+                    uv, z = project(self.K, self.poses[other], X[jb])
                     bad = (z <= 0) | (np.linalg.norm(uv - op[ja], axis=1) > self.cfg.max_reproj_px)
                     ok[jb[bad]] = False
             for lid, x in zip(todo_ids[ib][ok], X[ok], strict=True):
@@ -721,7 +610,7 @@ class MonoVO:
         for j, kf in enumerate(kfs):
             s = o_j == j
             if s.any():
-                uv, z = self._project(self.poses[kf], X_obs[s])
+                uv, z = project(self.K, self.poses[kf], X_obs[s])
                 bad[s] = (z <= 0) | (np.linalg.norm(uv - o_p[s], axis=1) > 2 * cfg.max_reproj_px)
         for lid in set(o_lid[bad].tolist()):
             del landmarks[lid]
@@ -778,19 +667,6 @@ class MonoVO:
         )
 
 
-def vo_settings(cfg: VOConfig, pitch_rad: float | None) -> tuple[VOConfig, float]:
-    """The VO configuration and pitch (rad) to run with for a camera whose pitch may be unknown (None).
-
-    The road heights are always measured (at pitch 0 when unknown: the pose graph's scale
-    needs them), but the ground-plane scale hold (``VOConfig.road_scale``) needs the real
-    pitch: on KITTI06 (pitch not published) holding the scale at an assumed pitch of 0 gave a
-    Sim(3) ATE of 0.40 m against 0.040 m without the hold.
-    """
-    if pitch_rad is None:
-        return (replace(cfg, road_scale=False) if cfg.road_scale else cfg), 0.0
-    return cfg, float(pitch_rad)
-
-
 def run_vo(frames_tracks, K: np.ndarray, dist: np.ndarray | None = None, cfg: VOConfig = VOConfig(),
            pitch_rad: float | None = None) -> VOResult:
     """Run VO over an iterable of ``(ids (M,), pts (M, 2))`` per frame; ``pitch_rad`` the camera
@@ -799,24 +675,3 @@ def run_vo(frames_tracks, K: np.ndarray, dist: np.ndarray | None = None, cfg: VO
     for k, (ids, pts) in enumerate(frames_tracks):
         vo.process(k, ids, pts)
     return vo.finish()
-
-
-def textbook_vo(frames_tracks, K: np.ndarray, ransac_px: float = 1.0) -> np.ndarray:
-    """The baseline of ../shared/data/README.md: frame-to-frame essential matrix, unit steps.
-
-    Returns (N, 4, 4) camera-to-world poses (each step length 1, no bundle adjustment).
-    """
-    poses = [np.eye(4)]
-    prev = None
-    for ids, pts in frames_tracks:
-        if prev is not None:
-            _, a, b = MonoVO._common(prev[0], prev[1], np.asarray(ids), np.asarray(pts, np.float64))
-            T = np.eye(4)
-            if len(a) >= 8:
-                E, mask = cv2.findEssentialMat(a, b, K, method=cv2.RANSAC, prob=0.999, threshold=ransac_px)
-                if E is not None and E.shape == (3, 3):
-                    _, R, t, _ = cv2.recoverPose(E, a, b, K, mask=mask)
-                    T[:3, :3], T[:3, 3] = R, t.ravel()
-            poses.append(poses[-1] @ inv(T))
-        prev = (np.asarray(ids), np.asarray(pts, np.float64))
-    return np.stack(poses)

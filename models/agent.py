@@ -107,7 +107,8 @@ class CausalOdometry:
 
         from autolabel.scale import body_from_camera
         from autolabel.tracking import KLTTracker, TrackerConfig
-        from autolabel.vo import MonoVO, VOConfig, vo_settings
+        from autolabel.vo import MonoVO
+        from autolabel.vo_config import VOConfig, vo_settings
 
         cv2.setRNGSeed(cfg.seed)
         self.cfg, self.horizon_s, self.n_waypoints = cfg, horizon_s, n_waypoints

@@ -503,7 +503,7 @@ def odometry(
     """
     _setup_logging(False)
     from autolabel.tracking import TrackerConfig
-    from autolabel.vo import VOConfig
+    from autolabel.vo_config import VOConfig
     from pipelines.config import apply_overrides, from_dict
     from pipelines.contracts.errors import D3navError
     from pipelines.odometry import run_odometry

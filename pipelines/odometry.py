@@ -29,7 +29,7 @@ import numpy as np
 
 from autolabel.geometry import align, evaluate, read_kitti_poses, to44
 from autolabel.tracking import TrackerConfig, draw_tracks
-from autolabel.vo import VOConfig
+from autolabel.vo_config import VOConfig
 
 log = logging.getLogger(__name__)
 

@@ -25,7 +25,8 @@ import json
 import numpy as np
 
 from autolabel.geometry import write_kitti_poses
-from autolabel.vo import FLAG_NAMES, MonoVO, VOConfig, VOResult, vo_settings
+from autolabel.vo import FLAG_NAMES, MonoVO, VOResult
+from autolabel.vo_config import VOConfig, vo_settings
 from pipelines.contracts.camera import CameraModel
 from pipelines.engine import Stage, StageResult
 from pipelines.stages.tracks import per_frame

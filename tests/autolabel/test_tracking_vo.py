@@ -8,7 +8,9 @@ import pytest
 
 from autolabel.geometry import align, evaluate, read_kitti_poses, to44, umeyama
 from autolabel.tracking import KLTTracker, TrackerConfig, draw_tracks, track
-from autolabel.vo import DYNAMIC, LOST, NO_FEATURES, OK, STATIONARY, VOConfig, run_vo, textbook_vo
+from autolabel.two_view import textbook_vo
+from autolabel.vo import DYNAMIC, LOST, NO_FEATURES, OK, STATIONARY, run_vo
+from autolabel.vo_config import VOConfig
 
 
 def textured(h=240, w=320, seed=0):

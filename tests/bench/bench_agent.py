@@ -51,6 +51,7 @@ def _gt_past(recording, fps_t_ns: np.ndarray, horizon_s: float, n: int = 8):
           sources=["models/agent.py", "models/gpt.py", "models/gpt_checkpoint.py", "models/vqvae.py",
                    "models/vqvae_config.py", "models/mpc.py",
                    "models/trajectory_quantizer.py", "autolabel/tracking.py", "autolabel/vo.py",
+                   "autolabel/vo_config.py", "autolabel/two_view.py",
                    "pipelines/sources/synthetic"])
 def bench_agent(quick: bool) -> list[Figure]:
     import pyarrow.parquet as pq

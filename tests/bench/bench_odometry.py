@@ -27,7 +27,8 @@ def _track_all(rec, indices=None):
     return [tr.step(img) for _, img in rec.frames(indices)]
 
 
-SOURCES = ["autolabel/tracking.py", "autolabel/vo.py", "autolabel/geometry.py", "autolabel/pose_graph.py",
+SOURCES = ["autolabel/tracking.py", "autolabel/vo.py", "autolabel/vo_config.py", "autolabel/two_view.py",
+           "autolabel/geometry.py", "autolabel/pose_graph.py",
            "autolabel/kiss.py", "autolabel/scale.py", "autolabel/trajectory.py", "pipelines/sources/kitti.py",
            "pipelines/sources/synthetic", "pipelines/stages/tracks.py", "pipelines/stages/vo.py",
            "pipelines/stages/pose_graph.py", "pipelines/odometry.py"]
@@ -40,7 +41,9 @@ def bench_kitti(quick: bool) -> list[Figure]:
 
     from autolabel.geometry import evaluate, to44
     from autolabel.tracking import KLTTracker, TrackerConfig, drop_tracks
-    from autolabel.vo import VOConfig, run_vo, textbook_vo, vo_settings
+    from autolabel.two_view import textbook_vo
+    from autolabel.vo import run_vo
+    from autolabel.vo_config import VOConfig, vo_settings
     from pipelines.sources.kitti import KittiRecording
     from pipelines.stages.tracks import per_frame, track_recording
     from pipelines.stages.vo import vo_from_tracks
@@ -117,7 +120,8 @@ def _synthetic_runs(quick: bool):
 
     from autolabel.geometry import evaluate, to44
     from autolabel.tracking import KLTTracker, drop_tracks
-    from autolabel.vo import run_vo, textbook_vo
+    from autolabel.two_view import textbook_vo
+    from autolabel.vo import run_vo
     from pipelines.sources.synthetic import open_synthetic
     from pipelines.stages.pose_graph import final_road_heights
     from tests.conftest import REPO
