@@ -107,7 +107,8 @@ class CausalOdometry:
 
         from autolabel.scale import body_from_camera
         from autolabel.tracking import KLTTracker, TrackerConfig
-        from autolabel.vo import MonoVO, VOConfig, vo_settings
+        from autolabel.vo import MonoVO
+        from autolabel.vo_config import VOConfig, vo_settings
 
         cv2.setRNGSeed(cfg.seed)
         self.cfg, self.horizon_s, self.n_waypoints = cfg, horizon_s, n_waypoints
@@ -641,8 +642,8 @@ def load_models(gpt_ckpt: str | Path, data_dir: str | Path, tokenizer_ckpt: str 
     trajectory token). ``tokenizer_ckpt``: the VQ-VAE the dataset was encoded with (checked
     by sha256; :func:`pipelines.manifest.dataset_tokenizer` finds it in the build's cache).
     """
+    from models.gpt_checkpoint import load_model
     from models.gpt_data import check_vocab, read_info
-    from models.gpt_train import load_model
     from models.trajectory_quantizer import TrajectoryQuantizer
     from models.vqvae import load_checkpoint
 
