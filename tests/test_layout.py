@@ -112,3 +112,54 @@ def test_nothing_the_algorithms_reach_is_dag():
                     x = via[x]
                 bad.append(" <- ".join(chain))
     assert not bad, "autolabel/ and models/ reach the DAG through:\n" + "\n".join(sorted(set(bad)))
+
+
+def _explicit_graph() -> dict[str, set[str]]:
+    """module -> project modules it names in an import (no implicit parent packages)."""
+    files = {module_name(p): p for p in project_files()}
+    graph: dict[str, set[str]] = {}
+    for mod, path in files.items():
+        deps = set()
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Import):
+                deps |= {a.name for a in node.names if a.name in files}
+            elif isinstance(node, ast.ImportFrom) and not node.level and node.module:
+                subs = {f"{node.module}.{a.name}" for a in node.names} & files.keys()
+                # `from pkg import submodule` depends on the submodule; any other name on pkg itself
+                if node.module in files and len(subs) < len(node.names):
+                    deps.add(node.module)
+                deps |= subs
+        graph[mod] = deps - {mod}
+    return graph
+
+
+def test_no_import_circles_between_project_files():
+    graph = _explicit_graph()
+    index, low, stack, on, circles = {}, {}, [], set(), []
+
+    def visit(v):  # Tarjan's strongly connected components
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on.add(v)
+        for w in sorted(graph[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                circles.append(sorted(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    assert not circles, "import circles:\n" + "\n".join(" <-> ".join(c) for c in circles)
+
