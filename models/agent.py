@@ -77,7 +77,7 @@ class AgentConfig:
     speed_window_s: float = 0.5  # odometry speed: displacement over this span
     use_wheel_speed: bool = True  # wheel speed (when the recording has it) for scale and current speed
     gyro_gate_deg: float = 0.5  # with an IMU: a VO step turning more than this away from the gyro takes the gyro's rotation (0 = off)
-    threads: int = 1  # torch threads (one stream of batch-1 calls: 1 thread; 2 on a shared 2-core CPU measured 80x slower)
+    threads: int = 1  # torch threads (one stream of batch-1 calls: 2 threads on a busy CPU were far slower)
     seed: int = 0  # sampling and RANSAC seed
 
 

@@ -112,12 +112,9 @@ def run_commavq(tokens_path: str | Path, out_dir: str | Path, recipe: CommaVQRec
     The model sees every test frame with the ``frames - 1`` frames before it as context,
     as the table sees frame f - 1.
 
-    Measured (2-core shared CPU, load ~6, default recipe, 2026-12-12): count table
-    3.755 nats (alpha 30), per-position unigram 6.579; the GPT (0.97 M parameters)
-    3.212 nats after 180 steps in the 900 s budget (best held-out step 175), i.e.
-    0.54 nats below the table. Ablation, same recipe with ``history_frames=0`` (a plain
-    GPT that must find the previous frames' cell through attention): 6.586 nats after
-    96 steps / 544 s (held-out 6.45 at step 75, where the recipe is at 3.45).
+    ``history_frames`` matters: without it (a plain GPT that must find the previous
+    frames' cell through attention) the same budget ends near the unigram. Measured
+    figures: ``tests/bench/RESULTS.md`` (group ``gpt``).
     """
     recipe = recipe or CommaVQRecipe()
     out_dir = Path(out_dir)

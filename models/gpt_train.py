@@ -166,11 +166,8 @@ def synthetic_recipe(quick: bool = False):
     a file: ``python -m models.gpt_train --data work/dataset --out work/gpt-synth --config
     recipe.json`` with these fields.
 
-    Measured (2026-12-12, 2-core machine, ``nice -n 5``, the default build of this commit's
-    stages): 5 min 35 s wall in all (pre-training 150 steps in 146 s, held-out best 4.882 at
-    step 100; fine-tuning 150 steps in 179 s, held-out best 4.579 at step 150; 10 min 16 s with
-    the test suite running beside it). Test-split figures: ``tests/bench/RESULTS.md`` (group
-    ``gpt_synth``).
+    It trains in minutes on a CPU; the measured time and the test-split figures are in
+    ``tests/bench/RESULTS.md`` (group ``gpt_synth``).
     """
     common = dict(batch_size=16, weight_decay=0.1, eval_batch_size=32, threads=2, seed=0, progress=False)
     if quick:

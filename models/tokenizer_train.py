@@ -29,10 +29,9 @@ file's sha256), ``vqvae-<sha256[:16]>.json`` (sha256, config, steps, metrics, da
 
 CPU budget of the default config (``cpu`` preset: 0.36 GFLOP to encode a frame, 0.87
 GFLOP encode + decode; batch 8; 600 steps = 4800 frames seen, 2.7 passes over the 6 x 300
-synthetic training frames): measured 0.24 CPU-s per step on one thread; 600 steps took
-135-240 s of wall time on the shared 2-core machine (one torch thread: two threads were
-ten times slower there while other jobs ran). That is ``make dataset``'s tokenizer in
-about 3-4 minutes. Larger configs (``preset('gpu')``, batch 32, 20k+ steps) are for
+synthetic training frames): about a quarter of a CPU-second per step on one thread, so
+``make dataset``'s tokenizer takes minutes. One torch thread: on a busy small CPU two
+threads were many times slower. Larger configs (``preset('gpu')``, batch 32, 20k+ steps) are for
 accelerators.
 """
 
@@ -67,7 +66,7 @@ STATE_NAME = "train_state.pt"
 class TrainConfig:
     """Optimisation settings; the model's architecture is :class:`VQVAEConfig`."""
 
-    steps: int = 600  # CPU default: about 3 minutes on 2 cores (see the module docstring)
+    steps: int = 600  # CPU default: minutes on one core (see the module docstring)
     batch_size: int = 8  # frames per step
     lr: float = 2e-3  # AdamW peak learning rate
     warmup_steps: int = 50  # linear warm-up from lr / 10

@@ -20,12 +20,10 @@ Default data (``make segmenter``): synthetic seeds 1001-1012 (50 frames at 2 Hz,
 consecutive frames differ; 600 frames, 4242 instances), held out: seeds 2001-2003
 (20 frames at 1 Hz). None of them is a recording of the default build (seeds 1-10).
 
-Budget of ``make segmenter`` (ResNet-18-FPN, 64 channels, 512x256, batch 2, 1600 steps,
-one torch thread), measured on the 2-core machine: rendering the 15 recordings ~2.5 min
-(11 s per 50 frames), training 39.3 CPU-min (48.7 min wall under a load of 4-8 from
-other jobs), i.e. ~42 min on one idle core. Held-out pixel IoU (vehicle / two-wheeler /
-pedestrian) against steps: 400: 0.54 / 0.10 / 0.23; 800: 0.68 / 0.12 / 0.40;
-1200: 0.79 / 0.46 / 0.51; 1600: 0.84 / 0.65 / 0.53.
+The default schedule (ResNet-18-FPN, 64 channels, 512x256, batch 2, 1600 steps, one
+torch thread) is sized to finish in under an hour of one CPU core; the held-out pixel IoU
+was still rising at its end. Measured figures: ``tests/bench/RESULTS.md`` (group
+``segmentation``).
 """
 
 from __future__ import annotations
@@ -106,8 +104,8 @@ class RunConfig:
 
     out: str = DEFAULT_OUT
     cache_dir: str = "work/sources"
-    # Torch threads. 1 by default: on the shared 2-core machines two threads spin on each
-    # other (a step took 12 s wall with 2 threads vs 2.1 s with 1 under a load of 8).
+    # Torch threads. 1 by default: on a small, busy CPU two threads spin on each other
+    # (a step was several times slower with 2 than with 1).
     threads: int = 1
     eval_every: int = 400
     checkpoint_every: int = 100

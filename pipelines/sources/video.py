@@ -4,7 +4,7 @@
 Opening scans the file once: every frame is *grabbed* (demuxed and decoded by
 FFmpeg, no colour conversion, nothing kept) to count the decodable frames and read
 each frame's container timestamp (``CAP_PROP_POS_MSEC``). That costs one decoding
-pass (for 1080p H.264 on two cores, roughly a tenth of the video's duration), holds
+pass (for 1080p H.264, a fraction of the video's duration), holds
 only one int64 per frame in memory, and makes two things exact that the container
 header only estimates: the frame count and the timestamps of variable-frame-rate
 phone videos.
