@@ -1,10 +1,10 @@
 """Dataset card templates rendered from a build's manifest.
 
 ``default.md`` is a :class:`string.Template` (standard library, no jinja2): ``${name}``
-fields are filled by :func:`pipelines.card.render_card` with text generated from the
+fields are filled by :func:`pipelines.dataset.card_render.render_card` with text generated from the
 build (``meta/info.json``, ``meta/recordings.parquet``, the manifest); a literal
 dollar sign is written ``$$``. Every field must be filled (``Template.substitute``
-raises on a missing one) and :func:`pipelines.card.check_card` rejects a rendered card
+raises on a missing one) and :func:`pipelines.dataset.card_check.check_card` rejects a rendered card
 with an empty section or placeholder text.
 """
 

@@ -107,7 +107,7 @@ def build(
         _fail(e)
         return
     if report.exported and report.manifest_path:
-        from pipelines.card import write_card
+        from pipelines.dataset.card_render import write_card
 
         try:
             write_card(report.exported, report.manifest_path)
@@ -192,7 +192,7 @@ def validate(path: Path = typer.Argument(..., help="A built (or published) datas
 
     Example: d3nav validate work/dataset
     """
-    from pipelines.validate import main as validate_main
+    from pipelines.dataset.validate import main as validate_main
 
     raise typer.Exit(code=validate_main([str(path)]))
 
@@ -212,8 +212,8 @@ def publish(
     """
     _setup_logging(False)
     from pipelines.contracts.errors import D3navError
-    from pipelines.publish import format_result
-    from pipelines.publish import publish as do_publish
+    from pipelines.dataset.publish import format_result
+    from pipelines.dataset.publish import publish as do_publish
 
     try:
         lic = {}

@@ -230,7 +230,7 @@ class Depth(Stage):
     outputs = ("depth",)
     Config = DepthConfig
     uses_torch = True  # the transformers backend; the engine then seeds torch and fixes its threads
-    description = "metric depth per frame (multi-view plane sweep, stereo, source depth or a network)"
+    description = "metric depth per frame (multi-view plane sweep, stereo, the source's depth or a network)"
 
     def run(self, ctx) -> StageResult:
         import cv2

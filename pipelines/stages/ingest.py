@@ -61,7 +61,8 @@ class Ingest(Stage):
     inputs = (RAW,)
     outputs = ("frames", "streams")
     Config = IngestConfig
-    description = "read the recording, resample to the dataset rate, make 128x256 frames"
+    description = ("reads the recording, resamples it to the dataset rate and makes the 128x256 frames "
+                   "(resize + crop that keeps the horizon)")
 
     def run(self, ctx) -> StageResult:
         import pyarrow as pa

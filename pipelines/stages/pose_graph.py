@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import logging
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -30,9 +31,13 @@ from autolabel.geometry import write_kitti_poses
 from autolabel.pose_graph import PoseGraphConfig, PoseGraphInputs, solve
 from autolabel.scale import road_height
 from pipelines.contracts.camera import CameraModel
+from pipelines.contracts.errors import DatasetError
 from pipelines.engine import Stage, StageResult
 
 log = logging.getLogger(__name__)
+
+POSES_FILE = "poses.parquet"  # the pose_graph stage's output (module docstring)
+TRAJ_FILE = "traj.parquet"  # the trajectories stage's output
 
 
 def load_streams(folder):
@@ -143,7 +148,7 @@ class PoseGraph(Stage):
     inputs = ("vo", "tracks", "frames", "streams")
     outputs = ("pose_graph",)
     Config = PoseGraphConfig
-    description = "gtsam fusion of VO, GPS, IMU, wheel speed and camera height"
+    description = "gtsam fusion of VO, GPS, IMU, wheel speed and camera height: metric smoothed and causal poses"
 
     def run(self, ctx) -> StageResult:
         import pyarrow as pa
@@ -185,7 +190,7 @@ class PoseGraph(Stage):
             "vo_scale": pa.array(res.scale), "gps_lat": pa.array(lat), "gps_lon": pa.array(lon),
             "causal_window_start": pa.array(res.causal_window_start.astype(np.int32)),
             "causal_window_xyz": pa.array([w.reshape(-1) for w in res.causal_window], type=pa.list_(pa.float64())),
-        }), out / "poses.parquet")
+        }), out / POSES_FILE)
         write_kitti_poses(out / "poses.txt", res.camera)
         write_kitti_poses(out / "causal_poses.txt", res.camera_causal)
         info = {"counts": res.counts, "origin_latlon": res.origin_latlon,
@@ -214,7 +219,7 @@ class TrajectoryConfig:
 def read_poses(folder) -> dict:
     import pyarrow.parquet as pq
 
-    t = pq.read_table(folder / "poses.parquet")
+    t = pq.read_table(folder / POSES_FILE)
     n = t.num_rows
 
     def m(col):
@@ -237,7 +242,7 @@ class Trajectories(Stage):
     inputs = ("pose_graph",)
     outputs = ("trajectories",)
     Config = TrajectoryConfig
-    description = "future (smoothed) and past (causal) ego paths per frame"
+    description = "future (smoothed poses) and past (causal poses) ego paths of every frame"
 
     def run(self, ctx) -> StageResult:
         import pyarrow as pa
@@ -257,5 +262,31 @@ class Trajectories(Stage):
             "traj_future": pa.array(list(fut), type=pa.list_(pa.float32(), w)),
             "traj_past": pa.array(list(past), type=pa.list_(pa.float32(), w)),
             "traj_future_valid": pa.array(fv), "traj_past_valid": pa.array(pv),
-        }), ctx.output("trajectories") / "traj.parquet")
+        }), ctx.output("trajectories") / TRAJ_FILE)
         return StageResult(counts={"frames": n, "future_valid": int(fv.sum()), "past_valid": int(pv.sum())})
+
+
+def fixed_list_column(table, name: str, width: int, dtype) -> np.ndarray:
+    """(n, width) array of a fixed-size-list column."""
+    col = table.column(name).combine_chunks()
+    vals = col.flatten().to_numpy(zero_copy_only=False)
+    return np.asarray(vals, dtype=dtype).reshape(len(col), width)
+
+
+def read_trajectories(folder: Path) -> dict[str, np.ndarray]:
+    """``trajectories/traj.parquet`` → frame_index, future/past (n, 2N) float32, validity (n,) bool."""
+    import pyarrow.parquet as pq
+
+    path = Path(folder) / TRAJ_FILE
+    if not path.is_file():
+        raise DatasetError(f"{path}: missing (the trajectories stage writes {TRAJ_FILE})")
+    t = pq.read_table(path)
+    n = t.num_rows
+    width = t.schema.field("traj_future").type.list_size
+    return {
+        "frame_index": t.column("frame_index").to_numpy().astype(np.int64),
+        "future": fixed_list_column(t, "traj_future", width, np.float32) if n else np.zeros((0, width), np.float32),
+        "past": fixed_list_column(t, "traj_past", width, np.float32) if n else np.zeros((0, width), np.float32),
+        "future_valid": t.column("traj_future_valid").to_numpy(zero_copy_only=False).astype(bool),
+        "past_valid": t.column("traj_past_valid").to_numpy(zero_copy_only=False).astype(bool),
+    }

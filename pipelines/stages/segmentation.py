@@ -183,7 +183,7 @@ class Segmentation(Stage):
     outputs = ("segmentation",)
     Config = SegmentationConfig
     uses_torch = True
-    description = "Mask R-CNN + PointRend instances and semantic maps (or the source's labels)"
+    description = "instances and semantic maps of vehicles, two-wheelers and pedestrians"
 
     def key_material(self, cfg: SegmentationConfig, base_dir: Path):
         """The identity of the weights the stage would use: a replaced checkpoint re-runs it.

@@ -109,7 +109,7 @@ class Importance(Stage):
     inputs = (RAW, "frames")
     outputs = ("importance",)
     Config = ImportanceConfig
-    description = "importance maps (class weights x depth fall-off) from the recording's labels"
+    description = "importance maps: class weights x depth fall-off, a margin around objects"
 
     def run(self, ctx) -> StageResult:
         import pyarrow.parquet as pq
@@ -190,7 +190,7 @@ class ImportanceFromLabels(Stage):
     inputs = ("frames", "depth", "segmentation")
     outputs = ("importance",)
     Config = ImportanceConfig
-    description = "importance maps (class weights x depth fall-off) from the depth and segmentation stages"
+    description = "importance maps: class weights x depth fall-off, a margin around objects"
 
     def run(self, ctx) -> StageResult:
         cfg: ImportanceConfig = ctx.config
@@ -282,7 +282,7 @@ class Tokenizer(Stage):
     splits = ("train",)
     Config = TokenizerConfig
     uses_torch = True
-    description = "VQ-VAE frame tokenizer (train on the train split, or pin a checkpoint by sha256)"
+    description = "VQ-VAE frame tokenizer trained on the train split (or a pinned checkpoint)"
 
     def run(self, ctx) -> StageResult:
         import torch
@@ -372,7 +372,7 @@ class ImageTokens(Stage):
     outputs = ("image_tokens",)
     Config = ImageTokensConfig
     uses_torch = True
-    description = "encode every frame with the tokenizer: (N, T) uint16 codebook indices"
+    description = "every frame encoded by the tokenizer to T codebook indices"
 
     def run(self, ctx) -> StageResult:
         import torch

@@ -51,7 +51,7 @@ class Tracks(Stage):
     inputs = (RAW, "frames")
     outputs = ("tracks",)
     Config = TrackerConfig
-    description = "Shi-Tomasi + pyramidal KLT tracks with forward-backward check"
+    description = "Shi-Tomasi corners tracked by pyramidal KLT with a forward-backward check"
 
     def run(self, ctx) -> StageResult:
         import pyarrow as pa

@@ -72,7 +72,7 @@ class VisualOdometry(Stage):
     inputs = ("tracks", "frames")
     outputs = ("vo",)
     Config = VOConfig
-    description = "5-point RANSAC + PnP + gtsam sliding-window and final bundle adjustment"
+    description = "monocular visual odometry: 5-point RANSAC, PnP, gtsam sliding-window and final bundle adjustment"
 
     def run(self, ctx) -> StageResult:
         import pyarrow.parquet as pq

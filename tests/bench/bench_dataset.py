@@ -376,7 +376,10 @@ def _stages():
                               "dataset.reader_ratio_vs_memmap", "dataset.reader_cached_ratio_vs_memmap",
                               "dataset.reader_vs_xs_model_ratio"],
           sources=["models/trajectory_quantizer.py", "autolabel/trajectory.py", "pipelines/sources/synthetic",
-                   "pipelines/dataset/reader.py", "pipelines/stages/dataset.py", "models/gpt.py",
+                   "pipelines/dataset/reader.py", "pipelines/dataset/token_cache.py", "pipelines/dataset/layout.py",
+                   "pipelines/dataset/build.py", "pipelines/dataset/writer.py", "pipelines/dataset/stats.py",
+                   "pipelines/dataset/windows.py", "pipelines/dataset/labels.py", "pipelines/stages/dataset.py",
+                   "models/gpt.py",
                    "tests/pipelines/test_dataset.py"])
 def bench_dataset(quick: bool) -> list[Figure]:
     return _template_figures(quick) + _reader_figures(quick)

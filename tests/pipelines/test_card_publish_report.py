@@ -58,7 +58,7 @@ def _load(path: Path, cache: Path, config: str | None = None):
 @pytest.fixture(scope="module")
 def fast(tmp_path_factory):
     """The stand-in build with labels; the exported dataset gets its card."""
-    from pipelines.card import write_card
+    from pipelines.dataset.card_render import write_card
 
     wd = tmp_path_factory.mktemp("fast") / "w"
     report, cache_copy = run_build(wd, labels=True)
@@ -269,8 +269,9 @@ def test_card_parses_offline_and_every_split_loads(fast, tmp_path, monkeypatch):
 
 def test_card_sections_have_content_and_record_the_whole_build(fast):
     from autolabel.importance import FORMULA
-    from pipelines.card import REQUIRED_SECTIONS, check_card, load_build, sections
     from pipelines.contracts.schema import Vocab
+    from pipelines.dataset.build_record import load_build
+    from pipelines.dataset.card_check import REQUIRED_SECTIONS, check_card, sections
 
     ds = fast["ds"]
     text = (ds / "README.md").read_text()
@@ -310,7 +311,7 @@ def test_card_sections_have_content_and_record_the_whole_build(fast):
 
 
 def test_card_load_snippet_runs_literally(fast, tmp_path, monkeypatch):
-    from pipelines.card import load_snippet
+    from pipelines.dataset.card_check import load_snippet
 
     _hf_env(monkeypatch, tmp_path)
     monkeypatch.chdir(tmp_path)  # the snippet names the folder, not the working directory
@@ -323,7 +324,7 @@ def test_card_load_snippet_runs_literally(fast, tmp_path, monkeypatch):
 
 
 def test_check_card_catches_defects(fast):
-    from pipelines.card import check_card
+    from pipelines.dataset.card_check import check_card
 
     ds = fast["ds"]
     good = (ds / "README.md").read_text()
@@ -347,7 +348,8 @@ def test_check_card_catches_defects(fast):
 
 
 def test_card_is_deterministic_and_recovers_values_the_manifest_redacted(fast, tmp_path):
-    from pipelines.card import BUILD_FILE, render_card, write_card
+    from pipelines.dataset.card_render import render_card, write_card
+    from pipelines.dataset.layout import BUILD_FILE
 
     ds = _copy(fast["ds"], tmp_path / "ds")
     before = (ds / BUILD_FILE).read_bytes()
@@ -371,8 +373,8 @@ def test_card_is_deterministic_and_recovers_values_the_manifest_redacted(fast, t
 
 
 def test_licences_follow_the_sources():
-    from pipelines.card import licences_for
     from pipelines.contracts.licence import Licence
+    from pipelines.dataset.licences import licences_for
 
     assert licences_for(["synthetic"])[0].id == "cc-by-4.0"
     assert licences_for(["kitti", "kitti"])[0].id == "cc-by-nc-sa-3.0"
@@ -393,15 +395,15 @@ def test_licences_follow_the_sources():
 
 
 def test_own_recordings_need_a_declared_licence_to_be_published(fast, tmp_path, monkeypatch):
-    import pipelines.card as card_mod
-    from pipelines.publish import publish
+    import pipelines.dataset.card_render as card_mod
+    from pipelines.dataset.publish import publish
 
-    real = card_mod._recordings
+    real = card_mod.read_recordings
 
     def as_bdd(root):
         return [{**r, "source": "bdd"} for r in real(root)]
 
-    monkeypatch.setattr(card_mod, "_recordings", as_bdd)
+    monkeypatch.setattr(card_mod, "read_recordings", as_bdd)
     with pytest.raises(DatasetError, match=r"(?s)license 'unknown'.*--license bdd=ID"):
         publish(fast["ds"], tmp_path / "pub")
     assert not (tmp_path / "pub").exists()
@@ -414,7 +416,7 @@ def test_own_recordings_need_a_declared_licence_to_be_published(fast, tmp_path, 
 
 
 def test_card_refuses_the_cache_copy(fast):
-    from pipelines.card import write_card
+    from pipelines.dataset.card_render import write_card
 
     with pytest.raises(DatasetError, match="cache's copy"):
         write_card(fast["cache_copy"], fast["manifest"])
@@ -424,8 +426,8 @@ def test_card_refuses_the_cache_copy(fast):
 
 
 def test_publish_to_a_folder_gives_a_copy_datasets_reads_identically(fast, tmp_path, monkeypatch):
-    from pipelines.publish import format_result, publish
-    from pipelines.validate import validate_dataset
+    from pipelines.dataset.publish import format_result, publish
+    from pipelines.dataset.validate import validate_dataset
 
     _hf_env(monkeypatch, tmp_path)
     src = fast["ds"]
@@ -469,7 +471,7 @@ def test_publish_to_a_folder_gives_a_copy_datasets_reads_identically(fast, tmp_p
 
 
 def test_folder_upload_failing_half_way_leaves_nothing_and_a_retry_succeeds(fast, tmp_path, monkeypatch):
-    from pipelines.publish import publish
+    from pipelines.dataset.publish import publish
 
     src, dest = fast["ds"], tmp_path / "out" / "ds"
     real = shutil.copyfile
@@ -501,7 +503,7 @@ def test_folder_upload_failing_half_way_leaves_nothing_and_a_retry_succeeds(fast
 
 
 def test_publish_refuses_a_dataset_that_fails_validation(fast, tmp_path):
-    from pipelines.publish import publish
+    from pipelines.dataset.publish import publish
 
     bad = _copy(fast["ds"], tmp_path / "bad")
     f = bad / "data/train-00000-of-00001.parquet"
@@ -515,7 +517,7 @@ def test_publish_to_an_fsspec_file_system(fast):
     import fsspec
     import pyarrow.parquet as pq
 
-    from pipelines.publish import publish
+    from pipelines.dataset.publish import publish
 
     url = "memory://d3nav-test/bengaluru"
     fs = fsspec.filesystem("memory")
@@ -538,7 +540,7 @@ def test_publish_never_shows_a_password_in_the_target_url(fast, caplog):
 
     import fsspec
 
-    from pipelines.publish import format_result, publish
+    from pipelines.dataset.publish import format_result, publish
 
     url = "memory://alice:s3cretPW@d3nav-pw/bengaluru"  # the memory fs takes it all as a path
     fs = fsspec.filesystem("memory")
@@ -555,7 +557,7 @@ def test_publish_never_shows_a_password_in_the_target_url(fast, caplog):
 
 
 class FakeHub:
-    """Local stand-in of the ``HfApi`` methods :func:`pipelines.publish.publish` calls.
+    """Local stand-in of the ``HfApi`` methods :func:`pipelines.dataset.publish.publish` calls.
 
     Repos live under ``root``; a repo starts with a ``.gitattributes`` that tracks
     ``*.parquet`` by LFS, as the Hub's does; ``list_repo_tree`` gives ``RepoFile`` entries
@@ -626,7 +628,7 @@ class FakeHub:
                        repo_type=None, token=None):
         from huggingface_hub.hf_api import RepoFile, RepoFolder
 
-        from pipelines.publish import git_blob_id
+        from pipelines.dataset.publish import git_blob_id
 
         self.calls.append("list_repo_tree")
         self._auth(token)
@@ -687,7 +689,7 @@ def _everything_written(*folders: Path) -> str:
 def test_publish_to_the_hub_stand_in_in_one_verified_commit(fast, tmp_path, monkeypatch, caplog):
     import logging
 
-    from pipelines.publish import format_result, publish
+    from pipelines.dataset.publish import format_result, publish
 
     monkeypatch.setenv("HF_TOKEN", TOKEN)
     caplog.set_level(logging.DEBUG)
@@ -725,7 +727,7 @@ def test_publish_to_the_hub_stand_in_in_one_verified_commit(fast, tmp_path, monk
 def test_hub_upload_failing_half_way_shows_nothing_and_a_retry_succeeds(fast, tmp_path, monkeypatch, caplog):
     import logging
 
-    from pipelines.publish import publish
+    from pipelines.dataset.publish import publish
 
     monkeypatch.setenv("HF_TOKEN", TOKEN)
     caplog.set_level(logging.DEBUG)
@@ -748,7 +750,7 @@ def test_hub_upload_failing_half_way_shows_nothing_and_a_retry_succeeds(fast, tm
 
 
 def test_hub_needs_a_token_from_the_environment(fast, monkeypatch):
-    from pipelines.publish import parse_target, publish
+    from pipelines.dataset.publish import parse_target, publish
 
     monkeypatch.delenv("HF_TOKEN", raising=False)
     with pytest.raises(DatasetError, match="needs a Hugging Face write token in the environment variable HF_TOKEN"):
@@ -805,9 +807,10 @@ def test_projection_lands_on_the_ground_truth_road(gt):
     import pyarrow.parquet as pq
 
     from autolabel.scale import body_from_camera
-    from pipelines.card import load_build
     from pipelines.contracts.classes import CLASS_ID
-    from pipelines.report import BuildOutputs, intrinsics, project_path
+    from pipelines.dataset.build_record import load_build
+    from pipelines.report import intrinsics, project_path
+    from pipelines.report_data import BuildOutputs
 
     ds = gt["ds"]
     rec = pq.read_table(ds / "meta/recordings.parquet").to_pylist()[0]

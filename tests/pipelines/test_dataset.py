@@ -37,13 +37,9 @@ from models.trajectory_quantizer import (
 )
 from pipelines.contracts.errors import DatasetError, StageFailed
 from pipelines.contracts.schema import Vocab, build_sequence, frame_schema, labels_schema
+from pipelines.dataset.export import export_dataset
 from pipelines.engine import RAW, Pipeline, Stage, StageResult
-from pipelines.stages.dataset import (
-    Shards,
-    TrajectoryQuantizerStage,
-    TrajectoryTokens,
-    export_dataset,
-)
+from pipelines.stages.dataset import Shards, TrajectoryQuantizerStage, TrajectoryTokens
 
 T_TEST, V_TEST, K_TEST = 16, 64, 16
 FPS = 10.0
@@ -371,7 +367,7 @@ def test_build_writes_the_published_layout(built):
     assert info["splits"]["train"]["recordings"] == 4 and info["splits"]["test"]["recordings"] == 1
     assert info["splits"]["train"]["rows"] == 4 * 120 - 2  # 2 grid frames of synth-s0002 missing
     assert len(info["config_hash"]) == 16 and info["code_version"]["d3nav"]
-    from pipelines.validate import validate_dataset
+    from pipelines.dataset.validate import validate_dataset
 
     assert validate_dataset(ds) == []
 
@@ -489,7 +485,7 @@ def _rewrite_info(ds: Path, fname: str) -> None:
 
 
 def test_validate_detects_truncated_and_corrupted_shards(built, tmp_path, capsys):
-    from pipelines.validate import check_dataset, main, validate_dataset
+    from pipelines.dataset.validate import check_dataset, main, validate_dataset
 
     _, ds = built
     a = _copy(ds, tmp_path / "trunc")
@@ -518,7 +514,7 @@ def test_validate_detects_inconsistent_content(built, tmp_path):
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from pipelines.validate import validate_dataset
+    from pipelines.dataset.validate import validate_dataset
 
     _, ds = built
     c = _copy(ds, tmp_path / "tok")
@@ -566,7 +562,7 @@ def test_validate_detects_inconsistent_content(built, tmp_path):
 def test_recording_with_failed_odometry_is_kept_with_invalid_trajectories(tmp_path):
     import pyarrow.parquet as pq
 
-    from pipelines.validate import validate_dataset
+    from pipelines.dataset.validate import validate_dataset
 
     report, ds = run_build(tmp_path / "w", ["fake_drive.failed_ids=[synth-s0003, synth-s0006]"])
     info = json.loads((ds / "meta/info.json").read_text())
@@ -586,7 +582,7 @@ def test_recording_with_failed_odometry_is_kept_with_invalid_trajectories(tmp_pa
 def test_split_without_recordings(tmp_path):
     import datasets
 
-    from pipelines.validate import validate_dataset
+    from pipelines.dataset.validate import validate_dataset
 
     seeds = range(1, 6)
     kw = dict(seeds=seeds, test=[])
@@ -638,7 +634,7 @@ def test_pinned_templates_are_used_and_checked(built, tmp_path):
 
 
 def test_export_is_atomic_and_never_overwrites_another_dataset(built, tmp_path, monkeypatch):
-    from pipelines.validate import validate_dataset
+    from pipelines.dataset.validate import validate_dataset
 
     _, ds = built
     dest = tmp_path / "out" / "dataset"
@@ -687,7 +683,7 @@ def test_labels_config(tmp_path):
     import datasets
     import pyarrow.parquet as pq
 
-    from pipelines.validate import validate_dataset
+    from pipelines.dataset.validate import validate_dataset
 
     _, ds = run_build(tmp_path / "w", labels=True, seeds=range(1, 7))
     info = json.loads((ds / "meta/info.json").read_text())
@@ -734,7 +730,7 @@ def test_labels_config(tmp_path):
 def test_shard_size_limit_rolls_whole_recordings(tmp_path):
     import pyarrow.parquet as pq
 
-    from pipelines.validate import validate_dataset
+    from pipelines.dataset.validate import validate_dataset
 
     _, ds = run_build(tmp_path / "w", ["shards.shard_max_bytes=20000"])
     train = sorted((ds / "data").glob("train-*.parquet"))
@@ -752,12 +748,12 @@ def test_shard_size_limit_rolls_whole_recordings(tmp_path):
 def test_real_stages_end_to_end(tmp_path):
     """ingest → tracks → vo → pose_graph → trajectories (real) + our stages on short synthetic drives."""
     from pipelines.config import load_config
+    from pipelines.dataset.validate import validate_dataset
     from pipelines.runner import build
     from pipelines.stages.ingest import Ingest
     from pipelines.stages.pose_graph import PoseGraph, Trajectories
     from pipelines.stages.tracks import Tracks
     from pipelines.stages.vo import VisualOdometry
-    from pipelines.validate import validate_dataset
 
     p = Pipeline([Ingest(), Tracks(), VisualOdometry(), PoseGraph(), Trajectories(), FakeTokenizer(),
                   FakeImageTokens(), TrajectoryQuantizerStage(), TrajectoryTokens(), Shards()])

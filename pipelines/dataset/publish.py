@@ -9,9 +9,9 @@ Targets (:func:`parse_target`):
 ``PROTOCOL://...``             any other fsspec file system (``memory://``, ``s3://`` ...)
 
 What is published: every file of the dataset folder (names starting with ``.`` are
-skipped) with ``README.md`` re-rendered for the target (:func:`pipelines.card.render_card`:
-the load snippet opens the target) and checked (:func:`pipelines.card.check_card`,
-licence declared). A dataset that fails :func:`pipelines.validate.validate_dataset` is
+skipped) with ``README.md`` re-rendered for the target (:func:`pipelines.dataset.card_render.render_card`:
+the load snippet opens the target) and checked (:func:`pipelines.dataset.card_check.check_card`,
+licence declared). A dataset that fails :func:`pipelines.dataset.validate.validate_dataset` is
 refused, and so is a target that already holds other files unless ``overwrite``; a
 target that already holds exactly these files (same paths, sizes, sha256) is left
 alone (status ``unchanged``). ``dry_run`` lists the files (paths, bytes, sha256) and
@@ -49,25 +49,20 @@ import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
-from pipelines.card import (
-    BUILD_FILE,
-    NOT_RECORDED,
-    card_record,
-    check_card,
-    dataset_root,
-    record_bytes,
-    render_card,
-)
 from pipelines.contracts.errors import DatasetError
 from pipelines.contracts.fsutil import fsync_tree, replace_dir
 from pipelines.contracts.fsutil import sha256_file as _sha256_file
+from pipelines.dataset.build_record import NOT_RECORDED, dataset_root
+from pipelines.dataset.card_check import check_card
+from pipelines.dataset.card_render import card_record, record_bytes, render_card
+from pipelines.dataset.layout import BUILD_FILE, CARD_FILE, INFO_FILE
 
 log = logging.getLogger(__name__)
 
 HUB_URL = "hf://datasets/"
 HUB_ALIAS = "hub:"
 REPO_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,95}/[A-Za-z0-9][A-Za-z0-9._-]{0,95}$")
-LAST = ("meta/info.json", "README.md")  # what makes a folder read as a complete dataset: written last
+LAST = (INFO_FILE, CARD_FILE)  # what makes a folder read as a complete dataset: written last
 
 
 @dataclass(frozen=True)
@@ -160,7 +155,7 @@ def plan_files(root: Path, card: str, made: dict[str, bytes] | None = None) -> l
     README.md is ``card``; ``made``: other files whose bytes are made for the target
     (``meta/build.json``), replacing the folder's copy.
     """
-    made = {"README.md": card.encode("utf-8"), **(made or {})}
+    made = {CARD_FILE: card.encode("utf-8"), **(made or {})}
     out: list[PlannedFile] = []
     for p in sorted(Path(root).rglob("*")):
         rel = p.relative_to(root)
@@ -228,12 +223,13 @@ def publish(dir: str | Path, target: str, dry_run: bool = False, overwrite: bool
     Returns ``{target, kind, location, status ("dry-run" | "uploaded" | "unchanged"),
     files: [{path, bytes, sha256}], total_bytes, deleted, commit ({oid, url} on the Hub),
     verified ({files, sha256, git_blob_id})}``. ``licences``: ``{source kind: licence id}``
-    for the builder's own recordings (see :mod:`pipelines.card`); ``manifest``: the
+    for the builder's own recordings (see :mod:`pipelines.dataset.licences`); ``manifest``: the
     build's manifest when the dataset has no ``meta/build.json`` and no manifest beside
     it; ``private``: visibility of a Hub repo created here. Raises
     :class:`~pipelines.contracts.errors.DatasetError` with a message saying what to do.
     """
-    from pipelines.validate import validate_dataset
+    from pipelines.dataset.validate import validate_dataset
+    from pipelines.stages import default_stages
 
     root = dataset_root(dir)
     tgt = parse_target(target)
@@ -244,7 +240,8 @@ def publish(dir: str | Path, target: str, dry_run: bool = False, overwrite: bool
     try:
         record = card_record(root, manifest, licences)
         card = render_card(root, repo=redact_url(tgt.location, keep_user=False) if tgt.kind == "fsspec"
-                           else tgt.location, hub=tgt.kind == "hub", build=record)
+                           else tgt.location, hub=tgt.kind == "hub", build=record,
+                           stage_words={s.name: s.description for s in default_stages()})
     except DatasetError as e:
         raise DatasetError(f"refusing to publish {root}: its card cannot be rendered: {e}") from e
     card_problems = check_card(card, root, for_publish=True)
@@ -418,7 +415,7 @@ def _publish_folder(dest: Path, files: list[PlannedFile], overwrite: bool, resul
         if not _check_local(files, dest):
             result.update(status="unchanged", verified={"files": len(files), "sha256": len(files), "git_blob_id": 0})
             return
-        if not (dest / "meta" / "info.json").is_file():
+        if not (dest / INFO_FILE).is_file():
             raise DatasetError(f"{dest} is not empty and holds no d3nav dataset; refusing to replace it, even with "
                                "--overwrite (empty it yourself, or choose another target)")
         if not overwrite:

@@ -42,6 +42,17 @@ import numpy as np
 
 from pipelines.contracts.errors import DatasetError
 from pipelines.contracts.schema import SPLITS, Vocab, frame_schema, labels_schema
+from pipelines.dataset.layout import (
+    CARD_FILE,
+    DATA_FOLDER,
+    INFO_FILE,
+    LABELS_FOLDER,
+    RECORDINGS_FILE,
+    STATS_FILE,
+    TEMPLATES_FILE,
+    WINDOWS_FILE,
+)
+from pipelines.dataset.windows import runs
 
 INFO_KEYS = ("fps", "T", "V_img", "K", "N_waypoints", "token_ids", "splits", "files", "trajectory_templates",
              "windows")
@@ -96,12 +107,6 @@ def _fixed(col, width: int, dtype) -> np.ndarray:
     return np.asarray(c.flatten().to_numpy(zero_copy_only=False), dtype=dtype).reshape(len(c), width)
 
 
-def _runs(ts, good, period, tol, min_len):
-    from pipelines.stages.dataset import _runs as runs
-
-    return runs(ts, good, period, tol, min_len)
-
-
 def validate_dataset(root: str | Path) -> list[str]:
     """Problems of the dataset folder ``root`` (empty list: valid). See the module docstring."""
     import pyarrow.parquet as pq
@@ -110,7 +115,7 @@ def validate_dataset(root: str | Path) -> list[str]:
 
     root = Path(root)
     pr = _Problems()
-    info_path = root / "meta" / "info.json"
+    info_path = root / INFO_FILE
     if not info_path.is_file():
         return [f"{info_path}: missing; {root} is not a d3nav dataset folder"]
     try:
@@ -131,7 +136,7 @@ def validate_dataset(root: str | Path) -> list[str]:
 
     # ---- files: listed, present, intact
     listed: dict = info["files"]
-    on_disk = sorted(str(p.relative_to(root)) for d in ("data", "labels") for p in (root / d).glob("*.parquet"))
+    on_disk = sorted(str(p.relative_to(root)) for d in (DATA_FOLDER, LABELS_FOLDER) for p in (root / d).glob("*.parquet"))
     for f in on_disk:
         if f not in listed:
             pr.add("files", f"{root / f}: shard not listed in meta/info.json files")
@@ -154,10 +159,10 @@ def validate_dataset(root: str | Path) -> list[str]:
     for f in sorted(listed):
         folder, name = f.split("/", 1) if "/" in f else ("", f)
         m = SHARD_RE.match(name)
-        if folder not in ("data", "labels") or not m or m.group("split") not in SPLITS:
+        if folder not in (DATA_FOLDER, LABELS_FOLDER) or not m or m.group("split") not in SPLITS:
             pr.add("names", f"{root / f}: not named <data|labels>/<split>-NNNNN-of-NNNNN.parquet")
             continue
-        (by_split if folder == "data" else label_split)[m.group("split")].append(f)
+        (by_split if folder == DATA_FOLDER else label_split)[m.group("split")].append(f)
     for group in (by_split, label_split):
         for split, fs in group.items():
             for i, f in enumerate(fs):
@@ -168,7 +173,7 @@ def validate_dataset(root: str | Path) -> list[str]:
 
     # ---- templates
     q = None
-    tpath = root / "meta" / "trajectory_templates.parquet"
+    tpath = root / TEMPLATES_FILE
     try:
         tt = pq.read_table(tpath)
         tmpl = _fixed(tt.column("path"), 2 * N, np.float32)
@@ -183,7 +188,7 @@ def validate_dataset(root: str | Path) -> list[str]:
 
     # ---- recordings table
     recs: dict[str, dict] = {}
-    rpath = root / "meta" / "recordings.parquet"
+    rpath = root / RECORDINGS_FILE
     try:
         rt = pq.read_table(rpath).to_pylist()
         for r in rt:
@@ -261,12 +266,12 @@ def validate_dataset(root: str | Path) -> list[str]:
         _check_labels(pr, root, label_split, intact, per_rec)
 
     # ---- stats and card
-    spath = root / "meta" / "stats.json"
+    spath = root / STATS_FILE
     try:
         json.loads(spath.read_text())
     except (OSError, json.JSONDecodeError) as e:
         pr.add("meta", f"{spath}: missing or not valid JSON ({e})")
-    card = root / "README.md"
+    card = root / CARD_FILE
     if not card.is_file() or not card.read_text().startswith("---\n"):
         pr.add("meta", f"{card}: missing or without YAML front matter (configs/data_files)")
     return pr.finish()
@@ -350,7 +355,7 @@ def _check_rows(pr, path, g, tab, split, T, N, V, K, q, seen_split, per_rec, cou
 def _check_windows(pr, root: Path, info: dict, per_rec: dict, fps: float, all_read: bool) -> None:
     import pyarrow.parquet as pq
 
-    wpath = root / "meta" / "windows.parquet"
+    wpath = root / WINDOWS_FILE
     try:
         wt = pq.read_table(wpath)
     except Exception as e:  # noqa: BLE001
@@ -372,7 +377,7 @@ def _check_windows(pr, root: Path, info: dict, per_rec: dict, fps: float, all_re
         if len(fi) > 1 and (np.any(np.diff(fi) <= 0) or np.any(np.diff(ts) <= 0)):
             pr.add("order", f"recording {rid!r}: frame_index / timestamp_ns not strictly increasing in the shards")
             continue
-        for a, n in _runs(ts, good, 1e9 / fps if fps > 0 else 1.0, tol, min_len):
+        for a, n in runs(ts, good, 1e9 / fps if fps > 0 else 1.0, tol, min_len):
             expected.add((st["split"], rid, int(fi[a]), int(n)))
     if not all_read:  # shards that could not be read: compare the recordings that could
         listed = {r for r in listed if r[1] in per_rec}
@@ -450,11 +455,11 @@ def check_dataset(root: str | Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m pipelines.validate DIR`` (and ``d3nav validate DIR``): 0 valid, 1 problems, 2 no dataset."""
+    """``python -m pipelines.dataset.validate DIR`` (and ``d3nav validate DIR``): 0 valid, 1 problems, 2 no dataset."""
     ap = argparse.ArgumentParser(prog="d3nav validate", description="Check a d3nav dataset folder.")
     ap.add_argument("dir", type=Path, help="dataset folder (holds meta/info.json and data/)")
     args = ap.parse_args(argv)
-    if not (args.dir / "meta" / "info.json").is_file():
+    if not (args.dir / INFO_FILE).is_file():
         print(f"error: {args.dir}: not a d3nav dataset folder (no meta/info.json)", file=sys.stderr)
         return 2
     problems = validate_dataset(args.dir)
