@@ -22,12 +22,11 @@ output ``trajectory_tokens/tokens.parquet`` (``frame_index`` int32, ``traj_futur
 (templates sha256, K, counts, ADE/FDE of this recording).
 
 ``shards`` (global, all splits) — inputs ``frames``, ``pose_graph``, ``trajectories``,
-``shards`` (global, all splits) — inputs ``frames``, ``pose_graph``, ``trajectories``,
 ``trajectory_tokens``, ``trajectory_quantizer``, ``image_tokens``, ``tokenizer`` and, when
 the stage is constructed with ``Shards(labels=("depth", "segmentation", "importance"))``,
 those label outputs; output ``dataset/``, the published layout of DESIGN.md (the tree is
 in :mod:`pipelines.dataset`). This stage reads and checks its inputs, one recording at a
-time; :func:`pipelines.dataset.build.write_dataset` writes the shards, ``meta/`` and the
+time; :func:`pipelines.dataset.assemble.write_dataset` writes the shards, ``meta/`` and the
 minimal card (sharding, statistics, windows and bad input are described there and in
 :mod:`pipelines.dataset.writer` / :mod:`pipelines.dataset.windows`).
 
@@ -46,7 +45,7 @@ import numpy as np
 
 from pipelines.contracts.errors import ConfigError, DatasetError, PipelineError
 from pipelines.contracts.schema import SPLITS, TRAJ_HORIZON_S
-from pipelines.dataset.build import write_dataset
+from pipelines.dataset.assemble import write_dataset
 from pipelines.dataset.export import dataset_id, export_dataset
 from pipelines.dataset.labels import LABEL_FILES, LABEL_INPUTS
 from pipelines.dataset.layout import DATASET_FOLDER, INFO_FILE
@@ -56,8 +55,8 @@ from pipelines.stages.pose_graph import POSES_FILE, TRAJ_FILE, fixed_list_column
 
 log = logging.getLogger(__name__)
 
-INFO = "info.json"  # what the trajectory_quantizer / trajectory_tokens runs write beside their outputs
-TEMPLATES_NPY_TABLE = "templates.parquet"
+RUN_INFO = "info.json"  # what the trajectory_quantizer / trajectory_tokens runs write beside their outputs
+TEMPLATES_TABLE = "templates.parquet"
 TOKENS_FILE = "tokens.parquet"
 
 
@@ -205,7 +204,7 @@ class TrajectoryQuantizerStage(Stage):
         sha = q.save(out)
         tok_f, tok_p = q.encode(fut_a), q.encode(past_a)
         counts = np.bincount(np.concatenate([tok_f, tok_p]).astype(np.int64), minlength=q.K)[: q.K]
-        pq.write_table(templates_table(q, counts, horizon), out / TEMPLATES_NPY_TABLE, compression="zstd")
+        pq.write_table(templates_table(q, counts, horizon), out / TEMPLATES_TABLE, compression="zstd")
         metrics = {}
         for name, p, t in (("future", fut_a, tok_f), ("past_mirrored", past_a, tok_p), ("all", paths,
                                                                                        np.r_[tok_f, tok_p])):
@@ -218,7 +217,7 @@ class TrajectoryQuantizerStage(Stage):
             "fit": fit, "metrics": metrics, "metrics_scope": "in-sample: the train paths",
             "pinned": cfg.templates is not None, "warnings": warnings,
         }
-        write_json(out / INFO, info)
+        write_json(out / RUN_INFO, info)
         plot_templates(q.templates, out / "templates.png", counts=counts, horizon_s=horizon)
         flat = {}
         if "all" in metrics:
@@ -247,7 +246,7 @@ class TrajectoryTokens(Stage):
         from models.trajectory_quantizer import TrajectoryQuantizer, path_errors
 
         qdir = ctx.input("trajectory_quantizer")
-        qinfo = _read_json(qdir / INFO, "trajectory_quantizer info")
+        qinfo = _read_json(qdir / RUN_INFO, "trajectory_quantizer info")
         q = TrajectoryQuantizer.load(qdir, qinfo["sha256"])
         tr = read_trajectories(ctx.input("trajectories"))
         if tr["future"].shape[1] != 2 * q.waypoints:
@@ -267,7 +266,7 @@ class TrajectoryTokens(Stage):
                 metrics[f"{name}_ade_mean_m"] = float(e["ade"].mean())
                 metrics[f"{name}_fde_mean_m"] = float(e["fde"].mean())
         counts = {"frames": int(len(tf)), "future_tokens": int((tf >= 0).sum()), "past_tokens": int((tp >= 0).sum())}
-        write_json(ctx.output("trajectory_tokens") / INFO,
+        write_json(ctx.output("trajectory_tokens") / RUN_INFO,
                     {"templates_sha256": q.sha256, "K": q.K, "counts": counts, "metrics": metrics})
         warnings = []
         if counts["frames"] and not counts["future_tokens"] and not counts["past_tokens"]:
@@ -398,9 +397,9 @@ class Shards(Stage):
             raise DatasetError(f"{tdir / TRAJ_FILE}: {tr['future'].shape[1] // 2} waypoints, the "
                                f"templates have {q.waypoints}")
         kdir = ctx.inputs("trajectory_tokens")[rid]
-        kinfo = _read_json(kdir / INFO, "trajectory_tokens info")
+        kinfo = _read_json(kdir / RUN_INFO, "trajectory_tokens info")
         if kinfo.get("templates_sha256") != q.sha256:
-            raise DatasetError(f"{kdir / INFO}: tokens of templates {kinfo.get('templates_sha256')}, "
+            raise DatasetError(f"{kdir / RUN_INFO}: tokens of templates {kinfo.get('templates_sha256')}, "
                                f"the quantizer's are {q.sha256}")
         toks = pq.read_table(kdir / TOKENS_FILE)
         same_frames("trajectory_tokens", toks.column("frame_index").to_numpy().astype(np.int64),
@@ -480,7 +479,7 @@ class Shards(Stage):
                 raise DatasetError(f"{ctx.input('tokenizer') / 'info.json'}: no '{key}'")
         t_info = {**t_info, "T": int(t_info["T"]), "V_img": int(t_info["V_img"]), "sha256": _tokenizer_sha(t_info)}
         qdir = ctx.input("trajectory_quantizer")
-        q_info = _read_json(qdir / INFO, "the trajectory_quantizer stage's info")
+        q_info = _read_json(qdir / RUN_INFO, "the trajectory_quantizer stage's info")
         q = TrajectoryQuantizer.load(qdir, q_info["sha256"])
         horizon = float(q_info.get("horizon_s", TRAJ_HORIZON_S))
 
@@ -488,7 +487,7 @@ class Shards(Stage):
                             for col, src in upstream_result(d).get("provenance", {}).items()]
         _info, stats, warnings, provenance = write_dataset(
             ctx.output(DATASET_FOLDER), ctx, cfg, self.labels, t_info=t_info, q=q, q_info=q_info, horizon=horizon,
-            templates_parquet=qdir / TEMPLATES_NPY_TABLE,
+            templates_parquet=qdir / TEMPLATES_TABLE,
             read_rows=lambda rid: self._recording_rows(ctx, rid, t_info, q),
             read_labels=lambda rid, n: self._read_labels(ctx, rid, n),
             recording_meta=lambda *a: self._recording_meta(ctx, *a, parse_spec), label_provenance=label_provenance,
