@@ -71,7 +71,6 @@ def array_row(path: Path, k: int, shape: tuple[int, ...]) -> np.ndarray | None:
     return np.asarray(a[k])
 
 
-
 def fixed_column(col, width: int, dtype) -> np.ndarray:
     c = col.combine_chunks() if hasattr(col, "combine_chunks") else col
     return np.asarray(c.flatten().to_numpy(zero_copy_only=False), dtype=dtype).reshape(len(c), width)

@@ -10,5 +10,6 @@ A dataset folder (names in :mod:`pipelines.dataset.layout`)::
     meta/trajectory_templates.parquet   meta/windows.parquet   meta/build.json (with the card)
 
 This file stays light (no imports): ``models/`` reads datasets through
-:mod:`pipelines.dataset.reader`, which imports only the contracts and the layout.
+:mod:`pipelines.dataset.reader`, which imports only the contracts, the layout and the
+token cache.
 """

@@ -175,7 +175,6 @@ def render_card(dataset_dir: str | Path, manifest_path: str | Path | None = None
     return template("default").substitute(values)
 
 
-
 def _atomic_write(path: Path, data: str) -> None:
     tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
     tmp.write_text(data, encoding="utf-8")

@@ -20,7 +20,6 @@ SIZE_BINS = ((1_000, "n<1K"), (10_000, "1K<n<10K"), (100_000, "10K<n<100K"), (1_
              (10_000_000, "1M<n<10M"), (100_000_000, "10M<n<100M"), (1_000_000_000, "100M<n<1B"))
 
 
-
 # ================================================================ formatting helpers
 
 
@@ -72,7 +71,6 @@ def duration_words(seconds: float) -> str:
     return f"{h} h {m:02d} min" if h else (f"{m} min {s:02d} s" if m else f"{seconds:.1f} s")
 
 
-
 def stage_words(name: str, words: dict[str, str] | None = None) -> str:
     """What stage ``name`` does: ``words[name]`` (the caller's ``{name: Stage.description}``), else
     the ``description`` of a loaded :class:`pipelines.engine.Stage` subclass of that name."""
@@ -116,7 +114,6 @@ COLUMN_WORDS = {
 
 
 # ================================================================ reading the dataset
-
 
 
 def read_recordings(root: Path) -> list[dict]:

@@ -121,8 +121,6 @@ def frame_step(stride_s: float, fps: float) -> int:
     return int(round(step))
 
 
-
-
 class DatasetReader:
     """Windows of one split: iterate for ``(sequence (L,) int64, WindowMeta)``.
 

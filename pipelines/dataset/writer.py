@@ -49,7 +49,6 @@ def fixed_list(values: np.ndarray, typ):
     return pa.FixedSizeListArray.from_arrays(flat, type=typ)
 
 
-
 class ShardWriter:
     """Whole recordings into ``<folder>/<split>-NNNNN-of-NNNNN.parquet``, rolled by size."""
 

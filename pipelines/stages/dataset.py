@@ -72,7 +72,6 @@ def _read_json(path: Path, what: str) -> dict:
         raise DatasetError(f"{path}: not valid JSON ({e})") from e
 
 
-
 def upstream_result(folder: Path) -> dict:
     """The StageResult an upstream output was committed with (``{}`` when unavailable)."""
     from pipelines.cache import RESULT_FILE
