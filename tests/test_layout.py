@@ -163,3 +163,11 @@ def test_no_import_circles_between_project_files():
             visit(v)
     assert not circles, "import circles:\n" + "\n".join(" <-> ".join(c) for c in circles)
 
+
+MAX_MODULE_LINES = 700
+
+
+def test_no_project_module_over_700_lines():
+    long = [f"{p.relative_to(REPO)}: {n} lines" for p in project_files()
+            if (n := len(p.read_text().splitlines())) > MAX_MODULE_LINES]
+    assert not long, f"modules over {MAX_MODULE_LINES} lines (split them by concern):\n" + "\n".join(long)
