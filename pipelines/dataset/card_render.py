@@ -59,7 +59,7 @@ from pipelines.dataset.layout import (
     STATS_FILE,
     split_glob,
 )
-from pipelines.dataset.licences import SOURCE_CITATIONS, SOURCE_WORDS, licences_for
+from pipelines.dataset.licences import licences_for, source_citation, source_words
 
 log = logging.getLogger(__name__)
 
@@ -140,7 +140,7 @@ def render_card(dataset_dir: str | Path, manifest_path: str | Path | None = None
     labels_sentence = ("The `labels` config adds per-frame 128x256 depth, semantic and importance maps as PNG "
                        "bytes (for training tokenizers and for inspection)." if lab is not None else
                        "This build has no `labels` config (no per-frame depth, semantic or importance maps).")
-    src_cites = "\n".join(f"\nThe {s} recordings: {SOURCE_CITATIONS[s]}" for s in sources if s in SOURCE_CITATIONS)
+    src_cites = "\n".join(f"\nThe {s} recordings: {source_citation(s)}" for s in sources if source_citation(s))
     values = {
         "front_matter": front_matter(info, recs, lic, configs, title),
         "title": title,
@@ -148,7 +148,7 @@ def render_card(dataset_dir: str | Path, manifest_path: str | Path | None = None
                     f"({', '.join(sources)}); {split_words}. Dataset id `{info.get('dataset_id')}`, config hash "
                     f"`{info.get('config_hash')}`, format version {info.get('format_version')}."),
         "what_it_is": ("A driving dataset in the format of the **Bengaluru embeddings and trajectory dataset** "
-                       f"of D³Nav, built by the d3nav toolkit from {'; '.join(SOURCE_WORDS.get(s, s) for s in sources)}."),
+                       f"of D³Nav, built by the d3nav toolkit from {'; '.join(source_words(s, s) for s in sources)}."),
         "fps": f"{float(info['fps']):g}", "tokens_per_frame": str(info["T"]),
         "waypoints": str(info["N_waypoints"]), "horizon_s": f"{float(info['horizon_s']):g}", "k": str(info["K"]),
         "labels_sentence": labels_sentence,

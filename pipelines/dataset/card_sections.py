@@ -14,7 +14,7 @@ from pipelines.contracts.licence import Licence
 from pipelines.contracts.schema import SPLITS
 from pipelines.dataset.build_record import NOT_RECORDED, REDACTED
 from pipelines.dataset.layout import RECORDINGS_FILE
-from pipelines.dataset.licences import SOURCE_WORDS
+from pipelines.dataset.licences import source_words
 
 SIZE_BINS = ((1_000, "n<1K"), (10_000, "1K<n<10K"), (100_000, "10K<n<100K"), (1_000_000, "100K<n<1M"),
              (10_000_000, "1M<n<10M"), (100_000_000, "10M<n<100M"), (1_000_000_000, "100M<n<1B"))
@@ -203,7 +203,7 @@ def sources_section(recs: list[dict], per_lic: dict[str, Licence], fps: float) -
     for s, rs in sorted(by.items()):
         frames = sum(int(r["frames"]) for r in rs)
         dur = sum(float(r["duration_s"]) for r in rs)
-        lines.append(f"- **{s}**: {SOURCE_WORDS.get(s, 'recordings read by the ' + s + ' source')}. "
+        lines.append(f"- **{s}**: {source_words(s, 'recordings read by the ' + s + ' source')}. "
                      f"{count_of(len(rs), 'recording')}, {count_of(frames, 'frame')} ({duration_words(dur)}); licence "
                      f"`{per_lic[s].id}`.")
     rows = []

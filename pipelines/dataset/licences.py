@@ -1,5 +1,6 @@
-"""The licences, citations and words of the recording sources, and the dataset's licence
-combined from them (a dataset carries the licence of its sources).
+"""The licences, citations and words of the recording sources (each reader declares its
+own, :class:`pipelines.sources.base.SourceKind`), and the dataset's licence combined from
+them (a dataset carries the licence of its sources).
 
 synthetic → CC-BY-4.0, kitti → CC-BY-NC-SA-3.0, cityscapes → ``other`` (the Cityscapes
 terms); ``bdd`` and ``video`` recordings are the user's, whose licence is declared with
@@ -14,37 +15,31 @@ from __future__ import annotations
 
 from pipelines.contracts.licence import Licence
 
-SOURCE_LICENCES: dict[str, Licence | None] = {
-    "synthetic": Licence("cc-by-4.0", text="rendered by d3nav's procedural world of unstructured traffic; the "
-                                           "generated data are released under Creative Commons Attribution 4.0"),
-    "kitti": Licence("cc-by-nc-sa-3.0", link="https://www.cvlibs.net/datasets/kitti/",
-                     text="derived from the KITTI odometry benchmark, whose data are licensed Creative Commons "
-                          "Attribution-NonCommercial-ShareAlike 3.0: non-commercial use only, derivatives share "
-                          "alike, attribution to Geiger et al."),
-    "cityscapes": Licence("other", name="cityscapes-terms", link="https://www.cityscapes-dataset.com/license/",
-                          text="derived from Cityscapes-layout data (Cityscapes or IDD), whose terms allow "
-                               "non-commercial research and teaching use only and forbid redistributing the "
-                               "images; check that your use of the derived tokens and labels is covered"),
-    # the user's own recordings: the licence must be declared (licences={"bdd": ...})
-    "bdd": None,
-    "video": None,
-}
 
-SOURCE_CITATIONS = {
-    "kitti": ("Geiger, A., Lenz, P., Urtasun, R. \"Are we ready for Autonomous Driving? The KITTI Vision "
-              "Benchmark Suite\". CVPR 2012."),
-    "cityscapes": ("Cordts, M. et al. \"The Cityscapes Dataset for Semantic Urban Scene Understanding\". "
-                   "CVPR 2016."),
-}
+def _kind(source: str):
+    """The declaration of a source kind (None for a kind this version does not know, e.g.
+    from an older build record). Each reader declares its licence, citation and words."""
+    from pipelines.sources.kinds import source_kinds
 
-SOURCE_WORDS = {
-    "synthetic": "d3nav's procedural synthetic world of unstructured traffic: ray-cast 3-D scenes, no real "
-                 "camera data",
-    "bdd": "Bengaluru Driving Dataset-layout recordings (phone video with GPS / IMU)",
-    "video": "video files with calibration and optional sensor logs",
-    "kitti": "KITTI odometry sequences",
-    "cityscapes": "Cityscapes-layout image sequences",
-}
+    return source_kinds().get(source)
+
+
+def source_licence(source: str) -> Licence | None:
+    """The licence a source's data carry; None for the user's own recordings (declared per build)."""
+    kind = _kind(source)
+    return None if kind is None else kind.licence
+
+
+def source_citation(source: str) -> str | None:
+    """The reference the card gives for a source's recordings, if any."""
+    kind = _kind(source)
+    return None if kind is None else kind.citation
+
+
+def source_words(source: str, default: str) -> str:
+    """The card's words for a source's recordings (``default`` for an unknown kind)."""
+    kind = _kind(source)
+    return default if kind is None else kind.words
 
 
 def licences_for(sources: list[str], declared: dict | None = None) -> tuple[Licence, dict[str, Licence]]:
@@ -54,8 +49,8 @@ def licences_for(sources: list[str], declared: dict | None = None) -> tuple[Lice
     for s in sorted(set(sources)):
         if s in declared:
             per[s] = Licence.coerce(declared[s], s)
-        elif SOURCE_LICENCES.get(s) is not None:
-            per[s] = SOURCE_LICENCES[s]
+        elif source_licence(s) is not None:
+            per[s] = source_licence(s)
         else:
             per[s] = Licence("unknown", text=f"the `{s}` recordings are the builder's own and their licence was "
                                              f"not declared (declare it: licences={{'{s}': ID}}, "
