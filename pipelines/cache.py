@@ -24,6 +24,7 @@ import shutil
 import uuid
 from pathlib import Path
 
+from pipelines.contracts.errors import DatasetError
 from pipelines.contracts.fsutil import fsync_tree
 from pipelines.engine import StageResult
 
@@ -133,3 +134,22 @@ class Cache:
             log.info("removed %d unfinished outputs of an interrupted build", n)
         return n
 
+
+def read_run_json(path: Path, what: str) -> dict:
+    """A JSON file a stage run wrote (``what`` names it in the error); DatasetError when
+    missing or not valid JSON."""
+    if not path.is_file():
+        raise DatasetError(f"{path}: missing ({what})")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise DatasetError(f"{path}: not valid JSON ({e})") from e
+
+
+def upstream_result(folder: Path) -> dict:
+    """The StageResult an upstream output was committed with (``{}`` when unavailable)."""
+    p = Path(folder).parent / RESULT_FILE
+    try:
+        return json.loads(p.read_text())
+    except (OSError, json.JSONDecodeError):
+        return {}

@@ -1,8 +1,7 @@
 """The stages of the default build, one module per stage.
 
-``default_pipeline()`` is the DAG ``d3nav build`` runs. Later stages (tracks, vo,
-depth, pose_graph, trajectories, segmentation, importance, tokenizer, image_tokens,
-trajectory_quantizer, trajectory_tokens, shards) register here as they land.
+``default_pipeline()`` is the DAG ``d3nav build`` runs. Each stage's module names the
+files it writes (constants) and holds the reader of its main output.
 """
 
 from __future__ import annotations
@@ -11,13 +10,18 @@ from pipelines.engine import Pipeline
 
 
 def default_stages() -> list:
-    from pipelines.stages.dataset import Shards, TrajectoryQuantizerStage, TrajectoryTokens
     from pipelines.stages.depth import Depth
+    from pipelines.stages.image_tokens import ImageTokens
+    from pipelines.stages.importance import ImportanceFromLabels
     from pipelines.stages.ingest import Ingest
-    from pipelines.stages.pose_graph import PoseGraph, Trajectories
+    from pipelines.stages.pose_graph import PoseGraph
     from pipelines.stages.segmentation import Segmentation
-    from pipelines.stages.tokenizer import ImageTokens, ImportanceFromLabels, Tokenizer
+    from pipelines.stages.shards import Shards
+    from pipelines.stages.tokenizer import Tokenizer
     from pipelines.stages.tracks import Tracks
+    from pipelines.stages.trajectories import Trajectories
+    from pipelines.stages.trajectory_quantizer import TrajectoryQuantizerStage
+    from pipelines.stages.trajectory_tokens import TrajectoryTokens
     from pipelines.stages.vo import VisualOdometry
 
     return [Ingest(), Tracks(), VisualOdometry(), PoseGraph(), Depth(), Segmentation(), Trajectories(),

@@ -378,7 +378,8 @@ def _stages():
           sources=["models/trajectory_quantizer.py", "autolabel/trajectory.py", "pipelines/sources/synthetic",
                    "pipelines/dataset/reader.py", "pipelines/dataset/token_cache.py", "pipelines/dataset/layout.py",
                    "pipelines/dataset/assemble.py", "pipelines/dataset/writer.py", "pipelines/dataset/stats.py",
-                   "pipelines/dataset/windows.py", "pipelines/dataset/labels.py", "pipelines/stages/dataset.py",
+                   "pipelines/dataset/windows.py", "pipelines/dataset/labels.py", "pipelines/stages/shards.py",
+                   "pipelines/stages/trajectory_quantizer.py", "pipelines/stages/trajectory_tokens.py",
                    "models/gpt.py",
                    "tests/pipelines/test_dataset.py"])
 def bench_dataset(quick: bool) -> list[Figure]:

@@ -58,8 +58,8 @@ def _stage_outputs(plan: dict) -> dict[str, dict]:
     from pipelines.config import load_config
     from pipelines.engine import Pipeline
     from pipelines.runner import build
+    from pipelines.stages.importance import Importance
     from pipelines.stages.ingest import Ingest
-    from pipelines.stages.tokenizer import Importance
 
     specs, ids = [], []
     for seeds, n in ((plan["train"], plan["train_frames"]), (plan["held"], plan["held_frames"])):
@@ -213,6 +213,7 @@ def _encode_speed(model, frames: np.ndarray) -> tuple[float, float, float]:
     optional=["tokenizer.kitti06_psnr", "tokenizer.cityscapes_psnr"],  # when ../shared/data has the samples
     sources=["models/vqvae.py", "models/vqvae_config.py", "models/tokenizer_train.py", "autolabel/importance.py",
              "autolabel/frames.py", "pipelines/stages/ingest.py", "pipelines/stages/tokenizer.py",
+             "pipelines/stages/importance.py", "pipelines/stages/image_tokens.py",
              "pipelines/sources/synthetic", "pipelines/sources/kitti.py", "pipelines/sources/cityscapes.py",
              "pipelines/sources/images.py"])
 def bench_tokenizer(quick: bool) -> list[Figure]:

@@ -226,7 +226,7 @@ def gt(tmp_path_factory):
     pytest.importorskip("models.vqvae", reason="the VQ-VAE tokenizer module is needed for the reconstruction panel")
     from pipelines.config import load_config
     from pipelines.runner import build
-    from pipelines.stages.dataset import Shards
+    from pipelines.stages.shards import Shards
 
     p = Pipeline([GroundTruthDrive(), GroundTruthLabels(), TinyTokenizer(), TinyImageTokens(),
                   TrajectoryQuantizerStage(), TrajectoryTokens(), Shards(labels=("depth", "segmentation",

@@ -39,7 +39,9 @@ from pipelines.contracts.errors import DatasetError, StageFailed
 from pipelines.contracts.schema import Vocab, build_sequence, frame_schema, labels_schema
 from pipelines.dataset.export import export_dataset
 from pipelines.engine import RAW, Pipeline, Stage, StageResult
-from pipelines.stages.dataset import Shards, TrajectoryQuantizerStage, TrajectoryTokens
+from pipelines.stages.shards import Shards
+from pipelines.stages.trajectory_quantizer import TrajectoryQuantizerStage
+from pipelines.stages.trajectory_tokens import TrajectoryTokens
 
 T_TEST, V_TEST, K_TEST = 16, 64, 16
 FPS = 10.0
@@ -751,8 +753,9 @@ def test_real_stages_end_to_end(tmp_path):
     from pipelines.dataset.validate import validate_dataset
     from pipelines.runner import build
     from pipelines.stages.ingest import Ingest
-    from pipelines.stages.pose_graph import PoseGraph, Trajectories
+    from pipelines.stages.pose_graph import PoseGraph
     from pipelines.stages.tracks import Tracks
+    from pipelines.stages.trajectories import Trajectories
     from pipelines.stages.vo import VisualOdometry
 
     p = Pipeline([Ingest(), Tracks(), VisualOdometry(), PoseGraph(), Trajectories(), FakeTokenizer(),

@@ -13,8 +13,10 @@ from pipelines.config import load_config
 from pipelines.contracts.errors import StageFailed
 from pipelines.engine import Pipeline
 from pipelines.runner import build
+from pipelines.stages.image_tokens import ImageTokens
+from pipelines.stages.importance import Importance
 from pipelines.stages.ingest import Ingest
-from pipelines.stages.tokenizer import ImageTokens, Importance, Tokenizer
+from pipelines.stages.tokenizer import Tokenizer
 
 IDS = ["synth-s0001", "synth-s0002", "synth-s0003"]
 TINY = ["tokenizer.model.stem_stride=8", "tokenizer.model.widths=[16, 16]", "tokenizer.model.code_dim=8"]
@@ -232,7 +234,7 @@ def test_importance_from_the_depth_and_segmentation_stages(built):
     from autolabel.frames import CropPlan, apply_crop_nearest
     from autolabel.importance import ImportanceParams, importance_map
     from pipelines.engine import RAW, Stage
-    from pipelines.stages.tokenizer import ImportanceFromLabels
+    from pipelines.stages.importance import ImportanceFromLabels
 
     class GtLabels(Stage):  # stands in for the depth + segmentation stages: ground truth at 128x256
         name = "gt_labels"
