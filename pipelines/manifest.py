@@ -179,10 +179,13 @@ def dataset_tokenizer(data_dir: str | Path) -> Path | None:
     the hash, not the manifest, decides.
     """
     from pipelines.contracts.fsutil import sha256_file
+    from pipelines.dataset.layout import INFO_FILE
+    from pipelines.stages.tokenizer import CHECKPOINT_FILE
+    from pipelines.stages.tokenizer import RUN_INFO as TOKENIZER_INFO
 
     root = Path(data_dir)
     want = None
-    info_path = root / "meta" / "info.json"
+    info_path = root / INFO_FILE
     if info_path.is_file():
         try:
             want = (json.loads(info_path.read_text()).get("tokenizer") or {}).get("sha256")
@@ -200,7 +203,7 @@ def dataset_tokenizer(data_dir: str | Path) -> Path | None:
     workdirs.append(root.resolve().parent)
 
     def sha_of(ckpt: Path) -> str:
-        side = ckpt.parent / "info.json"  # the tokenizer stage records the hash beside the file
+        side = ckpt.parent / TOKENIZER_INFO  # the tokenizer stage records the hash beside the file
         try:
             recorded = json.loads(side.read_text()).get("sha256") if side.is_file() else None
         except json.JSONDecodeError:
@@ -211,7 +214,7 @@ def dataset_tokenizer(data_dir: str | Path) -> Path | None:
     for wd in workdirs:
         found = []
         try:
-            found.append(built_output(wd, "tokenizer") / "checkpoint.pt")
+            found.append(built_output(wd, "tokenizer") / CHECKPOINT_FILE)
         except FileNotFoundError:
             pass
         found += sorted((wd / "cache" / "tokenizer").glob("*/tokenizer/checkpoint.pt"))

@@ -30,6 +30,7 @@ import numpy as np
 from autolabel.geometry import align, evaluate, read_kitti_poses, to44
 from autolabel.tracking import TrackerConfig, draw_tracks
 from autolabel.vo_config import VOConfig
+from pipelines.stages.vo import LANDMARKS_FILE, VO_FILE
 
 log = logging.getLogger(__name__)
 
@@ -69,7 +70,7 @@ def run_odometry(rec, out: Path, tracker: TrackerConfig = TrackerConfig(), vo: V
     return summary
 
 
-OUTPUTS = ("poses.txt", "causal_poses.txt", "vo.parquet", "landmarks.parquet", "tracks.png", "birdseye.png",
+OUTPUTS = ("poses.txt", "causal_poses.txt", VO_FILE, LANDMARKS_FILE, "tracks.png", "birdseye.png",
            "metrics.json")
 
 

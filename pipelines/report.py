@@ -46,6 +46,7 @@ import numpy as np
 from pipelines.contracts.errors import DatasetError
 from pipelines.contracts.schema import SPLITS
 from pipelines.dataset.build_record import find_manifest, load_build
+from pipelines.dataset.layout import INFO_FILE
 from pipelines.report_data import (
     BuildOutputs,
     TokenDecoder,
@@ -57,6 +58,10 @@ from pipelines.report_data import (
     labels_row,
     pick_samples,
 )
+from pipelines.stages.depth import DEPTH_FILE
+from pipelines.stages.importance import IMPORTANCE_FILE
+from pipelines.stages.ingest import FRAMES_FILE
+from pipelines.stages.segmentation import SEMANTIC_FILE
 
 log = logging.getLogger(__name__)
 
@@ -326,10 +331,10 @@ th { background: #f0f0f0; } img { max-width: 100%; display: block; margin: 6px 0
 def _resolve_input(dir: Path, manifest) -> tuple[Path, Path | None]:
     """(dataset folder, manifest) from a dataset folder or a workdir."""
     d = Path(dir)
-    if (d / "meta" / "info.json").is_file():
+    if (d / INFO_FILE).is_file():
         return d, (Path(manifest) if manifest else None)
     m = Path(manifest) if manifest else d / "manifest.json"
-    if not m.is_file() and (d / "dataset" / "meta" / "info.json").is_file():
+    if not m.is_file() and (d / "dataset" / INFO_FILE).is_file():
         return d / "dataset", None
     if not m.is_file():
         raise DatasetError(f"{d}: neither a dataset folder (meta/info.json) nor a workdir (manifest.json)")
@@ -343,7 +348,7 @@ def _resolve_input(dir: Path, manifest) -> tuple[Path, Path | None]:
     for c in cands:
         if not c.is_absolute():
             c = d / c
-        if (c / "meta" / "info.json").is_file():
+        if (c / INFO_FILE).is_file():
             return c, m
     where = list(dict.fromkeys(str(c if c.is_absolute() else d / c) for c in cands))
     raise DatasetError(f"{m}: the build's dataset is not at {' or '.join(where)}")
@@ -363,7 +368,7 @@ def report(dir: str | Path, out_html: str | Path | None = None, *, manifest: str
     from pipelines.contracts.schema import require_readable_parquet
 
     root, manifest = _resolve_input(Path(dir), manifest)
-    info = json.loads((root / "meta" / "info.json").read_text())
+    info = json.loads((root / INFO_FILE).read_text())
     require_readable_parquet(sorted((root / "meta").glob("*.parquet")) + sorted((root / "data").glob("*.parquet"))
                              + sorted((root / "labels").glob("*.parquet")))
     notes: list[str] = []
@@ -494,14 +499,14 @@ def _sample_block(root: Path, smp: dict, recs: dict, outputs: BuildOutputs, deco
     elif k is None:
         notes["frame"] = f"frame {fi} is not in {fdir / 'index.parquet'}"
     else:
-        s["frame"] = array_row(fdir / "frames.npy", k, (128, 256, 3))
+        s["frame"] = array_row(fdir / FRAMES_FILE, k, (128, 256, 3))
         if s["frame"] is None:
             notes["frame"] = f"{fdir.parent.parent.name} wrote no frames.npy (RGB frames unavailable)"
     lab = None
     for key, out_name, fname, shape, col in (
-            ("depth", "depth", "depth_128x256.npy", (128, 256), "depth_png"),
-            ("semantic", "segmentation", "semantic_128x256.npy", (128, 256), "semantic_png"),
-            ("importance", "importance", "importance.npy", (128, 256), "importance_png")):
+            ("depth", "depth", DEPTH_FILE, (128, 256), "depth_png"),
+            ("semantic", "segmentation", SEMANTIC_FILE, (128, 256), "semantic_png"),
+            ("importance", "importance", IMPORTANCE_FILE, (128, 256), "importance_png")):
         d = outputs.get(out_name, rid)
         if d is not None and k is not None:
             a = array_row(d / fname, k, shape)

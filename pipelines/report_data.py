@@ -16,6 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from pipelines.contracts.schema import SPLITS
+from pipelines.stages.ingest import INDEX_FILE
+from pipelines.stages.tokenizer import CHECKPOINT_FILE
 
 
 class BuildOutputs:
@@ -54,7 +56,7 @@ class BuildOutputs:
 def frame_position(frames_dir: Path, frame_index: int) -> int | None:
     import pyarrow.parquet as pq
 
-    p = frames_dir / "index.parquet"
+    p = frames_dir / INDEX_FILE
     if not p.is_file():
         return None
     fi = pq.read_table(p, columns=["frame_index"]).column("frame_index").to_numpy()
@@ -175,7 +177,7 @@ class TokenDecoder:
         in_manifest = build is not None and any(
             (r.get("models") or {}).get("tokenizer") == sha for s in build.get("stages", []) for r in s["runs"])
         tdir = outputs.get("tokenizer")
-        ck = tdir / "checkpoint.pt" if tdir is not None else None
+        ck = tdir / CHECKPOINT_FILE if tdir is not None else None
         if not sha:
             self.note = "the dataset names no tokenizer checkpoint"
         elif not in_manifest:

@@ -17,6 +17,7 @@ from pipelines.contracts.licence import LICENCE_ID_RE
 from pipelines.contracts.schema import SPLITS
 from pipelines.dataset.build_record import dataset_root
 from pipelines.dataset.card_sections import SIZE_BINS, config_info
+from pipelines.dataset.layout import INFO_FILE
 
 REQUIRED_SECTIONS = (
     "Dataset summary", "How it was made", "Dataset structure", "How to load", "Intended uses",
@@ -165,7 +166,7 @@ def check_card(text: str, dataset_dir: str | Path | None = None, for_publish: bo
         import fnmatch
 
         root = dataset_root(dataset_dir)
-        info = json.loads((root / "meta" / "info.json").read_text())
+        info = json.loads((root / INFO_FILE).read_text())
         files = sorted(str(p.relative_to(root)) for p in root.rglob("*.parquet"))
         for c in configs:
             for item in c.get("data_files") or []:

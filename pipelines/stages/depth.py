@@ -71,8 +71,16 @@ from autolabel.depth.multiview import PlaneSweepConfig
 from autolabel.depth.sgbm import SGBMConfig
 from pipelines.contracts.errors import D3navError, SourceError
 from pipelines.engine import RAW, Stage, StageResult
+from pipelines.stages.ingest import CAMERA_FILE, FRAMES_FILE, INDEX_FILE
+from pipelines.stages.tracks import TRACKS_FILE
+from pipelines.stages.vo import LANDMARKS_FILE, VO_FILE
 
 log = logging.getLogger(__name__)
+
+# Files this stage writes.
+RUN_INFO = "info.json"  # backend, models, settings and metrics of the run
+DEPTH_FILE = "depth_128x256.npy"  # float16 (N, 128, 256) metres, 0 = invalid
+CONFIDENCE_FILE = "confidence_128x256.npy"  # float16 (N, 128, 256) in [0, 1]
 
 GRID = (128, 256)
 
@@ -194,14 +202,14 @@ class _Landmarks:
     def __init__(self, vo_dir: Path, tracks_dir: Path, vo_scale: np.ndarray):
         import pyarrow.parquet as pq
 
-        vo = pq.read_table(vo_dir / "vo.parquet")
+        vo = pq.read_table(vo_dir / VO_FILE)
         n = vo.num_rows
         self.poses = np.stack(vo.column("pose").to_numpy(zero_copy_only=False)).reshape(n, 3, 4) if n else None
         self.valid = vo.column("valid").to_numpy(zero_copy_only=False).astype(bool)
-        lm = pq.read_table(vo_dir / "landmarks.parquet")
+        lm = pq.read_table(vo_dir / LANDMARKS_FILE)
         self.ids = lm.column("id").to_numpy()
         self.xyz = np.stack([lm.column(c).to_numpy() for c in "xyz"], 1) if lm.num_rows else np.zeros((0, 3))
-        tr = pq.read_table(tracks_dir / "tracks.parquet")
+        tr = pq.read_table(tracks_dir / TRACKS_FILE)
         self.tid = tr.column("track_id").to_numpy()
         self.tframe = tr.column("frame").to_numpy()
         self.tuv = np.stack([tr.column("u").to_numpy(), tr.column("v").to_numpy()], 1)
@@ -241,11 +249,11 @@ class Depth(Stage):
 
         cfg: DepthConfig = ctx.config
         frames_dir = ctx.input("frames")
-        cam = json.loads((frames_dir / "camera.json").read_text())
-        index = pq.read_table(frames_dir / "index.parquet")
+        cam = json.loads((frames_dir / CAMERA_FILE).read_text())
+        index = pq.read_table(frames_dir / INDEX_FILE)
         src_idx = index.column("source_index").to_numpy()
         n = len(src_idx)
-        frames = np.load(frames_dir / "frames.npy", mmap_mode="r")
+        frames = np.load(frames_dir / FRAMES_FILE, mmap_mode="r")
         K128 = _K(cam["camera_128x256"])
         size = (cfg.height, cfg.width)
         use_source = cfg.boost or size != GRID or cfg.backend in ("sgbm", "source")
@@ -279,8 +287,8 @@ class Depth(Stage):
         K_src = _K(cam["source_camera"])
 
         out = ctx.output("depth")
-        depth_arr = np.lib.format.open_memmap(out / "depth_128x256.npy", mode="w+", dtype=np.float16, shape=(n, *GRID))
-        conf_arr = np.lib.format.open_memmap(out / "confidence_128x256.npy", mode="w+", dtype=np.float16,
+        depth_arr = np.lib.format.open_memmap(out / DEPTH_FILE, mode="w+", dtype=np.float16, shape=(n, *GRID))
+        conf_arr = np.lib.format.open_memmap(out / CONFIDENCE_FILE, mode="w+", dtype=np.float16,
                                              shape=(n, *GRID))
         if cfg.png:
             (out / "png").mkdir()
@@ -369,7 +377,7 @@ class Depth(Stage):
                 "K_128x256": K128.tolist(), "source_window": list(win), "boost": cfg.boost,
                 "config": dataclasses.asdict(cfg), "models": est.models,
                 "flags": {FLAG_NAMES[int(f)]: int((flags == f).sum()) for f in np.unique(flags)}}
-        (out / "info.json").write_text(json.dumps(info, indent=1, sort_keys=True, default=str))
+        (out / RUN_INFO).write_text(json.dumps(info, indent=1, sort_keys=True, default=str))
         counts = {"frames": n, **{f"frames_{FLAG_NAMES[int(f)]}": int((flags == f).sum()) for f in np.unique(flags)}}
         vf = np.asarray(rows["valid_fraction"])
         warnings = []

@@ -17,8 +17,15 @@ import numpy as np
 
 from pipelines.contracts.errors import D3navError
 from pipelines.engine import Stage, StageResult
+from pipelines.stages.ingest import FRAMES_FILE
+from pipelines.stages.tokenizer import CHECKPOINT_FILE
+from pipelines.stages.tokenizer import RUN_INFO as TOKENIZER_INFO
 
 log = logging.getLogger(__name__)
+
+# Files this stage writes.
+RUN_INFO = "info.json"  # T, V_img, grid, variant, tokenizer_sha256, frames
+IMAGE_TOKENS_FILE = "tokens.npy"  # uint16 (N, T) image tokens
 
 
 @dataclass(frozen=True)
@@ -46,15 +53,15 @@ class ImageTokens(Stage):
 
         cfg: ImageTokensConfig = ctx.config
         tdir = ctx.input("tokenizer")
-        tinfo = json.loads((tdir / "info.json").read_text())
-        model, _ = load_checkpoint(tdir / "checkpoint.pt", tinfo["sha256"])
+        tinfo = json.loads((tdir / TOKENIZER_INFO).read_text())
+        model, _ = load_checkpoint(tdir / CHECKPOINT_FILE, tinfo["sha256"])
         mc = model.cfg
         if mc.codebook_size > 65536:
             raise D3navError(f"codebook of {mc.codebook_size} codes does not fit uint16 tokens")
-        frames = np.load(ctx.input("frames") / "frames.npy", mmap_mode="r")
+        frames = np.load(ctx.input("frames") / FRAMES_FILE, mmap_mode="r")
         n = len(frames)
         out = ctx.output("image_tokens")
-        tokens = np.lib.format.open_memmap(out / "tokens.npy", mode="w+", dtype=np.uint16, shape=(n, mc.tokens))
+        tokens = np.lib.format.open_memmap(out / IMAGE_TOKENS_FILE, mode="w+", dtype=np.uint16, shape=(n, mc.tokens))
         acc = ReconMetrics(mc.codebook_size)
         b = max(1, cfg.batch_size)
         with torch.no_grad():
@@ -76,6 +83,6 @@ class ImageTokens(Stage):
                                                                              ("codebook_usage", "perplexity"))}
         info = {"T": mc.tokens, "V_img": mc.codebook_size, "grid": list(mc.grid), "variant": mc.variant,
                 "tokenizer_sha256": tinfo["sha256"], "frames": n, "dtype": "uint16", "layout": "row-major (h w)"}
-        (out / "info.json").write_text(json.dumps(info, indent=1, sort_keys=True))
+        (out / RUN_INFO).write_text(json.dumps(info, indent=1, sort_keys=True))
         return StageResult(counts={"frames": n, "tokens": n * mc.tokens}, metrics=metrics,
                            models={"tokenizer": tinfo["sha256"]})

@@ -35,8 +35,15 @@ from autolabel.importance import (
 from pipelines.contracts.classes import CLASS_ID
 from pipelines.contracts.errors import D3navError
 from pipelines.engine import RAW, Stage, StageResult
+from pipelines.stages.depth import DEPTH_FILE
+from pipelines.stages.ingest import CAMERA_FILE, FRAMES_FILE, INDEX_FILE
+from pipelines.stages.segmentation import SEMANTIC_FILE
 
 log = logging.getLogger(__name__)
+
+# Files this stage writes.
+IMPORTANCE_FILE = "importance.npy"  # float16 (N, 128, 256) in [floor, 1]
+FORMULA_FILE = "formula.json"  # the formula and its parameters
 
 
 FIGURE_FRAMES = 3
@@ -59,7 +66,7 @@ def _write_importance(ctx, maps_iter, n: int, params: ImportanceParams, frames: 
     import cv2
 
     out = ctx.output("importance")
-    arr = np.lib.format.open_memmap(out / "importance.npy", mode="w+", dtype=np.float16, shape=(n, 128, 256))
+    arr = np.lib.format.open_memmap(out / IMPORTANCE_FILE, mode="w+", dtype=np.float16, shape=(n, 128, 256))
     total, high = 0.0, 0
     for k, m in enumerate(ctx.bar(maps_iter, total=n, desc="importance")):
         arr[k] = m.astype(np.float16)
@@ -71,7 +78,7 @@ def _write_importance(ctx, maps_iter, n: int, params: ImportanceParams, frames: 
         img = figure(np.asarray(frames[pick]), np.asarray(arr[pick], np.float32))
         cv2.imwrite(str(out / "figure.png"), np.ascontiguousarray(img[:, :, ::-1]))
     del arr
-    (out / "formula.json").write_text(json.dumps({**formula(params), **({"labels": labels} if labels else {})},
+    (out / FORMULA_FILE).write_text(json.dumps({**formula(params), **({"labels": labels} if labels else {})},
                                                  indent=1, sort_keys=True))
     return {"mean_importance": total / max(n, 1), "fraction_ge_0_5": high / max(n * 128 * 256, 1)}
 
@@ -94,13 +101,13 @@ class Importance(Stage):
         cfg: ImportanceConfig = ctx.config
         params = ImportanceParams(**{f.name: getattr(cfg, f.name) for f in dataclasses.fields(ImportanceParams)})
         fdir = ctx.input("frames")
-        cam = json.loads((fdir / "camera.json").read_text())
+        cam = json.loads((fdir / CAMERA_FILE).read_text())
         plan = CropPlan(**cam["crop_plan"])
         k128 = cam["camera_128x256"]
         height, pitch = cam.get("camera_height_m"), cam.get("camera_pitch_rad") or 0.0
         ground_ok = cfg.ground_from_depth and height is not None
-        src = pq.read_table(fdir / "index.parquet", columns=["source_index"]).column("source_index").to_numpy()
-        frames = np.load(fdir / "frames.npy", mmap_mode="r")
+        src = pq.read_table(fdir / INDEX_FILE, columns=["source_index"]).column("source_index").to_numpy()
+        frames = np.load(fdir / FRAMES_FILE, mmap_mode="r")
         rec = ctx.open_recording()
         bf = (cam.get("source_camera") or {}).get("bf")
         seen = {"semantic": 0, "depth": 0, "depth_from_disparity": 0, "ground_from_depth": 0}
@@ -170,13 +177,13 @@ class ImportanceFromLabels(Stage):
     def run(self, ctx) -> StageResult:
         cfg: ImportanceConfig = ctx.config
         params = ImportanceParams(**{f.name: getattr(cfg, f.name) for f in dataclasses.fields(ImportanceParams)})
-        cam = json.loads((ctx.input("frames") / "camera.json").read_text())
+        cam = json.loads((ctx.input("frames") / CAMERA_FILE).read_text())
         k128 = cam["camera_128x256"]
         height, pitch = cam.get("camera_height_m"), cam.get("camera_pitch_rad") or 0.0
         ground_ok = cfg.ground_from_depth and height is not None
-        frames = np.load(ctx.input("frames") / "frames.npy", mmap_mode="r")
-        dpath = ctx.input("depth") / "depth_128x256.npy"
-        spath = ctx.input("segmentation") / "semantic_128x256.npy"
+        frames = np.load(ctx.input("frames") / FRAMES_FILE, mmap_mode="r")
+        dpath = ctx.input("depth") / DEPTH_FILE
+        spath = ctx.input("segmentation") / SEMANTIC_FILE
         depth = np.load(dpath, mmap_mode="r")
         sem = np.load(spath, mmap_mode="r")
         n = len(frames)

@@ -31,6 +31,13 @@ from autolabel.resample import resample_indices
 from pipelines.contracts.errors import SourceError
 from pipelines.engine import RAW, Stage, StageResult
 
+# Files this stage writes.
+FRAMES_FILE = "frames.npy"  # uint8 (N, 3, 128, 256) tokenizer frames
+INDEX_FILE = "index.parquet"  # frame_index, timestamp_ns, source_index per dataset frame
+CAMERA_FILE = "camera.json"  # intrinsics of the 128x256 frames, height, pitch, crop plan
+RECORDING_FILE = "recording.json"  # the source's description
+
+
 
 @dataclass(frozen=True)
 class IngestConfig:
@@ -83,7 +90,7 @@ class Ingest(Stage):
             plan.x0, plan.y0, plan.out_w, plan.out_h)
 
         frames_dir = ctx.output("frames")
-        arr = np.lib.format.open_memmap(frames_dir / "frames.npy", mode="w+", dtype=np.uint8,
+        arr = np.lib.format.open_memmap(frames_dir / FRAMES_FILE, mode="w+", dtype=np.uint8,
                                         shape=(len(src_idx), plan.out_h, plan.out_w, 3))
         for k, (_i, img) in enumerate(ctx.bar(rec.frames([int(i) for i in src_idx]),
                                              total=len(src_idx), desc="ingest")):
@@ -102,8 +109,8 @@ class Ingest(Stage):
             "source_index": pa.array(src_idx.astype(np.int32)),
             "time_error_ns": pa.array((ts[src_idx] - grid).astype(np.int64)),
         })
-        pq.write_table(table, frames_dir / "index.parquet")
-        (frames_dir / "camera.json").write_text(json.dumps({
+        pq.write_table(table, frames_dir / INDEX_FILE)
+        (frames_dir / CAMERA_FILE).write_text(json.dumps({
             "source_camera": cam.to_dict(),
             "camera_128x256": cam_out.to_dict(),
             "crop_plan": plan.to_dict(),
@@ -113,7 +120,7 @@ class Ingest(Stage):
         }, indent=1, sort_keys=True))
 
         streams = ctx.output("streams")
-        (streams / "recording.json").write_text(json.dumps(rec.describe(), indent=1, sort_keys=True, default=str))
+        (streams / RECORDING_FILE).write_text(json.dumps(rec.describe(), indent=1, sort_keys=True, default=str))
         counts = {"frames": int(len(src_idx)), "source_frames": int(n_src), "gaps": gaps}
         gps = rec.gps()
         if gps is not None and len(gps):

@@ -26,8 +26,14 @@ from autolabel.pose_graph import PoseGraphConfig, PoseGraphInputs, solve
 from autolabel.scale import road_height
 from pipelines.contracts.camera import CameraModel
 from pipelines.engine import Stage, StageResult
+from pipelines.stages.ingest import CAMERA_FILE
+from pipelines.stages.tracks import TRACKS_FILE
+from pipelines.stages.vo import LANDMARKS_FILE, VO_FILE
 
 log = logging.getLogger(__name__)
+
+# Files this stage writes.
+GRAPH_FILE = "graph.json"  # factor counts, scale source, GPS origin
 
 
 POSES_FILE = "poses.parquet"  # this stage's output (module docstring); read_poses reads it
@@ -147,7 +153,7 @@ class PoseGraph(Stage):
         import pyarrow as pa
         import pyarrow.parquet as pq
 
-        vo = pq.read_table(ctx.input("vo") / "vo.parquet")
+        vo = pq.read_table(ctx.input("vo") / VO_FILE)
         n = vo.num_rows
         t_ns = vo.column("timestamp_ns").to_numpy()
         P = np.tile(np.eye(4), (n, 1, 1))
@@ -155,12 +161,12 @@ class PoseGraph(Stage):
         P[:, :3, :] = np.stack(vo.column("pose").to_numpy(zero_copy_only=False)).reshape(n, 3, 4)
         Pc[:, :3, :] = np.stack(vo.column("causal_pose").to_numpy(zero_copy_only=False)).reshape(n, 3, 4)
         valid = vo.column("valid").to_numpy(zero_copy_only=False)
-        cam = json.loads((ctx.input("frames") / "camera.json").read_text())
+        cam = json.loads((ctx.input("frames") / CAMERA_FILE).read_text())
         height, pitch = cam.get("camera_height_m"), cam.get("camera_pitch_rad")
-        lm = pq.read_table(ctx.input("vo") / "landmarks.parquet")
-        tr = pq.read_table(ctx.input("tracks") / "tracks.parquet", columns=["track_id", "frame", "u", "v"])
+        lm = pq.read_table(ctx.input("vo") / LANDMARKS_FILE)
+        tr = pq.read_table(ctx.input("tracks") / TRACKS_FILE, columns=["track_id", "frame", "u", "v"])
         tracks = {c: tr.column(c).to_numpy() for c in ("track_id", "frame", "u", "v")}
-        track_cam = CameraModel.from_dict(json.loads((ctx.input("tracks") / "camera.json").read_text()))
+        track_cam = CameraModel.from_dict(json.loads((ctx.input("tracks") / CAMERA_FILE).read_text()))
         lm_xyz = np.stack([lm.column(c).to_numpy() for c in "xyz"], 1) if lm.num_rows else np.zeros((0, 3))
         heights = final_road_heights(P, lm.column("id").to_numpy(), lm_xyz, tracks,
                                      0.0 if pitch is None else pitch, ctx.seed,
@@ -188,7 +194,7 @@ class PoseGraph(Stage):
         write_kitti_poses(out / "causal_poses.txt", res.camera_causal)
         info = {"counts": res.counts, "origin_latlon": res.origin_latlon,
                 "camera_height_m": height, "camera_pitch_rad": pitch}
-        (out / "graph.json").write_text(json.dumps(info, indent=1, sort_keys=True, default=float))
+        (out / GRAPH_FILE).write_text(json.dumps(info, indent=1, sort_keys=True, default=float))
         counts = {k: v for k, v in res.counts.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
         warnings = []
         if res.counts.get("gps_rejected_jumps"):

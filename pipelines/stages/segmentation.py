@@ -44,8 +44,14 @@ import numpy as np
 
 from pipelines.contracts.errors import D3navError, SourceError
 from pipelines.engine import RAW, Stage, StageResult
+from pipelines.stages.ingest import CAMERA_FILE, INDEX_FILE
 
 log = logging.getLogger(__name__)
+
+# Files this stage writes.
+RUN_INFO = "info.json"  # labeller, checkpoint and counts of the run
+SEMANTIC_FILE = "semantic_128x256.npy"  # uint8 (N, 128, 256) class ids
+INSTANCES_FILE = "instances.parquet"  # one row per instance
 
 DEFAULT_CHECKPOINT = "work/models/segmenter-synthetic.pt"
 THING_NAMES = ("vehicle", "two_wheeler", "pedestrian")
@@ -213,8 +219,8 @@ class Segmentation(Stage):
 
         cfg: SegmentationConfig = ctx.config
         frames_dir = ctx.input("frames")
-        src_idx = pq.read_table(frames_dir / "index.parquet").column("source_index").to_numpy()
-        cam = json.loads((frames_dir / "camera.json").read_text())
+        src_idx = pq.read_table(frames_dir / INDEX_FILE).column("source_index").to_numpy()
+        cam = json.loads((frames_dir / CAMERA_FILE).read_text())
         rec = ctx.open_recording()
         kind, path = choose_labeller(cfg, Path(ctx.base_dir), rec)
         writer = _Writer(ctx.output("segmentation"), len(src_idx), cam["crop_plan"], cfg.overlay_frames)
@@ -313,7 +319,7 @@ class _Writer:
         self.n = n
         self.plan = CropPlan(**crop_plan)
         (out / "semantic").mkdir(parents=True, exist_ok=True)
-        self.small = np.lib.format.open_memmap(out / "semantic_128x256.npy", mode="w+", dtype=np.uint8,
+        self.small = np.lib.format.open_memmap(out / SEMANTIC_FILE, mode="w+", dtype=np.uint8,
                                                shape=(n, self.plan.out_h, self.plan.out_w))
         self.rows: dict[str, list] = {k: [] for k in ("frame_index", "instance", "class_id", "class_name",
                                                       "score", "box", "area", "mask_rle")}
@@ -385,13 +391,13 @@ class _Writer:
             "area": pa.array(r["area"], pa.int64()),
             "mask_rle": pa.array([x.tolist() for x in r["mask_rle"]], pa.list_(pa.int32())),
         })
-        pq.write_table(table, self.out / "instances.parquet")
+        pq.write_table(table, self.out / INSTANCES_FILE)
         counts = {"frames": self.n, "instances": len(r["frame_index"]), "frames_without_objects": self.empty}
         for n in THING_NAMES:
             counts[f"instances.{n}"] = int(sum(1 for x in r["class_name"] if x == n))
         info = dict(info, counts=counts, mask_shape=list(self.shape) if self.shape else None,
                     rle="row-major run lengths starting with background (pipelines.stages.segmentation.rle_decode)")
-        (self.out / "info.json").write_text(json.dumps(info, indent=1, sort_keys=True))
+        (self.out / RUN_INFO).write_text(json.dumps(info, indent=1, sort_keys=True))
         if self.overlays:
             overlay_sheet(self.overlays, self.out / "overlay.png")
         del self.small

@@ -30,7 +30,11 @@ from pipelines.dataset.export import dataset_id, export_dataset
 from pipelines.dataset.labels import LABEL_FILES, LABEL_INPUTS
 from pipelines.dataset.layout import DATASET_FOLDER, INFO_FILE
 from pipelines.engine import Stage, StageResult
+from pipelines.stages.image_tokens import IMAGE_TOKENS_FILE
+from pipelines.stages.image_tokens import RUN_INFO as IMAGE_TOKENS_INFO
+from pipelines.stages.ingest import CAMERA_FILE, INDEX_FILE
 from pipelines.stages.pose_graph import POSES_FILE
+from pipelines.stages.tokenizer import RUN_INFO as TOKENIZER_INFO
 from pipelines.stages.trajectories import TRAJ_FILE, fixed_list_column, read_trajectories
 from pipelines.stages.trajectory_quantizer import RUN_INFO as TEMPLATES_INFO
 from pipelines.stages.trajectory_quantizer import TEMPLATES_TABLE
@@ -128,11 +132,11 @@ class Shards(Stage):
         import pyarrow.parquet as pq
 
         fdir = ctx.inputs("frames")[rid]
-        idx = pq.read_table(fdir / "index.parquet", columns=["frame_index", "timestamp_ns"])
+        idx = pq.read_table(fdir / INDEX_FILE, columns=["frame_index", "timestamp_ns"])
         fi = idx.column("frame_index").to_numpy().astype(np.int64)
         n = len(fi)
         ts = idx.column("timestamp_ns").to_numpy().astype(np.int64)
-        cam = read_run_json(fdir / "camera.json", "the ingest stage's camera description")
+        cam = read_run_json(fdir / CAMERA_FILE, "the ingest stage's camera description")
 
         def same_frames(name: str, other: np.ndarray, path: Path):
             if len(other) != n or not np.array_equal(other, fi):
@@ -170,13 +174,13 @@ class Shards(Stage):
         pt = toks.column("traj_past_token").to_numpy().astype(np.int16)
 
         idir = ctx.inputs("image_tokens")[rid]
-        iinfo = read_run_json(idir / "info.json", "image_tokens info")
+        iinfo = read_run_json(idir / IMAGE_TOKENS_INFO, "image_tokens info")
         if int(iinfo.get("T", -1)) != t_info["T"] or int(iinfo.get("V_img", -1)) != t_info["V_img"] or \
                 _tokenizer_sha(iinfo) != t_info["sha256"]:
             raise DatasetError(f"{idir / 'info.json'}: T={iinfo.get('T')}, V_img={iinfo.get('V_img')}, tokenizer "
                                f"{_tokenizer_sha(iinfo)}; the tokenizer stage has T={t_info['T']}, "
                                f"V_img={t_info['V_img']}, sha256 {t_info['sha256']}")
-        img = np.load(idir / "tokens.npy", mmap_mode="r")
+        img = np.load(idir / IMAGE_TOKENS_FILE, mmap_mode="r")
         if img.dtype != np.uint16 or img.shape != (n, t_info["T"]):
             raise DatasetError(f"{idir / 'tokens.npy'}: {img.dtype} {img.shape}, expected uint16 "
                                f"({n}, {t_info['T']}) for recording '{rid}'")
@@ -235,7 +239,7 @@ class Shards(Stage):
         for s in cfg.require_splits:
             if s not in SPLITS:
                 raise ConfigError("shards.require_splits", f"unknown split {s!r}; known: {list(SPLITS)}")
-        t_info = read_run_json(ctx.input("tokenizer") / "info.json", "the tokenizer stage's info")
+        t_info = read_run_json(ctx.input("tokenizer") / TOKENIZER_INFO, "the tokenizer stage's info")
         for key in ("T", "V_img"):
             if key not in t_info:
                 raise DatasetError(f"{ctx.input('tokenizer') / 'info.json'}: no '{key}'")

@@ -29,6 +29,10 @@ from pipelines.engine import Stage, StageResult
 
 log = logging.getLogger(__name__)
 
+# Files this stage writes.
+RUN_INFO = "info.json"  # sha256, variant, T, V_img, grid, configs, steps, validation metrics
+CHECKPOINT_FILE = "checkpoint.pt"  # the VQ-VAE weights + config
+
 
 @dataclass(frozen=True)
 class TokenizerConfig:
@@ -115,7 +119,7 @@ class Tokenizer(Stage):
             if cfg.checkpoint:
                 src = _resolve(cfg.checkpoint, ctx.base_dir)
                 model, meta = load_checkpoint(src, cfg.sha256, expect=cfg.model)
-                shutil.copyfile(src, out / "checkpoint.pt")
+                shutil.copyfile(src, out / CHECKPOINT_FILE)
                 held = FrameSet(fdirs, [imps[r] for r in ids], held_r)
                 metrics = evaluate(model, held, cfg.train.eval_frames, cfg.train.eval_batch)
                 sha, steps = cfg.sha256.lower(), int(meta.get("steps", 0))
@@ -130,7 +134,7 @@ class Tokenizer(Stage):
                     init_checkpoint=init, init_sha256=cfg.init_sha256, train_ranges=train_r, val_ranges=held_r,
                     bar=lambda it, total=None, desc="": ctx.bar(it, total=total, desc=desc, unit="step"),
                 )
-                shutil.copyfile(res.checkpoint, out / "checkpoint.pt")
+                shutil.copyfile(res.checkpoint, out / CHECKPOINT_FILE)
                 model, sha, steps = res.model, res.sha256, tcfg.steps
                 metrics = res.info["validation_metrics"]
                 held = FrameSet(fdirs, None, held_r)
@@ -141,7 +145,7 @@ class Tokenizer(Stage):
             write_recon_grid(model, held, out / "recon.png", cfg.train.grid_frames)
         finally:
             torch.set_num_threads(threads)
-        (out / "info.json").write_text(json.dumps(info, indent=1, sort_keys=True))
+        (out / RUN_INFO).write_text(json.dumps(info, indent=1, sort_keys=True))
         flat = {k: float(v) for k, v in metrics.items() if isinstance(v, (int, float))}
         if flat.get("codebook_usage", 1.0) < 0.5:
             warnings.append(f"only {flat['codebook_usage']:.0%} of the {model.cfg.codebook_size} codes occur "

@@ -18,6 +18,11 @@ import numpy as np
 
 from autolabel.tracking import KLTTracker, TrackerConfig
 from pipelines.engine import RAW, Stage, StageResult
+from pipelines.stages.ingest import CAMERA_FILE, INDEX_FILE
+
+# Files this stage writes.
+TRACKS_FILE = "tracks.parquet"  # track_id, frame, u, v
+
 
 
 def track_recording(rec, source_indices, cfg: TrackerConfig, bar=lambda it, **kw: it) -> dict[str, np.ndarray]:
@@ -58,15 +63,15 @@ class Tracks(Stage):
         import pyarrow.parquet as pq
 
         rec = ctx.open_recording()
-        index = pq.read_table(ctx.input("frames") / "index.parquet")
+        index = pq.read_table(ctx.input("frames") / INDEX_FILE)
         src = index.column("source_index").to_numpy()
         table = track_recording(rec, src, ctx.config, bar=ctx.bar)
         out = ctx.output("tracks")
         pq.write_table(pa.table({"track_id": table["track_id"].astype(np.int64),
                                  "frame": table["frame"].astype(np.int32),
                                  "u": table["u"].astype(np.float32), "v": table["v"].astype(np.float32)}),
-                       out / "tracks.parquet")
-        (out / "camera.json").write_text(json.dumps(rec.camera.to_dict(), indent=1, sort_keys=True))
+                       out / TRACKS_FILE)
+        (out / CAMERA_FILE).write_text(json.dumps(rec.camera.to_dict(), indent=1, sort_keys=True))
         n = len(src)
         per = np.bincount(table["frame"].astype(np.int64), minlength=n) if n else np.zeros(0)
         return StageResult(counts={"frames": int(n), "tracks": int(len(np.unique(table["track_id"]))),

@@ -29,7 +29,13 @@ from autolabel.vo import FLAG_NAMES, MonoVO, VOResult
 from autolabel.vo_config import VOConfig, vo_settings
 from pipelines.contracts.camera import CameraModel
 from pipelines.engine import Stage, StageResult
-from pipelines.stages.tracks import per_frame
+from pipelines.stages.ingest import CAMERA_FILE, INDEX_FILE
+from pipelines.stages.tracks import TRACKS_FILE, per_frame
+
+# Files this stage writes.
+VO_FILE = "vo.parquet"  # per-frame poses and quality flags
+LANDMARKS_FILE = "landmarks.parquet"  # triangulated landmarks
+
 
 
 def vo_from_tracks(table: dict, n_frames: int, camera: CameraModel, cfg: VOConfig, bar=lambda it, **kw: it,
@@ -60,11 +66,11 @@ def write_vo(out, res: VOResult, timestamps_ns: np.ndarray) -> None:
         "n_inliers": pa.array(res.n_inliers.astype(np.int32)),
         "road_height_causal": pa.array(res.road_height_causal if res.road_height_causal is not None
                                        else np.full(n, np.nan)),
-    }), out / "vo.parquet")
+    }), out / VO_FILE)
     write_kitti_poses(out / "poses.txt", res.poses)
     write_kitti_poses(out / "causal_poses.txt", res.causal)
     pq.write_table(pa.table({"id": res.landmark_ids, "x": res.landmarks[:, 0], "y": res.landmarks[:, 1],
-                             "z": res.landmarks[:, 2]}), out / "landmarks.parquet")
+                             "z": res.landmarks[:, 2]}), out / LANDMARKS_FILE)
 
 
 class VisualOdometry(Stage):
@@ -78,11 +84,11 @@ class VisualOdometry(Stage):
     def run(self, ctx) -> StageResult:
         import pyarrow.parquet as pq
 
-        t = pq.read_table(ctx.input("tracks") / "tracks.parquet")
+        t = pq.read_table(ctx.input("tracks") / TRACKS_FILE)
         table = {c: t.column(c).to_numpy() for c in ("track_id", "frame", "u", "v")}
-        camera = CameraModel.from_dict(json.loads((ctx.input("tracks") / "camera.json").read_text()))
-        ts = pq.read_table(ctx.input("frames") / "index.parquet").column("timestamp_ns").to_numpy()
-        cam_info = json.loads((ctx.input("frames") / "camera.json").read_text())
+        camera = CameraModel.from_dict(json.loads((ctx.input("tracks") / CAMERA_FILE).read_text()))
+        ts = pq.read_table(ctx.input("frames") / INDEX_FILE).column("timestamp_ns").to_numpy()
+        cam_info = json.loads((ctx.input("frames") / CAMERA_FILE).read_text())
         pitch = cam_info.get("camera_pitch_rad")
         res = vo_from_tracks(table, len(ts), camera, ctx.config, bar=ctx.bar, pitch_rad=pitch)
         write_vo(ctx.output("vo"), res, ts)
