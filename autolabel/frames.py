@@ -1,6 +1,9 @@
-"""The documented resize + crop from a camera image to the tokenizer's 128x256 frame.
+"""From a recording's frames to the dataset's: the fixed-rate time grid
+(:func:`resample_indices`) and the documented resize + crop from a camera image to the
+tokenizer's 128x256 frame. The ``ingest`` stage and the driving agent share both, so the
+agent sees frames as the dataset did.
 
-Rule (DESIGN.md "Frames fed to the tokenizer": keep the horizon, crop, don't squash):
+Crop rule (DESIGN.md "Frames fed to the tokenizer": keep the horizon, crop, don't squash):
 
 1. scale the image uniformly by ``s = max(256 / W, 128 / H)`` so it covers 256x128
    (``cv2.INTER_AREA`` when shrinking, ``INTER_LINEAR`` when enlarging); the resized
@@ -84,3 +87,26 @@ def apply_crop_nearest(labels: np.ndarray, plan: CropPlan) -> np.ndarray:
     if (plan.resized_w, plan.resized_h) != (labels.shape[1], labels.shape[0]):
         labels = cv2.resize(labels, (plan.resized_w, plan.resized_h), interpolation=cv2.INTER_NEAREST)
     return np.ascontiguousarray(labels[plan.y0: plan.y0 + plan.out_h, plan.x0: plan.x0 + plan.out_w])
+
+
+def resample_indices(t_ns: np.ndarray, fps: float, tolerance: float = 0.5):
+    """Grid ``t0 + k/fps``; returns (grid times ns, source indices, gaps).
+
+    ``t_ns`` must be strictly increasing int64 ns. Each grid time takes its nearest
+    source frame when within ``tolerance / fps`` s; a source frame is used once.
+    """
+    t = np.asarray(t_ns, dtype=np.int64)
+    period = int(round(1e9 / fps))
+    n_grid = int((t[-1] - t[0]) // period) + 1
+    grid = t[0] + period * np.arange(n_grid, dtype=np.int64)
+    pos = np.searchsorted(t, grid)
+    lo = np.clip(pos - 1, 0, len(t) - 1)
+    hi = np.clip(pos, 0, len(t) - 1)
+    nearest = np.where(np.abs(t[hi] - grid) < np.abs(grid - t[lo]), hi, lo)
+    ok = np.abs(t[nearest] - grid) <= tolerance * period
+    # a source frame serves one grid time only (the first)
+    _, first = np.unique(nearest, return_index=True)
+    once = np.zeros_like(ok)
+    once[first] = True
+    ok &= once
+    return grid[ok], nearest[ok], int((~ok).sum())

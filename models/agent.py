@@ -499,9 +499,8 @@ def drive(recording, gpt, tokenizer, quantizer, fps: float, horizon_s: float, ou
     """
     import cv2
 
-    from autolabel.frames import crop_plan
+    from autolabel.frames import crop_plan, resample_indices
     from autolabel.pose_graph import clean_imu, integrate_gyro
-    from autolabel.resample import resample_indices
     from autolabel.scale import body_from_camera
 
     out = Path(out_dir)

@@ -26,8 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from autolabel.frames import apply_crop, crop_plan
-from autolabel.resample import resample_indices
+from autolabel.frames import apply_crop, crop_plan, resample_indices
 from pipelines.contracts.errors import SourceError
 from pipelines.engine import RAW, Stage, StageResult
 

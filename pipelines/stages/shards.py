@@ -5,7 +5,7 @@ Inputs ``frames``, ``pose_graph``, ``trajectories``,
 the stage is constructed with ``Shards(labels=("depth", "segmentation", "importance"))``,
 those label outputs; output ``dataset/``, the published layout of DESIGN.md (the tree is
 in :mod:`pipelines.dataset`). This stage reads and checks its inputs, one recording at a
-time; :func:`pipelines.dataset.assemble.write_dataset` writes the shards, ``meta/`` and the
+time; :func:`pipelines.dataset.writer.write_dataset` writes the shards, ``meta/`` and the
 minimal card (sharding, statistics, windows and bad input are described there and in
 :mod:`pipelines.dataset.writer` / :mod:`pipelines.dataset.windows`).
 
@@ -25,10 +25,10 @@ import numpy as np
 from pipelines.cache import read_run_json, upstream_result
 from pipelines.contracts.errors import ConfigError, DatasetError, PipelineError
 from pipelines.contracts.schema import SPLITS, TRAJ_HORIZON_S
-from pipelines.dataset.assemble import write_dataset
 from pipelines.dataset.export import dataset_id, export_dataset
 from pipelines.dataset.labels import LABEL_FILES, LABEL_INPUTS
 from pipelines.dataset.layout import DATASET_FOLDER, INFO_FILE
+from pipelines.dataset.writer import write_dataset
 from pipelines.engine import Stage, StageResult
 from pipelines.stages.image_tokens import IMAGE_TOKENS_FILE
 from pipelines.stages.image_tokens import RUN_INFO as IMAGE_TOKENS_INFO

@@ -377,7 +377,7 @@ def _stages():
                               "dataset.reader_vs_xs_model_ratio"],
           sources=["models/trajectory_quantizer.py", "autolabel/trajectory.py", "pipelines/sources/synthetic",
                    "pipelines/dataset/reader.py", "pipelines/dataset/token_cache.py", "pipelines/dataset/layout.py",
-                   "pipelines/dataset/assemble.py", "pipelines/dataset/writer.py", "pipelines/dataset/stats.py",
+                   "pipelines/dataset/writer.py", "pipelines/dataset/stats.py",
                    "pipelines/dataset/windows.py", "pipelines/dataset/labels.py", "pipelines/stages/shards.py",
                    "pipelines/stages/trajectory_quantizer.py", "pipelines/stages/trajectory_tokens.py",
                    "models/gpt.py",

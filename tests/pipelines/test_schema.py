@@ -86,7 +86,7 @@ def test_crop_keeps_aspect_and_intrinsics(w, h):
 
 
 def test_resample_indices():
-    from pipelines.stages.ingest import resample_indices
+    from autolabel.frames import resample_indices
 
     t = (np.arange(0, 61) * 50_000_000).astype(np.int64)  # 20 Hz, 3 s
     grid, idx, gaps = resample_indices(t, 10.0)
