@@ -8,39 +8,24 @@ Reads a dataset as the ``shards`` stage writes it (or a published copy of it)::
 
 A window is ``n_in`` input and ``n_out`` output frames ``stride_s`` seconds apart
 (``step = stride_s · fps`` frames, a whole number), laid out by
-:func:`pipelines.contracts.schema.build_sequence` (DESIGN.md: per input frame ``BOS_FRAME
-past_traj img[0..T)``, then ``BOS_TRAJ future_traj`` of the last input frame, then the
-output frames, ``EOS``, ``PAD`` to ``block_size``). Windows are cut from the runs of
+:func:`pipelines.contracts.schema.build_sequence`. Windows are cut from the runs of
 ``meta/windows.parquet`` (every frame of a run is contiguous in time with valid
-trajectory tokens): start frames ``start_frame, start_frame + hop, …`` while the last
-frame ``start + (n_in + n_out - 1)·step`` stays inside the run.
+trajectory tokens), ``hop`` frames apart, while the last frame stays inside the run.
 
-Streaming: each shard is read by one pyarrow batch iterator over its row groups,
-``batch_tokens // T`` rows at a time (512 frames of T = 128), only the columns a window
-needs. The shards stage writes one recording per row group, which the row groups'
-``recording_id`` statistics tell: then that column is not read at all, and the decoded
-batches are written straight into one (n, T + 2) frame-block array per recording,
-sized from the footer (a shard without such statistics is read batch by batch with its
-``recording_id`` column and regrouped). A split is never loaded whole: the largest
-piece in memory is one recording's frame blocks, uint16 (int64 when a vocabulary
-outgrows uint16), plus the ``prefetch`` recordings a worker thread decodes ahead
-(pyarrow releases the GIL while decoding), so that with a free core the decoding
-overlaps the window assembly; order and content do not depend on it.
+Streaming: a shard is read row group by row group, only the columns a window needs.
+The shards stage writes one recording per row group, so the row groups' ``recording_id``
+statistics say which recording a group holds and that column is not read; the decoded
+batches go straight into one frame-block array per recording. A split is never loaded
+whole: the largest piece in memory is one recording's frame blocks plus the ``prefetch``
+recordings a worker thread decodes ahead (pyarrow releases the GIL while decoding);
+order and content do not depend on it.
 
-Cost model (pyarrow 26 on this project's 2-core machine, quiet): decoding the
-fixed-size list of T uint16 is ~5.5 ns per token (its repetition / definition levels
-cost more than the values: a flat column of the same uint16 decodes ~2.5x faster, a
-fixed_size_binary(2T) column ~8x), ~0.7 µs per 128-token frame; assembling one 6 +
-6-frame window (12.5 kB of int64) costs ~0.7 µs too, the same as from a flat uint16
-memmap, since it is the same code. Decoded inline, the reader thus runs at about
-memmap / (memmap + decoding), ~0.4x a memmap (less on a loaded machine, where the
-decoding slows more than the memory-bound gathering); only the decoding thread on a
-free core gets above that.
-
-Each window is gathered with vectorised numpy from per-frame blocks (``BOS_FRAME,
-past token, T image tokens``, kept in uint16, the frame blocks of a batch gathered by
-``np.take`` and widened to int64 once, into the batch array), which gives exactly the
-sequence ``build_sequence`` gives (tests/pipelines/test_reader_fast.py).
+Why a thread and a cache: decoding Parquet's fixed-size token lists costs more per frame
+than assembling the windows from a memmap, so an uncached reader runs at a fraction of
+a memmap's speed; the thread overlaps the decoding when a core is free, and the cache
+below removes it (figures: ``tests/bench/RESULTS.md``, group ``dataset``). The windows are gathered with vectorised
+numpy from per-frame blocks and equal ``build_sequence``'s exactly
+(tests/pipelines/test_reader_fast.py).
 
 Decoded-token cache (``cache_dir``, off by default): the first pass over a shard writes
 the frame blocks it decoded to memmappable files that later passes read instead of the

@@ -19,37 +19,12 @@ of unrelated frames and comes out invalid). ``split=None`` is accepted only when
 tree holds one split, so train and validation frames never share a recording;
 ``city=None`` takes every city of the split.
 
-Cityscapes label id -> d3nav class (:data:`CITYSCAPES_TO_D3NAV`; ids not listed are
-``background``: unlabeled, ego vehicle, ground, parking, rail track, guard rail,
-bridge, tunnel, polegroup, license plate, ...):
-
-=========================================================  =============
-Cityscapes ids                                             d3nav class
-=========================================================  =============
-7 road                                                     road (1)
-8 sidewalk                                                 footpath (2)
-11 building, 12 wall, 13 fence                             building (3)
-21 vegetation, 22 terrain                                  vegetation (4)
-17 pole, 19 traffic light, 20 traffic sign                 pole (5)
-26 car, 27 truck, 28 bus, 29 caravan, 30 trailer, 31 train vehicle (6)
-32 motorcycle, 33 bicycle                                  two_wheeler (7)
-24 person, 25 rider                                        pedestrian (8)
-23 sky                                                     sky (9)
-=========================================================  =============
-
-IDD level-3 id -> d3nav class (:data:`IDD_LEVEL3_TO_D3NAV`). The differences from
-Cityscapes: IDD has ``drivable fallback`` (1, unpaved drivable ground -> road),
-``autorickshaw`` (8 -> vehicle), ``vehicle fallback`` (12 -> vehicle, also holds
-caravan/trailer/train), ``curb`` (13 -> footpath), ``billboard`` (17),
-``obs-str-bar-fallback`` (21) and ``non-drivable fallback`` (3) -> background, and
-``animal`` folded into ``person`` (4 -> pedestrian). Full table: 0 road, 1 drivable
-fallback -> road; 2 sidewalk, 13 curb -> footpath; 14 wall, 15 fence, 22 building ->
-building; 24 vegetation -> vegetation; 18 traffic sign, 19 traffic light, 20 pole ->
-pole; 8 autorickshaw, 9 car, 10 truck, 11 bus, 12 vehicle fallback -> vehicle;
-6 motorcycle, 7 bicycle -> two_wheeler; 4 person, 5 rider -> pedestrian; 25 sky ->
-sky; others (3, 16 guard rail, 17, 21, 23 bridge, 255 void) -> background. The IDD
-mapping follows the public AutoNUE label definitions; no IDD sample is available
-here to test it against.
+Label ids map to d3nav classes through :data:`CITYSCAPES_TO_D3NAV` and
+:data:`IDD_LEVEL3_TO_D3NAV` (the dicts are the tables; ids not listed are
+``background``). IDD's extra classes fold in where a driver would put them
+(autorickshaw -> vehicle, curb -> footpath, drivable fallback -> road, animal ->
+pedestrian); the IDD map follows the public AutoNUE label definitions and is untested
+here for want of a sample.
 
 Both maps are module-level dicts: change them before opening a recording, or pass
 ``label_map=`` to override per recording.
@@ -95,52 +70,56 @@ from pipelines.sources.paths import list_inside, resolve_inside
 log = logging.getLogger(__name__)
 
 _C = CLASS_ID
+# Cityscapes label id -> d3nav class (unlisted: unlabeled, ego vehicle, ground, parking, rail
+# track, guard rail, bridge, tunnel, polegroup, licence plate, ... -> background)
 CITYSCAPES_TO_D3NAV: dict[int, int] = {
-    7: _C["road"],
-    8: _C["footpath"],
-    11: _C["building"],
-    12: _C["building"],
-    13: _C["building"],
-    17: _C["pole"],
-    19: _C["pole"],
-    20: _C["pole"],
-    21: _C["vegetation"],
-    22: _C["vegetation"],
-    23: _C["sky"],
-    24: _C["pedestrian"],
-    25: _C["pedestrian"],
-    26: _C["vehicle"],
-    27: _C["vehicle"],
-    28: _C["vehicle"],
-    29: _C["vehicle"],
-    30: _C["vehicle"],
-    31: _C["vehicle"],
-    32: _C["two_wheeler"],
-    33: _C["two_wheeler"],
+    7: _C["road"],  # road
+    8: _C["footpath"],  # sidewalk
+    11: _C["building"],  # building
+    12: _C["building"],  # wall
+    13: _C["building"],  # fence
+    17: _C["pole"],  # pole
+    19: _C["pole"],  # traffic light
+    20: _C["pole"],  # traffic sign
+    21: _C["vegetation"],  # vegetation
+    22: _C["vegetation"],  # terrain
+    23: _C["sky"],  # sky
+    24: _C["pedestrian"],  # person
+    25: _C["pedestrian"],  # rider
+    26: _C["vehicle"],  # car
+    27: _C["vehicle"],  # truck
+    28: _C["vehicle"],  # bus
+    29: _C["vehicle"],  # caravan
+    30: _C["vehicle"],  # trailer
+    31: _C["vehicle"],  # train
+    32: _C["two_wheeler"],  # motorcycle
+    33: _C["two_wheeler"],  # bicycle
 }
 
+# IDD level-3 id -> d3nav class (unlisted: 3 non-drivable fallback, 16 guard rail, 17 billboard,
+# 21 obs-str-bar-fallback, 23 bridge, 255 void -> background)
 IDD_LEVEL3_TO_D3NAV: dict[int, int] = {
-    0: _C["road"],
-    1: _C["road"],
-    2: _C["footpath"],
-    13: _C["footpath"],
-    4: _C["pedestrian"],
-    5: _C["pedestrian"],
-    6: _C["two_wheeler"],
-    7: _C["two_wheeler"],
-    8: _C["vehicle"],
-    9: _C["vehicle"],
-    10: _C["vehicle"],
-    11: _C["vehicle"],
-    12: _C["vehicle"],
-    14: _C["building"],
-    15: _C["building"],
-    22: _C["building"],
-    18: _C["pole"],
-    19: _C["pole"],
-    20: _C["pole"],
-    24: _C["vegetation"],
-    25: _C["sky"],
+    0: _C["road"],  # road
+    1: _C["road"],  # drivable fallback (unpaved drivable ground)
+    2: _C["footpath"],  # sidewalk
+    13: _C["footpath"],  # curb
+    4: _C["pedestrian"],  # person (animals too)
+    5: _C["pedestrian"],  # rider
+    6: _C["two_wheeler"],  # motorcycle
+    7: _C["two_wheeler"],  # bicycle
+    8: _C["vehicle"],  # autorickshaw
+    9: _C["vehicle"],  # car
+    10: _C["vehicle"],  # truck
+    11: _C["vehicle"],  # bus
+    12: _C["vehicle"],  # vehicle fallback (caravan, trailer, train)
+    14: _C["building"],  # wall
+    15: _C["building"],  # fence
+    22: _C["building"],  # building
+    18: _C["pole"],  # traffic sign
+    19: _C["pole"],  # traffic light
+    20: _C["pole"],  # pole
+    24: _C["vegetation"],  # vegetation
+    25: _C["sky"],  # sky
 }
 
 # label set -> (semantic PNG suffix, instance PNG suffix)
