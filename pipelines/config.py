@@ -50,8 +50,9 @@ class BuildConfig:
     workers: int = 2
     # Threads each worker may use (torch, OpenCV, BLAS); fixed for determinism.
     threads_per_worker: int = 1
-    # Include file mtimes in raw-file fingerprints (see registry.py).
-    fingerprint_mtime: bool = True
+    # Also hash file mtimes into raw-file fingerprints (off: the content decides, so copied
+    # or touched recordings stay cached; see registry.py).
+    fingerprint_mtime: bool = False
     # Address of an existing Ray cluster ("auto", "ray://host:10001"); None = start local.
     ray_address: str | None = None
 

@@ -1,12 +1,14 @@
 """The registry: which recordings a build has, their fingerprints and their splits.
 
-Fingerprint rule (documented, cheap for large videos):
+Fingerprint rule (of the content, so copying, moving or touching files re-runs nothing):
 
 - file-backed sources: for every raw file the source reads (``Recording.files()``,
-  sorted), hash its path relative to the recording folder, its size, its mtime in ns
-  (when ``build.fingerprint_mtime``; turn it off when copying data without preserving
-  mtimes), and its content: the whole file when it is at most 4 MiB, else 16 blocks of
-  64 KiB at evenly spaced offsets (first and last block included);
+  sorted), hash its path relative to the recording folder, its size and the sha256 of
+  its whole content (plus its mtime in ns only when ``build.fingerprint_mtime``). The
+  content hash is computed once: :class:`HashMemo` remembers it by real path, size and
+  mtime in ``<workdir>/cache/file_hashes.json``, so an unchanged tree is not re-read and
+  a copied one is read once (``cp -a`` and plain ``cp -r`` give the same fingerprint);
+  renaming the folder keeps the fingerprint, and the cache when the id is given;
 - the synthetic source: the canonical JSON of its generator parameters and the
   generator version (the recording is a deterministic function of them, so it is not
   rendered to be fingerprinted).
@@ -20,8 +22,11 @@ validation, else train. A required split left empty is an error.
 from __future__ import annotations
 
 import hashlib
+import json
 import logging
 import os
+import time
+import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -31,9 +36,9 @@ from pipelines.contracts.errors import ConfigError, SpecError
 log = logging.getLogger(__name__)
 
 SPLITS = ("train", "validation", "test")
-FULL_HASH_LIMIT = 4 << 20
-BLOCK = 64 << 10
-N_BLOCKS = 16
+READ_BLOCK = 1 << 20
+MEMO_FILE = "file_hashes.json"  # under <workdir>/cache/
+MEMO_FORMAT = 1
 
 
 @dataclass(frozen=True)
@@ -77,7 +82,54 @@ class Registry:
         return [e.to_dict() for e in self.entries]
 
 
-def file_digest(path: Path, rel: str, use_mtime: bool) -> bytes:
+class HashMemo:
+    """sha256 of file contents, remembered by (real path, size, mtime in ns).
+
+    ``path``: the JSON file (None: remember nothing). An entry whose size or mtime no
+    longer match is recomputed; a corrupt memo file is ignored (with a warning) and
+    rewritten. :meth:`save` replaces the file atomically.
+    """
+
+    def __init__(self, path: Path | None = None):
+        self.path = None if path is None else Path(path)
+        self._entries: dict[str, list] = {}
+        self._dirty = False
+        self.read_bytes = 0  # bytes hashed by this memo (0 when everything was remembered)
+        if self.path is not None and self.path.is_file():
+            try:
+                data = json.loads(self.path.read_text())
+                if data.get("format") == MEMO_FORMAT:
+                    self._entries = dict(data.get("files", {}))
+            except (OSError, json.JSONDecodeError, AttributeError):
+                log.warning("%s is unreadable; file hashes are recomputed", self.path)
+
+    def sha256(self, path: Path) -> str:
+        """Hex sha256 of ``path``'s content (read only when not remembered)."""
+        real = os.path.realpath(path)
+        st = os.stat(real)
+        hit = self._entries.get(real)
+        if hit is not None and hit[0] == st.st_size and hit[1] == st.st_mtime_ns:
+            return hit[2]
+        h = hashlib.sha256()
+        with open(real, "rb") as f:
+            while block := f.read(READ_BLOCK):
+                h.update(block)
+        self.read_bytes += st.st_size
+        self._entries[real] = [st.st_size, st.st_mtime_ns, h.hexdigest()]
+        self._dirty = True
+        return h.hexdigest()
+
+    def save(self) -> None:
+        if self.path is None or not self._dirty:
+            return
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.path.with_name(f".{self.path.name}.{uuid.uuid4().hex[:8]}")
+        tmp.write_text(json.dumps({"format": MEMO_FORMAT, "files": self._entries}, sort_keys=True))
+        os.replace(tmp, self.path)
+        self._dirty = False
+
+
+def file_digest(path: Path, rel: str, use_mtime: bool, memo: HashMemo | None = None) -> bytes:
     """Digest of one raw file by the rule in the module docstring."""
     st = path.stat()
     h = hashlib.sha256()
@@ -85,25 +137,25 @@ def file_digest(path: Path, rel: str, use_mtime: bool) -> bytes:
     h.update(str(st.st_size).encode())
     if use_mtime:
         h.update(str(st.st_mtime_ns).encode())
-    with open(path, "rb") as f:
-        if st.st_size <= FULL_HASH_LIMIT:
-            h.update(f.read())
-        else:
-            span = st.st_size - BLOCK
-            for k in range(N_BLOCKS):
-                f.seek(span * k // (N_BLOCKS - 1))
-                h.update(f.read(BLOCK))
+    h.update((memo or HashMemo()).sha256(path).encode())
     return h.digest()
 
 
-def fingerprint_files(files: list[Path], root: Path | None, use_mtime: bool) -> str:
+def fingerprint_files(files: list[Path], root: Path | None, use_mtime: bool, memo: HashMemo | None = None) -> str:
+    """Fingerprint (32 hex) of a recording's raw ``files`` (paths relative to ``root``)."""
+    memo = memo or HashMemo()
     h = hashlib.sha256()
+    t0, before = time.perf_counter(), memo.read_bytes
     for p in sorted(Path(f) for f in files):
         try:
             rel = str(p.relative_to(root)) if root is not None else p.name
         except ValueError:
             rel = p.name
-        h.update(file_digest(p, rel, use_mtime))
+        h.update(file_digest(p, rel, use_mtime, memo))
+    read = memo.read_bytes - before
+    if read > (256 << 20):
+        log.info("hashed %.1f GB of %d files in %.0f s (remembered for the next builds)", read / 1e9, len(files),
+                 time.perf_counter() - t0)
     return h.hexdigest()[:32]
 
 
@@ -113,7 +165,8 @@ def _common_root(files: list[Path]) -> Path | None:
     return Path(os.path.commonpath([str(Path(f).parent) for f in files]))
 
 
-def recording_identity(spec_text: str, rec_id: str | None, cfg: Config, base_dir: Path):
+def recording_identity(spec_text: str, rec_id: str | None, cfg: Config, base_dir: Path,
+                       memo: HashMemo | None = None):
     """Return ``(id, fingerprint)`` of one recording spec."""
     from pipelines.sources.spec import open_recording, parse_spec
 
@@ -130,7 +183,7 @@ def recording_identity(spec_text: str, rec_id: str | None, cfg: Config, base_dir
     files = rec.files()
     if not files:
         raise SpecError(f"recording {spec_text!r} lists no raw files to fingerprint")
-    return rid, fingerprint_files(files, _common_root(files), cfg.build.fingerprint_mtime)
+    return rid, fingerprint_files(files, _common_root(files), cfg.build.fingerprint_mtime, memo)
 
 
 def hash_split(rec_id: str, validation_fraction: float, test_fraction: float) -> str:
@@ -158,8 +211,11 @@ def build_registry(cfg: Config, base_dir: Path | None = None) -> Registry:
             listed[rid] = split
     entries = []
     seen: set[str] = set()
+    workdir = Path(cfg.build.workdir)
+    memo = HashMemo((workdir if workdir.is_absolute() else base_dir / workdir) / "cache" / MEMO_FILE)
     for i, rec in enumerate(cfg.recordings):
-        rid, fp = recording_identity(rec.spec, rec.id, cfg, base_dir)
+        rid, fp = recording_identity(rec.spec, rec.id, cfg, base_dir, memo)
+        memo.save()  # after each recording: an interrupted registry keeps what it hashed
         if rid in seen:
             raise ConfigError(f"recordings[{i}]", f"duplicate recording id '{rid}'; give one an id=")
         seen.add(rid)

@@ -366,6 +366,72 @@ def _build_figures(quick: bool) -> list[Figure]:
     ]
 
 
+def _task_statuses(workdir: Path) -> list[str]:
+    """Status of every task of the last build in ``workdir`` (its manifest)."""
+    m = json.loads((workdir / "manifest.json").read_text())
+    return [r["status"] for st in m["stages"] for r in st["runs"]]
+
+
+def _copied_tree_figures(quick: bool) -> list[Figure]:
+    """``dataset.copied_tree_cached_fraction``: file-backed recordings (synthetic drives rendered
+    to ``bdd`` folders) are built, copied elsewhere with ``cp -a`` (mtimes kept) and ``cp -r``
+    (new mtimes), and built again from the copies under the same ids: the share of tasks that
+    stayed cached (the smaller of the two). Reference: the same with ``build.fingerprint_mtime``
+    (the old default), where ``cp -r`` changes every fingerprint."""
+    import shutil
+    import sys
+
+    from pipelines.cli import default_config_path
+    from pipelines.sources.spec import open_recording
+
+    with tempfile.TemporaryDirectory(prefix="d3nav-bench-copy-") as tmp:
+        tmp = Path(tmp)
+        src = []
+        for i in (1, 2):
+            rec = open_recording(f"synthetic:seed={i},frames=60,width=256,height=128", cache_dir=tmp / "render")
+            src.append(shutil.copytree(rec.root, tmp / "src" / f"drive{i}"))
+
+        def build(folders: list[Path], work: Path, extra: list[str], log_name: str) -> tuple[float, list[str]]:
+            recs = [f"bdd:{f}?id=drive{i}" for i, f in enumerate(folders, start=1)]
+            sets = _quick_build_overrides() + [f"recordings={json.dumps(recs)}", 'splits.train=["drive1"]',
+                                               'splits.validation=["drive2"]', f"build.workdir={work}",
+                                               f"build.output={work / 'dataset'}", "build.workers=1", *extra]
+            cmd = [sys.executable, "-m", "pipelines.cli", "build", "--config", str(default_config_path()),
+                   "--quiet", "--overwrite"]
+            for o in sets:
+                cmd += ["--set", o]
+            return _timed_build(cmd, tmp, tmp / log_name), _task_statuses(work)
+
+        def copies(how: str):
+            fn = shutil.copy2 if how == "cp -a" else shutil.copyfile  # copyfile: new mtimes, as plain cp -r
+            return [shutil.copytree(f, tmp / how.replace(" ", "") / f.name, copy_function=fn) for f in src]
+
+        def cached_share(statuses: list[str]) -> float:
+            return statuses.count("cached") / len(statuses)
+
+        fresh_s, first = build(src, tmp / "work", [], "fresh.log")
+        shares, times = {}, {}
+        for how in ("cp -r",) if quick else ("cp -a", "cp -r"):
+            times[how], st = build(copies(how), tmp / "work", [], f"{how}.log")
+            shares[how] = cached_share(st)
+            shutil.rmtree(tmp / how.replace(" ", ""))
+        ref = None
+        if not quick:  # the old rule: mtimes in the fingerprint
+            build(src, tmp / "work-mtime", ["build.fingerprint_mtime=true"], "mtime-fresh.log")
+            _, st = build(copies("cp -r"), tmp / "work-mtime", ["build.fingerprint_mtime=true"], "mtime-cp-r.log")
+            ref = cached_share(st)
+    frac = min(shares.values())
+    note = (f"2 synthetic drives of 60 frames at 256x128 rendered to bdd folders, built with the default "
+            f"stages cut down as in the quick build ({len(first)} tasks, fresh {fresh_s:.0f} s), then built "
+            f"again from copies under the same ids: "
+            + ", ".join(f"{h}: {100 * s:.0f} % of the tasks cached ({times[h]:.0f} s)" for h, s in shares.items())
+            + ("" if ref is None else f"; with build.fingerprint_mtime=true (the old default) a cp -r copy keeps "
+                                      f"{100 * ref:.0f} % cached"))
+    return [Figure("dataset.copied_tree_cached_fraction", frac, "fraction of tasks cached", target=1.0,
+                   target_op=">=", baseline=ref, baseline_name=None if ref is None else
+                   "the same copy with build.fingerprint_mtime=true (the old default, reference)", note=note)]
+
+
 def _stages():
     from pipelines.stages import default_stages
 
@@ -386,7 +452,8 @@ def bench_dataset(quick: bool) -> list[Figure]:
     return _template_figures(quick) + _reader_figures(quick)
 
 
-@register("dataset_build", figures=["dataset.build_fresh_s", "dataset.build_cached_ratio"],
+@register("dataset_build", figures=["dataset.build_fresh_s", "dataset.build_cached_ratio",
+                                    "dataset.copied_tree_cached_fraction"],
           sources=["pipelines"])  # a whole build: every stage, source and the engine
 def bench_dataset_build(quick: bool) -> list[Figure]:
-    return _build_figures(quick)
+    return _build_figures(quick) + _copied_tree_figures(quick)
