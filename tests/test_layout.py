@@ -32,22 +32,44 @@ def module_name(path: Path) -> str:
     return ".".join(parts)
 
 
-def imports_of(path: Path) -> list[tuple[int, str]]:
-    """(line, imported module) of every import in ``path`` that names a project package."""
+def _imports(path: Path) -> list[tuple[int, str, list[str]]]:
+    """(line, imported module, names taken from it) of every import in ``path`` naming a project
+    package; relative imports resolved against the file's package."""
     tree = ast.parse(path.read_text(), str(path))
     pkg = module_name(path).rsplit(".", 1)[0] if path.name != "__init__.py" else module_name(path)
     out = []
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
-            out += [(node.lineno, a.name) for a in node.names]
+            out += [(node.lineno, a.name, []) for a in node.names]
         elif isinstance(node, ast.ImportFrom):
-            if node.level:  # relative: resolve against the file's package
+            if node.level:
                 base = pkg.split(".")[: len(pkg.split(".")) - node.level + 1]
                 mod = ".".join(base + ([node.module] if node.module else []))
             else:
                 mod = node.module or ""
-            out.append((node.lineno, mod))
-    return [(ln, m) for ln, m in out if m.split(".")[0] in PROJECT]
+            out.append((node.lineno, mod, [a.name for a in node.names]))
+    return [(ln, m, names) for ln, m, names in out if m.split(".")[0] in PROJECT]
+
+
+def imports_of(path: Path) -> list[tuple[int, str]]:
+    """(line, imported module) of every import in ``path`` that names a project package."""
+    return [(ln, m) for ln, m, _names in _imports(path)]
+
+
+def _explicit_graph() -> dict[str, set[str]]:
+    """module -> project modules it names in an import: ``from pkg import submodule`` depends
+    on the submodule, any other name on ``pkg`` itself (no implicit parent packages)."""
+    files = {module_name(p): p for p in project_files()}
+    graph: dict[str, set[str]] = {}
+    for mod, path in files.items():
+        deps = set()
+        for _ln, m, names in _imports(path):
+            subs = {f"{m}.{n}" for n in names} & files.keys()
+            if m in files and (not names or len(subs) < len(names)):
+                deps.add(m)
+            deps |= subs
+        graph[mod] = deps - {mod}
+    return graph
 
 
 def _within(mod: str, prefix: str) -> bool:
@@ -70,24 +92,12 @@ def test_algorithms_import_only_contracts_of_the_dag():
 
 
 def _graph() -> dict[str, set[str]]:
-    """module -> the project modules it imports (a ``from pkg import name`` of a submodule
-    counts as importing that submodule)."""
-    files = {module_name(p): p for p in project_files()}
-    graph: dict[str, set[str]] = {}
-    for mod, path in files.items():
-        deps = set()
-        tree = ast.parse(path.read_text(), str(path))
-        for node in ast.walk(tree):
-            if isinstance(node, ast.Import):
-                deps |= {a.name for a in node.names if a.name in files}
-            elif isinstance(node, ast.ImportFrom) and not node.level and node.module:
-                if node.module in files:
-                    deps.add(node.module)
-                deps |= {f"{node.module}.{a.name}" for a in node.names if f"{node.module}.{a.name}" in files}
-        # importing a module runs its parent packages' __init__ first
+    """:func:`_explicit_graph` plus each module's parent packages, whose ``__init__`` runs first
+    when it is imported."""
+    graph = _explicit_graph()
+    for mod, deps in graph.items():
         parts = mod.split(".")
-        deps |= {".".join(parts[:i]) for i in range(1, len(parts))} & files.keys()
-        graph[mod] = deps - {mod}
+        deps |= {".".join(parts[:i]) for i in range(1, len(parts))} & graph.keys()
     return graph
 
 
@@ -112,25 +122,6 @@ def test_nothing_the_algorithms_reach_is_dag():
                     x = via[x]
                 bad.append(" <- ".join(chain))
     assert not bad, "autolabel/ and models/ reach the DAG through:\n" + "\n".join(sorted(set(bad)))
-
-
-def _explicit_graph() -> dict[str, set[str]]:
-    """module -> project modules it names in an import (no implicit parent packages)."""
-    files = {module_name(p): p for p in project_files()}
-    graph: dict[str, set[str]] = {}
-    for mod, path in files.items():
-        deps = set()
-        for node in ast.walk(ast.parse(path.read_text(), str(path))):
-            if isinstance(node, ast.Import):
-                deps |= {a.name for a in node.names if a.name in files}
-            elif isinstance(node, ast.ImportFrom) and not node.level and node.module:
-                subs = {f"{node.module}.{a.name}" for a in node.names} & files.keys()
-                # `from pkg import submodule` depends on the submodule; any other name on pkg itself
-                if node.module in files and len(subs) < len(node.names):
-                    deps.add(node.module)
-                deps |= subs
-        graph[mod] = deps - {mod}
-    return graph
 
 
 def test_no_import_circles_between_project_files():
