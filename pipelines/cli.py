@@ -110,7 +110,8 @@ def build(
         from pipelines.dataset.card_render import write_card
 
         try:
-            write_card(report.exported, report.manifest_path)
+            write_card(report.exported, report.manifest_path,
+                       stage_words={s.name: s.description for s in pipeline.stages})
         except D3navError as e:
             typer.echo(f"warning: dataset card not written: {e}", err=True)
     _summary(report)

@@ -6,7 +6,6 @@ import numpy as np
 
 from pipelines.contracts.errors import DatasetError
 
-DATASET_FOLDER = "dataset"
 LABEL_INPUTS = ("depth", "segmentation", "importance")
 # file each label stage writes (N, 128, 256) and the labels column it fills
 LABEL_FILES = {

@@ -19,9 +19,9 @@ from pipelines.contracts.licence import Licence
 def _kind(source: str):
     """The declaration of a source kind (None for a kind this version does not know, e.g.
     from an older build record). Each reader declares its licence, citation and words."""
-    from pipelines.sources.kinds import source_kinds
+    from pipelines.sources.kinds import KINDS
 
-    return source_kinds().get(source)
+    return KINDS.get(source)
 
 
 def source_licence(source: str) -> Licence | None:
@@ -49,8 +49,8 @@ def licences_for(sources: list[str], declared: dict | None = None) -> tuple[Lice
     for s in sorted(set(sources)):
         if s in declared:
             per[s] = Licence.coerce(declared[s], s)
-        elif source_licence(s) is not None:
-            per[s] = source_licence(s)
+        elif (lic := source_licence(s)) is not None:
+            per[s] = lic
         else:
             per[s] = Licence("unknown", text=f"the `{s}` recordings are the builder's own and their licence was "
                                              f"not declared (declare it: licences={{'{s}': ID}}, "

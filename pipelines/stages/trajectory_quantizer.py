@@ -19,7 +19,6 @@ held-out ones are in the dataset's ``meta/stats.json`` (validation/test splits).
 
 from __future__ import annotations
 
-import logging
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,9 +29,6 @@ from pipelines.contracts.schema import TRAJ_HORIZON_S
 from pipelines.dataset.writer import fixed_list, write_json
 from pipelines.engine import Stage, StageResult
 from pipelines.stages.trajectories import read_trajectories
-
-log = logging.getLogger(__name__)
-
 
 RUN_INFO = "info.json"  # sha256, K, k_fitted, waypoints, horizon, fit counts and report, metrics
 

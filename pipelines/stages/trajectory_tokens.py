@@ -8,8 +8,6 @@ output ``trajectory_tokens/tokens.parquet`` (``frame_index`` int32, ``traj_futur
 
 from __future__ import annotations
 
-import logging
-
 import numpy as np
 
 from pipelines.cache import read_run_json
@@ -18,9 +16,6 @@ from pipelines.dataset.writer import write_json
 from pipelines.engine import Stage, StageResult
 from pipelines.stages.trajectories import TRAJ_FILE, read_trajectories
 from pipelines.stages.trajectory_quantizer import RUN_INFO as TEMPLATES_INFO
-
-log = logging.getLogger(__name__)
-
 
 RUN_INFO = "info.json"  # templates sha256, K, counts, ADE/FDE of the recording
 TOKENS_FILE = "tokens.parquet"
