@@ -16,7 +16,7 @@ help:
 	@echo "make test         run the tests"
 	@echo "make publish      publish the dataset (TO=hf://datasets/OWNER/NAME or a folder)"
 	@echo "make report       HTML report of the build + screenshot"
-	@echo "make train-gpt    train the world model on the dataset (GPU when present) -> work/gpt"
+	@echo "make train-gpt    train the world model, sized to the device (plan printed first) -> work/gpt"
 	@echo "make drive        the driving agent on RECORDING=spec with GPT_CKPT -> work/drive"
 	@echo "make test-slow    run the slower tests too"
 	@echo "make bench        run the benchmarks (BENCH=name for a subset) -> tests/bench/RESULTS.md"

@@ -34,6 +34,10 @@ from models.gpt_data import VocabMismatchError, WindowSampler, iterate_batches
 
 log = logging.getLogger(__name__)
 
+# A phase under a wall-clock budget keeps this many times its longest held-out evaluation
+# in hand for the last one (evaluation time varies a little with the machine's load).
+EVAL_MARGIN = 1.25
+
 
 # ---------------------------------------------------------------- configs
 
@@ -131,11 +135,29 @@ def _dist() -> tuple[int, int, int]:
     return int(os.environ.get("RANK", "0")), int(os.environ.get("LOCAL_RANK", "0")), world
 
 
-def _device_dtype(cfg: TrainConfig, local_rank: int) -> tuple[torch.device, torch.dtype]:
+class DeviceError(WorldModelError):
+    """A device asked for that this machine does not have (e.g. ``--device cuda`` without a GPU)."""
+
+
+def device_dtype(cfg: TrainConfig, local_rank: int) -> tuple[torch.device, torch.dtype]:
+    """The torch device and autocast dtype of ``cfg`` (``auto``: CUDA when present); a
+    :class:`DeviceError` for a device this machine lacks."""
     if cfg.device == "auto":
         dev = torch.device(f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu")
     else:
-        dev = torch.device(cfg.device)
+        try:
+            dev = torch.device(cfg.device)
+        except RuntimeError as e:
+            raise DeviceError(f"device {cfg.device!r}: {e}; expected auto, cpu, cuda or cuda:N") from None
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise DeviceError(f"device {cfg.device!r} asked for, but torch sees no CUDA GPU on this machine "
+                              f"(torch {torch.__version__}, CUDA build {torch.version.cuda}); use --device cpu or auto")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise DeviceError(f"device {cfg.device!r} asked for, but this machine has {torch.cuda.device_count()} "
+                              f"CUDA GPU(s)")
+    elif dev.type != "cpu":
+        raise DeviceError(f"device {cfg.device!r}: expected auto, cpu, cuda or cuda:N")
     names = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
     if cfg.dtype == "auto":
         if dev.type == "cuda":
@@ -160,7 +182,8 @@ def lr_at(step: int, cfg: TrainConfig) -> float:
 
 def train(model_cfg: GPTConfig, cfg: TrainConfig, train_source, val_source, out_dir: str | Path,
           init_from: str | Path | None = None, resume: bool = True,
-          callback: Callable[[int, GPT, dict], None] | None = None, data_id: str | None = None) -> TrainResult:
+          callback: Callable[[int, GPT, dict], None] | None = None, data_id: str | None = None,
+          eval_reserve_s: float = 0.0) -> TrainResult:
     """Train one phase; ``out_dir`` receives ``last.pt`` and ``best.pt``.
 
     ``train_source`` / ``val_source``: window sources of :mod:`models.gpt_data` whose
@@ -170,11 +193,17 @@ def train(model_cfg: GPTConfig, cfg: TrainConfig, train_source, val_source, out_
     ``callback(step, model, metrics)`` runs after every step (progress hooks, tests).
     ``data_id``: identity of the training data (the dataset's ``dataset_id``), kept in the
     checkpoints; resuming a checkpoint written for other data is refused.
+
+    ``cfg.max_time_s`` ends the phase before the budget is spent: training stops once the
+    time left is less than one held-out evaluation (``eval_reserve_s``, the planner's
+    estimate, or the longest evaluation measured so far if longer, times
+    :data:`EVAL_MARGIN`), and a phase stopped by the budget ends with that evaluation, so
+    ``best.pt`` exists and has been evaluated.
     """
     out_dir = Path(out_dir)
     rank, local_rank, world = _dist()
     ddp = world > 1
-    dev, dt = _device_dtype(cfg, local_rank)
+    dev, dt = device_dtype(cfg, local_rank)
     if ddp and not dist.is_initialized():
         dist.init_process_group(backend="nccl" if dev.type == "cuda" else "gloo")
     if dev.type == "cuda":
@@ -264,6 +293,24 @@ def train(model_cfg: GPTConfig, cfg: TrainConfig, train_source, val_source, out_
         dist.broadcast(t, 0)
         return float(t.item())
 
+    eval_s = [float(eval_reserve_s)]  # the longest held-out evaluation so far (seconds; the estimate until measured)
+
+    def held_out(train_loss: float) -> float:
+        """Evaluate on ``val_source`` (rank 0), keep ``best.pt``; the held-out loss (every rank)."""
+        nonlocal best_val, best_step, since_best
+        t_ev = time.perf_counter()
+        ev = evaluate(raw, val_source, weights, cfg.eval_batch_size, cfg.eval_batches, dev, autocast) if is_main else {}
+        val = bcast(ev.get("loss", float("nan")) if is_main else 0.0)
+        history.append({"step": step, "train_loss": train_loss, **ev})
+        if best_val is None or val < best_val:
+            best_val, best_step, since_best = val, step, 0
+            write(best_path)
+        else:
+            since_best += 1
+        eval_s[0] = max(eval_s[0], time.perf_counter() - t_ev)
+        log.info("step %d: train %.4f, held-out %.4f (best %.4f at %d)", step, train_loss, val, best_val, best_step)
+        return val
+
     bar = None
     if is_main and cfg.progress:
         from tqdm import tqdm
@@ -313,16 +360,7 @@ def train(model_cfg: GPTConfig, cfg: TrainConfig, train_source, val_source, out_
 
         do_eval = val_source is not None and (step % cfg.eval_interval == 0 or step == cfg.max_steps)
         if do_eval:
-            ev = evaluate(raw, val_source, weights, cfg.eval_batch_size, cfg.eval_batches, dev, autocast) if is_main else {}
-            val = bcast(ev.get("loss", float("nan")) if is_main else 0.0)
-            history.append({"step": step, "train_loss": loss_v, **ev})
-            metrics["val"] = val
-            if best_val is None or val < best_val:
-                best_val, best_step, since_best = val, step, 0
-                write(best_path)
-            else:
-                since_best += 1
-            log.info("step %d: train %.4f, held-out %.4f (best %.4f at %d)", step, loss_v, val, best_val, best_step)
+            metrics["val"] = held_out(loss_v)
         if bar is not None:
             bar.update(1)
             bar.set_postfix(loss=f"{loss_v:.3f}", lr=f"{lr:.2e}", **({"val": f"{metrics['val']:.3f}"} if do_eval else {}))
@@ -334,9 +372,15 @@ def train(model_cfg: GPTConfig, cfg: TrainConfig, train_source, val_source, out_
         if cfg.patience is not None and since_best >= cfg.patience:
             status, message = "early_stopped", f"no held-out improvement in {since_best} evaluations"
             break
-        out_of_time = cfg.max_time_s is not None and time.perf_counter() - t0 > cfg.max_time_s
+        # stop while one more evaluation still fits in the budget (do_eval: this step's is done)
+        reserve = eval_s[0] * EVAL_MARGIN if val_source is not None else 0.0
+        out_of_time = cfg.max_time_s is not None and time.perf_counter() - t0 + reserve > cfg.max_time_s
         if bcast(float(out_of_time)) > 0 and step < cfg.max_steps:
-            status, message = "time_budget", f"wall-clock budget of {cfg.max_time_s} s spent at step {step}"
+            status = "time_budget"
+            message = (f"wall-clock budget of {cfg.max_time_s:.0f} s reached at step {step} of {cfg.max_steps} "
+                       f"(keeping {reserve:.0f} s for the last held-out evaluation)")
+            if val_source is not None and not do_eval:
+                held_out(loss_v)
             break
 
     if status != "nan":

@@ -23,16 +23,26 @@ import json
 import logging
 import os
 import sys
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import torch
 import torch.distributed as dist
 
 from models.commavq import CommaVQRecipe, run_commavq
-from models.gpt import GPTConfig, WorldModelError, grid_of
+from models.gpt import GPT, GPTConfig, WorldModelError, grid_of
 from models.gpt_checkpoint import load_checkpoint, load_model
 from models.gpt_data import ShardWindows, check_vocab, layout_len, read_info
-from models.gpt_loop import TrainConfig, evaluate, train
+from models.gpt_loop import TrainConfig, device_dtype, evaluate, train
+from models.gpt_plan import (
+    GPU_TIME_S,
+    TrainPlan,
+    choose_gpu_size,
+    probe_phase,
+    split_budget,
+    trials_reason,
+)
 
 log = logging.getLogger(__name__)
 
@@ -57,6 +67,9 @@ class GPTTrainConfig:
     val_split: str = "validation"
     pretrain: TrainConfig = field(default_factory=lambda: TrainConfig(loss_weights=(0.3, 0.7, 0.0)))
     finetune: TrainConfig = field(default_factory=lambda: TrainConfig(max_steps=1000, lr=3e-4, warmup_steps=50))
+    # The whole run's wall-clock budget, seconds (both phases, shared by models.gpt_plan.split_budget;
+    # None = each phase's own pretrain / finetune max_time_s, if any). Per invocation: a re-run resumes.
+    max_time_s: float | None = None
 
     @classmethod
     def from_dict(cls, d: dict) -> GPTTrainConfig:
@@ -86,104 +99,223 @@ def read_train_config(path: str | Path) -> GPTTrainConfig:
         raise WorldModelError(f"{path}: {e}; GPTTrainConfig fields: {known}") from None
 
 
-def train_gpt(data_dir: str | Path, out_dir: str | Path, cfg: GPTTrainConfig | None = None) -> dict:
+class PhaseInputs:
+    """The model configs and window sources of the two phases of one run on a dataset folder
+    (sources are opened once and shared by the planner and the training)."""
+
+    PHASES = ("pretrain", "finetune")
+
+    def __init__(self, data_dir: str | Path, out_dir: str | Path, cfg: GPTTrainConfig):
+        self.data_dir, self.out_dir, self.cfg = Path(data_dir), Path(out_dir), cfg
+        self.info = read_info(data_dir)
+        grid_h, grid_w = grid_of(self.info.info, self.info.tokens_per_frame)
+        self.need = layout_len("full", cfg.n_in, cfg.n_out, self.info.tokens_per_frame)
+        if self.need > cfg.block_size:
+            from models.gpt import ContextTooLongError
+
+            raise ContextTooLongError(f"a window of {cfg.n_in}+{cfg.n_out} frames of T={self.info.tokens_per_frame} "
+                                      f"is {self.need} tokens, longer than the block size {cfg.block_size}")
+        self.base = GPTConfig.from_size(cfg.size, image_vocab=self.info.vocab.image_vocab,
+                                        traj_vocab=self.info.vocab.traj_vocab,
+                                        tokens_per_frame=self.info.tokens_per_frame, grid_h=grid_h, grid_w=grid_w,
+                                        block_size=cfg.block_size, max_frames=max(16, cfg.n_in + cfg.n_out),
+                                        dropout_emb=cfg.dropout, dropout_resid=cfg.dropout, dropout_attn=cfg.dropout,
+                                        history_frames=cfg.history_frames)
+        self._windows: dict = {}
+
+    def model_config(self, phase: str) -> GPTConfig:
+        """Phase 1: frames-only windows (no trajectory slots); phase 2: DESIGN.md windows with them."""
+        return dataclasses.replace(self.base, traj_slots=phase == "finetune")
+
+    def train_config(self, phase: str) -> TrainConfig:
+        return self.cfg.pretrain if phase == "pretrain" else self.cfg.finetune
+
+    def windows(self, split: str, phase: str):
+        """The windows of ``split`` for ``phase`` (None for an absent validation split)."""
+        layout = "frames" if phase == "pretrain" else "full"
+        key = (split, layout)
+        if key not in self._windows:
+            try:
+                self._windows[key] = ShardWindows(self.data_dir, split, self.cfg.n_in, self.cfg.n_out,
+                                                  self.cfg.stride_s, layout,
+                                                  block_size=self.need if layout == "full" else None,
+                                                  cache_dir=self.out_dir / "token_cache")
+            except WorldModelError as e:
+                if split != self.cfg.val_split or "no shards named" not in str(e):
+                    raise
+                log.warning("%s: no %s split, training without held-out evaluation", self.data_dir, split)
+                self._windows[key] = None
+        return self._windows[key]
+
+    def sources(self, phase: str):
+        return self.windows(self.cfg.train_split, phase), self.windows(self.cfg.val_split, phase)
+
+
+def plan_training(data_dir: str | Path, out_dir: str | Path, cfg: GPTTrainConfig, reason: str = "",
+                  inputs: PhaseInputs | None = None) -> TrainPlan:
+    """The run's :class:`models.gpt_plan.TrainPlan`: both phases timed on the device (a few
+    steps on a throwaway model; nothing is written)."""
+    inputs = inputs or PhaseInputs(data_dir, out_dir, cfg)
+    phases = [probe_phase(ph, inputs.model_config(ph), inputs.train_config(ph), *inputs.sources(ph))
+              for ph in PhaseInputs.PHASES]
+    dev, dt = device_dtype(cfg.finetune, int(os.environ.get("LOCAL_RANK", "0")))
+    params = GPT(inputs.model_config("finetune")).num_params()
+    return TrainPlan(cfg.size, params, str(dev), str(dt).replace("torch.", ""), cfg.finetune.batch_size, phases,
+                     str(out_dir), reason or f"size {cfg.size} as configured", cfg.max_time_s)
+
+
+def train_gpt(data_dir: str | Path, out_dir: str | Path, cfg: GPTTrainConfig | None = None,
+              plan: TrainPlan | None = None) -> dict:
     """Pre-train on image tokens, then fine-tune with trajectory tokens (the paper's two phases).
 
     ``out_dir/pretrain/`` and ``out_dir/finetune/`` hold each phase's checkpoints; a
-    re-run resumes the unfinished phase. Returns a summary dict (both phases' results and
-    held-out metrics of the final model).
+    re-run resumes the unfinished phase (once phase 2 has started, phase 1 is closed).
+    ``cfg.max_time_s`` is the whole run's budget (:mod:`models.gpt_plan`): refused before
+    anything is written when smaller than one step and one evaluation per phase; phase 2
+    always runs and ends with an evaluated ``best.pt``. ``plan``: the run's plan when the
+    caller has made one (else it is made here when a budget is set). Returns a summary
+    dict: both phases' results, ``cut_short`` (what the budget stopped), ``plan`` and the
+    held-out metrics of ``finetune/best.pt``.
     """
     cfg = cfg or GPTTrainConfig()
     out_dir = Path(out_dir)
-    info = read_info(data_dir)
-    grid_h, grid_w = grid_of(info.info, info.tokens_per_frame)
-    need = layout_len("full", cfg.n_in, cfg.n_out, info.tokens_per_frame)
-    if need > cfg.block_size:
-        from models.gpt import ContextTooLongError
-
-        raise ContextTooLongError(f"a window of {cfg.n_in}+{cfg.n_out} frames of T={info.tokens_per_frame} is {need} "
-                                  f"tokens, longer than the block size {cfg.block_size}")
-    base = GPTConfig.from_size(cfg.size, image_vocab=info.vocab.image_vocab, traj_vocab=info.vocab.traj_vocab,
-                               tokens_per_frame=info.tokens_per_frame, grid_h=grid_h, grid_w=grid_w,
-                               block_size=cfg.block_size, max_frames=max(16, cfg.n_in + cfg.n_out),
-                               dropout_emb=cfg.dropout, dropout_resid=cfg.dropout, dropout_attn=cfg.dropout,
-                               history_frames=cfg.history_frames)
-    summary: dict = {"data_dir": str(data_dir), "config": dataclasses.asdict(cfg)}
-
-    def windows(split: str, layout: str):
-        try:
-            return ShardWindows(data_dir, split, cfg.n_in, cfg.n_out, cfg.stride_s, layout,
-                                block_size=need if layout == "full" else None, cache_dir=out_dir / "token_cache")
-        except WorldModelError as e:
-            if split == cfg.val_split and "no shards named" in str(e):
-                log.warning("%s: no %s split, training without held-out evaluation", data_dir, split)
-                return None
-            raise
-
-    # phase 1: frames-only windows, image + video loss
-    pre_cfg = dataclasses.replace(base, traj_slots=False)
+    inputs = PhaseInputs(data_dir, out_dir, cfg)
+    info = inputs.info
     for p in (out_dir / "pretrain" / "last.pt", out_dir / "finetune" / "last.pt"):
         if p.is_file():
             ck_cfg = GPTConfig.from_dict(load_checkpoint(p)["model_config"])
             check_vocab(info.vocab, info.tokens_per_frame, ck_cfg, f"dataset {info.root}/meta/info.json",
                         f"checkpoint {p}")
+    if plan is None and cfg.max_time_s is not None:
+        plan = plan_training(data_dir, out_dir, cfg, inputs=inputs)
+        log.info("%s", plan.describe())
+    if plan is not None:
+        plan.check_budget()
+    t0 = time.perf_counter()
+    summary: dict = {"data_dir": str(data_dir), "config": dataclasses.asdict(cfg), "cut_short": [],
+                     "plan": plan.to_dict() if plan else None}
+    shares = split_budget(cfg.max_time_s, plan.phases) if (plan and cfg.max_time_s is not None) else None
     data_id = info.info.get("dataset_id")
-    r1 = train(pre_cfg, cfg.pretrain, windows(cfg.train_split, "frames"), windows(cfg.val_split, "frames"),
-               out_dir / "pretrain", data_id=data_id)
-    summary["pretrain"] = dataclasses.asdict(r1)
-    if r1.status == "nan" or r1.status == "time_budget":
-        summary["status"] = r1.status
-        return summary
 
-    # phase 2: DESIGN.md windows with trajectory tokens, all three losses
-    fine_cfg = dataclasses.replace(base, traj_slots=True)
-    val = windows(cfg.val_split, "full")
-    r2 = train(fine_cfg, cfg.finetune, windows(cfg.train_split, "full"), val, out_dir / "finetune",
-               init_from=r1.best_checkpoint, data_id=data_id)
+    def phase_cfg(phase: str, budget: float | None) -> TrainConfig:
+        tc = inputs.train_config(phase)
+        return tc if budget is None else dataclasses.replace(tc, max_time_s=budget)
+
+    def reserve(i: int) -> float:
+        return plan.phases[i].eval_s if plan else 0.0
+
+    # phase 1: frames-only windows, image + video loss (closed once phase 2 has started)
+    init_from = None
+    if (out_dir / "finetune" / "last.pt").is_file():
+        summary["pretrain"] = {"status": "closed", "message": f"phase 2 has started in {out_dir / 'finetune'}; "
+                                                              f"phase 1 is not resumed"}
+    else:
+        r1 = train(inputs.model_config("pretrain"), phase_cfg("pretrain", shares[0] if shares else None),
+                   *inputs.sources("pretrain"), out_dir / "pretrain", data_id=data_id, eval_reserve_s=reserve(0))
+        summary["pretrain"] = dataclasses.asdict(r1)
+        if r1.status == "nan":
+            summary["status"] = r1.status
+            return summary
+        if r1.status == "time_budget":
+            summary["cut_short"].append(f"pretrain: {r1.message}")
+        init_from = r1.best_checkpoint or r1.last_checkpoint
+
+    # phase 2: DESIGN.md windows with trajectory tokens, all three losses; always runs
+    budget2 = None
+    if cfg.max_time_s is not None:
+        left = cfg.max_time_s - (time.perf_counter() - t0)
+        budget2 = max(left, plan.phases[1].minimum_s)
+        if left < plan.phases[1].minimum_s:
+            summary["cut_short"].append(f"finetune: only {left:.0f} s of the budget were left, it runs for its "
+                                        f"minimum of {plan.phases[1].minimum_s:.0f} s (one step, one evaluation)")
+    train_src, val = inputs.sources("finetune")
+    r2 = train(inputs.model_config("finetune"), phase_cfg("finetune", budget2), train_src, val, out_dir / "finetune",
+               init_from=init_from, data_id=data_id, eval_reserve_s=reserve(1))
     summary["finetune"] = dataclasses.asdict(r2)
     summary["status"] = r2.status
+    if r2.status == "time_budget":
+        summary["cut_short"].append(f"finetune: {r2.message}")
     if val is not None and r2.best_checkpoint:
-        model = load_model(r2.best_checkpoint)
-        summary["heldout"] = evaluate(model, val, cfg.finetune.loss_weights, cfg.finetune.eval_batch_size)
+        summary["heldout"] = _heldout(r2, val, cfg.finetune)
+    summary["elapsed_s"] = time.perf_counter() - t0
     return summary
 
 
-# ---------------------------------------------------------------- the synthetic dataset's recipe
+def _heldout(result, val, tc: TrainConfig) -> dict:
+    """The held-out metrics of the phase's best.pt: the loop's own evaluation of it when that
+    covered the whole split (no second pass over it), else a full evaluation."""
+    if tc.eval_batches is None:
+        for h in result.history:
+            if h.get("step") == result.best_step:
+                return {k: v for k, v in h.items() if k not in ("step", "train_loss")}
+    model = load_model(result.best_checkpoint)
+    return evaluate(model, val, tc.loss_weights, tc.eval_batch_size)
 
 
-def synthetic_recipe(quick: bool = False):
-    """The :class:`GPTTrainConfig` of the GPT trained on the default
-    synthetic build (6 train recordings of 200 frames at 10 Hz, 570 windows of 3 + 3 frames
-    0.5 s apart, 783 tokens each), for a CPU budget of at most 30 min of wall time on two
-    shared cores: size ``cpu`` (4 layers x 128, ~1.0 M parameters), 150 pre-training steps
-    then 150 fine-tuning steps of 16 windows, each phase capped by ``max_time_s`` (10 + 15
-    min). No dropout: attention dropout makes PyTorch's CPU attention fall back to the math
-    kernel (8x slower per step, measured) and the data are too few for the steps it would
-    cost; held-out selection of ``best.pt`` on the validation split guards against
-    over-fitting (with 350 fine-tuning steps the held-out loss was best at step 100 and rose
-    after it). Fine-tuning weights the trajectory loss 0.6 (its tokens are 0.9 % of a
-    window). ``quick``: size ``tiny``, a few steps (benchmark smoke runs). The same recipe as
-    a file: ``python -m models.gpt_train --data work/dataset --out work/gpt-synth --config
-    recipe.json`` with these fields.
+# ---------------------------------------------------------------- recipes and the device's default
 
-    It trains in minutes on a CPU; the measured time and the test-split figures are in
-    ``tests/bench/RESULTS.md`` (group ``gpt_synth``).
+
+def cpu_recipe(quick: bool = False) -> GPTTrainConfig:
+    """The CPU recipe, tuned on the default synthetic build (6 train recordings of 200
+    frames at 10 Hz, 570 windows of 3 + 3 frames 0.5 s apart, 783 tokens each), the default
+    of ``d3nav train-gpt`` on a CPU: size ``cpu`` (4 layers x 128, ~1.0 M parameters), 150
+    pre-training steps then 150 fine-tuning steps of 16 windows, a whole-run budget of
+    30 min (``max_time_s``; this 2-core machine needs about 10, see ``tests/bench/RESULTS.md``
+    group ``gpt_synth``). No dropout: attention dropout makes PyTorch's CPU attention fall
+    back to the math kernel (8x slower per step, measured) and the data are too few for
+    the steps it would cost; held-out selection of ``best.pt`` on the validation split
+    guards against over-fitting (with 350 fine-tuning steps the held-out loss was best at
+    step 100 and rose after it). Fine-tuning weights the trajectory loss 0.6 (its tokens
+    are 0.9 % of a window). ``quick``: size ``tiny``, a few steps (benchmark smoke runs).
+    The same recipe as a file: ``d3nav train-gpt --data work/dataset --out work/gpt-synth
+    --config recipe.json`` with these fields.
     """
-    common = dict(batch_size=16, weight_decay=0.1, eval_batch_size=32, threads=2, seed=0, progress=False)
+    common = dict(batch_size=16, weight_decay=0.1, eval_batch_size=32, seed=0, progress=False)
     if quick:
         common.update(batch_size=4)
-        return GPTTrainConfig(size="tiny", dropout=0.0, history_frames=3,
+        return GPTTrainConfig(size="tiny", dropout=0.0, history_frames=3, max_time_s=300,
                               pretrain=TrainConfig(max_steps=3, lr=2e-3, warmup_steps=1, loss_weights=(0.3, 0.7, 0.0),
-                                                   eval_interval=3, checkpoint_interval=3, eval_batches=1,
-                                                   max_time_s=120, **common),
+                                                   eval_interval=3, checkpoint_interval=3, eval_batches=1, **common),
                               finetune=TrainConfig(max_steps=8, lr=2e-3, warmup_steps=2, loss_weights=(0.1, 0.3, 0.6),
-                                                   eval_interval=4, checkpoint_interval=4, eval_batches=1,
-                                                   max_time_s=180, **common))
-    return GPTTrainConfig(size="cpu", n_in=3, n_out=3, stride_s=0.5, dropout=0.0, history_frames=3,
+                                                   eval_interval=4, checkpoint_interval=4, eval_batches=1, **common))
+    return GPTTrainConfig(size="cpu", n_in=3, n_out=3, stride_s=0.5, dropout=0.0, history_frames=3, max_time_s=1800,
                           pretrain=TrainConfig(max_steps=150, lr=2e-3, warmup_steps=10, loss_weights=(0.3, 0.7, 0.0),
-                                               eval_interval=50, checkpoint_interval=50, max_time_s=600, **common),
+                                               eval_interval=50, checkpoint_interval=50, **common),
                           finetune=TrainConfig(max_steps=150, lr=1e-3, warmup_steps=10, loss_weights=(0.1, 0.3, 0.6),
-                                               eval_interval=25, checkpoint_interval=25, max_time_s=900, **common))
+                                               eval_interval=25, checkpoint_interval=25, **common))
+
+
+def gpu_recipe(size: str = "XS") -> GPTTrainConfig:
+    """The GPU recipe: 2000 pre-training + 1000 fine-tuning steps of 16 windows, dropout
+    0.1, bf16 where supported, within :data:`models.gpt_plan.GPU_TIME_S`."""
+    return GPTTrainConfig(size=size, max_time_s=GPU_TIME_S)
+
+
+def default_config(data_dir: str | Path, out_dir: str | Path, device: str = "auto") -> tuple[GPTTrainConfig, str]:
+    """The device's default run and why: on a CPU :func:`cpu_recipe`; on a GPU
+    :func:`gpu_recipe` at the largest size that fits the GPU's memory and
+    :data:`models.gpt_plan.GPU_TIME_S` (each candidate probed on the dataset's windows)."""
+    dev, _ = device_dtype(TrainConfig(device=device), int(os.environ.get("LOCAL_RANK", "0")))
+    if dev.type == "cpu":
+        return cpu_recipe(), "the CPU recipe (no GPU here; --size to choose another)"
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        raise WorldModelError("under torchrun, give --size (every rank must train the same size; the automatic "
+                              "choice probes one GPU)")
+
+    def probe(size: str) -> list:
+        cfg = _on_device(gpu_recipe(size), device)
+        inputs = PhaseInputs(data_dir, out_dir, cfg)
+        return [probe_phase(ph, inputs.model_config(ph), inputs.train_config(ph), *inputs.sources(ph))
+                for ph in PhaseInputs.PHASES]
+
+    memory = torch.cuda.get_device_properties(dev).total_memory
+    size, trials = choose_gpu_size(probe, memory)
+    return gpu_recipe(size), trials_reason(size, trials, GPU_TIME_S)
+
+
+def _on_device(cfg: GPTTrainConfig, device: str) -> GPTTrainConfig:
+    return dataclasses.replace(cfg, pretrain=dataclasses.replace(cfg.pretrain, device=device),
+                               finetune=dataclasses.replace(cfg.finetune, device=device))
 
 
 # ---------------------------------------------------------------- command line
@@ -205,47 +337,65 @@ def main(argv: list[str] | None = None) -> int:
     src.add_argument("--data", type=Path, help="dataset folder (meta/info.json, data/<split>-*.parquet)")
     src.add_argument("--commavq", type=Path, help="commaVQ tokens.npy, (frames, 128) int")
     ap.add_argument("--out", type=Path, required=True, help="checkpoint folder (a re-run resumes)")
-    ap.add_argument("--size", default=None, help="model size: tiny, cpu, XS, S, M, L, XL (default XS; commaVQ: cpu)")
-    ap.add_argument("--n-in", type=int, default=3)
-    ap.add_argument("--n-out", type=int, default=3)
-    ap.add_argument("--stride", type=float, default=0.5, help="seconds between window frames")
+    ap.add_argument("--size", default=None,
+                    help="model size: tiny, cpu, XS, S, M, L, XL (default: chosen for the device, the CPU recipe on a "
+                         "CPU, the largest size that fits on a GPU; commaVQ: cpu)")
+    ap.add_argument("--n-in", type=int, default=None, help="input frames (default 3)")
+    ap.add_argument("--n-out", type=int, default=None, help="output frames (default 3)")
+    ap.add_argument("--stride", type=float, default=None, help="seconds between window frames (default 0.5)")
     ap.add_argument("--pretrain-steps", type=int, default=None)
     ap.add_argument("--finetune-steps", type=int, default=None)
     ap.add_argument("--steps", type=int, default=None, help="commaVQ: max steps")
     ap.add_argument("--batch-size", type=int, default=None)
     ap.add_argument("--lr", type=float, default=None)
-    ap.add_argument("--max-time", type=float, default=None, help="wall-clock budget per phase, seconds")
-    ap.add_argument("--device", default="auto")
+    ap.add_argument("--max-time", type=float, default=None,
+                    help="wall-clock budget of the whole run (both phases), seconds; each phase ends with an "
+                         "evaluated best.pt (default: the recipe's; the CPU recipe 1800)")
+    ap.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda or cuda:N")
     ap.add_argument("--no-progress", action="store_true")
     ap.add_argument("--config", type=Path, help="JSON file of GPTTrainConfig fields (--data) to start from")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    is_main = int(os.environ.get("RANK", "0")) == 0
 
-    def tune(tc: TrainConfig, steps: int | None) -> TrainConfig:
+    def tune(tc: TrainConfig, steps: int | None, max_time: float | None = None) -> TrainConfig:
         upd = {k: v for k, v in (("max_steps", steps), ("batch_size", args.batch_size), ("lr", args.lr),
-                                 ("max_time_s", args.max_time)) if v is not None}
+                                 ("max_time_s", max_time)) if v is not None}
         return dataclasses.replace(tc, device=args.device, progress=not args.no_progress, **upd)
 
     try:
         if args.commavq is not None:
             r = CommaVQRecipe()
-            r = dataclasses.replace(r, train=tune(r.train, args.steps), **({"size": args.size} if args.size else {}))
+            r = dataclasses.replace(r, train=tune(r.train, args.steps, args.max_time),
+                                    **({"size": args.size} if args.size else {}))
             summary = run_commavq(args.commavq, args.out, r, resume=True)
             summary.pop("history", None)
         else:
-            cfg = read_train_config(args.config) if args.config else GPTTrainConfig()
-            cfg = dataclasses.replace(cfg, n_in=args.n_in, n_out=args.n_out, stride_s=args.stride,
-                                      pretrain=tune(cfg.pretrain, args.pretrain_steps),
-                                      finetune=tune(cfg.finetune, args.finetune_steps),
-                                      **({"size": args.size} if args.size else {}))
-            summary = train_gpt(args.data, args.out, cfg)
+            if args.config:
+                cfg, reason = read_train_config(args.config), f"the recipe of {args.config}"
+            elif args.size:
+                cfg, reason = GPTTrainConfig(size=args.size), f"size {args.size} as asked (--size)"
+            else:
+                cfg, reason = default_config(args.data, args.out, args.device)
+            if args.size and args.config:
+                cfg, reason = dataclasses.replace(cfg, size=args.size), f"{reason}, size {args.size} (--size)"
+            shape = {k: v for k, v in (("n_in", args.n_in), ("n_out", args.n_out), ("stride_s", args.stride),
+                                       ("max_time_s", args.max_time)) if v is not None}
+            cfg = dataclasses.replace(cfg, pretrain=tune(cfg.pretrain, args.pretrain_steps),
+                                      finetune=tune(cfg.finetune, args.finetune_steps), **shape)
+            plan = plan_training(args.data, args.out, cfg, reason)
+            if is_main:
+                print(plan.describe(), file=sys.stderr, flush=True)
+            summary = train_gpt(args.data, args.out, cfg, plan=plan)
+            if is_main and summary.get("cut_short"):
+                print("cut short by the budget:\n  " + "\n  ".join(summary["cut_short"]), file=sys.stderr)
     except WorldModelError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     finally:
         if dist.is_initialized():
             dist.destroy_process_group()
-    if int(os.environ.get("RANK", "0")) == 0:
+    if is_main:
         print(json.dumps(summary, indent=1, default=str))
     return 3 if summary.get("status") == "nan" else 0
 

@@ -36,10 +36,15 @@ Group ``gpt_synth`` (``make bench BENCH=gpt_synth``): the synthetic dataset's te
   Table 3 has the model above it);
 - ``gpt.copy_last_frame_psnr``: that baseline, against copying the first input frame (1.5 s old).
 
+- ``gpt.default_train_s``: wall time (s) of the default ``make train-gpt`` (``d3nav
+  train-gpt --data work/dataset --out work/gpt-synth``, no size: the device's recipe,
+  :func:`models.gpt_train.default_config`), target <= 60 min, ending with an evaluated
+  ``finetune/best.pt``.
+
 The model: ``work/gpt-synth/finetune/best.pt`` when it exists, has the dataset's
-vocabulary and is newer than the dataset (``d3nav train-gpt`` with
-:func:`models.gpt_eval.synthetic_recipe`, see there); otherwise the bench trains that
-recipe itself into ``work/gpt-synth`` (<= 30 min; the agent benchmark drives with it). The
+vocabulary, is newer than the dataset and was trained by this group's code (its wall time
+is then read from ``bench-train.json`` beside it); otherwise the bench runs that default
+command itself, timed from the outside (the agent benchmark drives with the model). The
 note says which. Quick mode builds :mod:`tests.bench.quick_data`'s small dataset, trains a
 ``tiny`` model for a few steps and scores 12 windows: a smoke run, not a result.
 """
@@ -47,8 +52,12 @@ note says which. Quick mode builds :mod:`tests.bench.quick_data`'s small dataset
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
+import os
 import shutil
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -178,6 +187,7 @@ def bench_gpt(quick: bool) -> list[Figure]:
 
 
 CODE_TAG = "bench-code.txt"  # beside the run: the code fingerprint of the group that trained it
+TRAIN_RECORD = "bench-train.json"  # beside the run: the command that trained it and its wall time
 
 
 def _reusable_checkpoint(ckpt: Path, data: Path) -> str | None:
@@ -207,7 +217,7 @@ def _reusable_checkpoint(ckpt: Path, data: Path) -> str | None:
     return None
 
 
-@register("gpt_synth", figures=["gpt.traj_f1", "gpt.traj_accuracy", "gpt.traj_f1_mostfreq_baseline", "gpt.traj_dtw",
+@register("gpt_synth", figures=["gpt.default_train_s", "gpt.traj_f1", "gpt.traj_accuracy", "gpt.traj_f1_mostfreq_baseline", "gpt.traj_dtw",
                                 "gpt.traj_dtw_mostfreq_baseline", "gpt.traj_dtw_cv_baseline", "gpt.next_frame_psnr",
                                 "gpt.copy_last_frame_psnr"],
           # not tests/bench/quick_data.py: the quick (smoke) input never makes a stored figure
@@ -216,7 +226,7 @@ def _reusable_checkpoint(ckpt: Path, data: Path) -> str | None:
                    "models/vqvae.py", "models/vqvae_config.py"])
 def bench_gpt_synth(quick: bool) -> list[Figure]:
     from models.gpt_eval import evaluate_dataset
-    from models.gpt_train import synthetic_recipe, train_gpt
+    from models.gpt_train import cpu_recipe, train_gpt
 
     if quick:  # a smoke run on the small quick dataset, never the reported figures
         from tests.bench.quick_data import quick_dataset
@@ -228,30 +238,50 @@ def bench_gpt_synth(quick: bool) -> list[Figure]:
             log.warning("gpt_synth benchmark skipped: %s is absent (make dataset)", data)
             return []
     torch.set_num_threads(2)
-    recipe = synthetic_recipe(quick)
+    recipe = cpu_recipe(quick)
     ckpt = SYNTH_RUN / "finetune" / "best.pt"
     why = "quick mode" if quick else _reusable_checkpoint(ckpt, data)
+    train_s = None
     with tempfile.TemporaryDirectory(prefix="bench_gpt_synth_") as tmp:
         if why is None:
-            source = f"reused {ckpt.relative_to(REPO)} (dataset vocabulary, newer than the dataset)"
-        else:
-            # a full run trains into work/gpt-synth (the agent benchmark drives with it); a quick one in tmp
-            run_dir = Path(tmp) if quick else SYNTH_RUN
-            if not quick and run_dir.exists():
-                shutil.rmtree(run_dir)  # not reusable (see why): never resume from it
-            log.info("gpt_synth: training the recipe into %s (%s)", run_dir, why)
+            rec = json.loads((SYNTH_RUN / TRAIN_RECORD).read_text()) if (SYNTH_RUN / TRAIN_RECORD).is_file() else {}
+            train_s = rec.get("wall_s")
+            source = (f"reused {ckpt.relative_to(REPO)} (dataset vocabulary, newer than the dataset; trained by "
+                      f"`{rec.get('command', '?')}` in {train_s or float('nan'):.0f} s)")
+        elif quick:
             t0 = time.perf_counter()
-            summary = train_gpt(data, run_dir, recipe)
+            train_gpt(data, Path(tmp), recipe)
             train_s = time.perf_counter() - t0
-            ckpt = run_dir / "finetune" / "best.pt"
+            ckpt = Path(tmp) / "finetune" / "best.pt"
+            source = f"QUICK recipe (train_gpt in-process, not the default command), {train_s:.0f} s"
+        else:
+            # the default `make train-gpt` (d3nav train-gpt with no size: the device's recipe), into
+            # work/gpt-synth (the agent benchmark drives with it), timed from the outside
+            if SYNTH_RUN.exists():
+                shutil.rmtree(SYNTH_RUN)  # not reusable (see why): never resume from it
+            cmd = [sys.executable, "-m", "pipelines.cli", "train-gpt", "--data", str(data), "--out", str(SYNTH_RUN),
+                   "--no-progress"]
+            log.info("gpt_synth: %s (%s)", " ".join(cmd), why)
+            t0 = time.perf_counter()
+            r = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True,
+                               env={**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "2"})
+            train_s = time.perf_counter() - t0
+            if r.returncode != 0:
+                raise RuntimeError(f"d3nav train-gpt failed ({r.returncode}): {r.stderr[-2000:]}")
+            summary = json.loads(r.stdout)
             if not ckpt.is_file():
-                raise RuntimeError(f"gpt_synth training wrote no fine-tuned checkpoint: status {summary.get('status')}")
-            if not quick:
-                from tests.bench.provenance import code_fingerprint
+                raise RuntimeError(f"d3nav train-gpt wrote no fine-tuned checkpoint: status {summary.get('status')}")
+            from tests.bench.provenance import code_fingerprint
 
-                (run_dir / CODE_TAG).write_text(code_fingerprint("gpt_synth") + "\n")
-            source = (f"trained in this run ({why}): {summary['pretrain']['step']} + {summary['finetune']['step']} "
-                      f"steps, {train_s:.0f} s")
+            (SYNTH_RUN / CODE_TAG).write_text(code_fingerprint("gpt_synth") + "\n")
+            command = "d3nav train-gpt --data work/dataset --out work/gpt-synth"
+            (SYNTH_RUN / TRAIN_RECORD).write_text(json.dumps({"command": command, "wall_s": train_s,
+                                                              "plan": summary.get("plan")}, indent=1) + "\n")
+            cut = "; cut short: " + " / ".join(summary["cut_short"]) if summary.get("cut_short") else ""
+            plan = summary.get("plan") or {}
+            source = (f"trained in this run ({why}) by `{command}` (the default of make train-gpt): "
+                      f"{summary['pretrain']['step']} + {summary['finetune']['step']} steps, {train_s:.0f} s wall "
+                      f"(its plan estimated {plan.get('estimate_s', float('nan')):.0f} s){cut}")
         from pipelines.manifest import dataset_tokenizer
 
         res = evaluate_dataset(ckpt, data, dataset_tokenizer(data), "test", recipe.n_in, recipe.n_out, recipe.stride_s,
@@ -289,7 +319,13 @@ def bench_gpt_synth(quick: bool) -> list[Figure]:
                 "constant turn rate's nearest template": tr["ctrv"][f"{key}_nearest_template"],
                 "training mean path's nearest template": tr["mean_path"][f"{key}_nearest_template"]}
 
-    figs = [
+    figs = []
+    if train_s is not None:
+        figs.append(Figure("gpt.default_train_s", train_s, "s", target=3600.0, target_op="<=", better="lower",
+                           note=f"wall time of the default `make train-gpt` on this machine after `make dataset` (the "
+                                f"device's recipe, its plan's probe included), ending with an evaluated "
+                                f"finetune/best.pt; {source}"))
+    figs += [
         Figure("gpt.traj_f1", tr["model"]["f1"], "macro F1", baselines=token_comp("f1"), better="higher",
                note=f"{head}; greedy template after one KV-cached pass over the input frames; {speed}"),
         Figure("gpt.traj_accuracy", tr["model"]["accuracy"], "top-1 accuracy", baselines=token_comp("accuracy"),
