@@ -51,11 +51,35 @@ log = logging.getLogger(__name__)
 # Mean-speed bins of the metrics, m/s (the synthetic world drives 0-15 m/s).
 SPEED_BINS_MPS = (0.0, 2.0, 5.0, 10.0, 15.0, math.inf)
 TEMPLATES_FILE = "templates.npy"
-MIN_PATHS_PER_TEMPLATE = 20  # the issue's "fitted on >= 20·K paths"
+MIN_PATHS_PER_TEMPLATE = 20  # a template is fitted on >= 20 paths (K <= paths / 20) unless K is pinned
+K_FLOOR = 16  # the smallest codebook chosen from the paths: fewer templates cannot tell turns from stops
+K_CEILING = 256  # the largest chosen (DESIGN.md's K)
 
 
 class TemplateError(D3navError, ValueError):
     """Templates are missing, of the wrong shape, or do not match their pinned sha256."""
+
+
+def k_for_paths(n_paths: int, k_min: int = K_FLOOR, k_max: int = K_CEILING) -> tuple[int, str]:
+    """The codebook size K for ``n_paths`` train paths and why: one template per
+    :data:`MIN_PATHS_PER_TEMPLATE` paths, at least ``k_min``, at most ``k_max``. Fewer paths
+    than ``k_min`` raise :class:`TemplateError` (not even the floor's templates can be fitted)."""
+    if k_min < 1 or k_max < k_min:
+        raise TemplateError(f"K bounds k_min={k_min}, k_max={k_max}: need 1 <= k_min <= k_max")
+    if n_paths < k_min:
+        raise TemplateError(
+            f"the train split has {n_paths} valid paths, fewer than the floor of K ({k_min} templates): add train "
+            f"recordings (each needs more than its past + future horizon), lower trajectory_quantizer.k_min, or pin "
+            f"templates (trajectory_quantizer.templates=PATH and .sha256=HEX)")
+    k = min(k_max, max(k_min, n_paths // MIN_PATHS_PER_TEMPLATE))
+    if k == k_max:
+        why = f"the ceiling {k_max} ({n_paths} train paths allow {n_paths // MIN_PATHS_PER_TEMPLATE})"
+    elif k == k_min and n_paths // MIN_PATHS_PER_TEMPLATE < k_min:
+        why = (f"the floor {k_min}: {n_paths} train paths would allow only {n_paths // MIN_PATHS_PER_TEMPLATE} "
+               f"at {MIN_PATHS_PER_TEMPLATE} paths per template")
+    else:
+        why = f"{n_paths} train paths / {MIN_PATHS_PER_TEMPLATE} paths per template"
+    return k, why
 
 
 @dataclass(frozen=True)

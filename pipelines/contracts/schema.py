@@ -35,7 +35,10 @@ TRAJ_HORIZON_S = 4.0  # H
 DEFAULT_FPS = 10.0
 DEFAULT_IMAGE_TOKENS = 128  # T: 8 x 16 grid
 DEFAULT_IMAGE_VOCAB = 1024  # V_img
-DEFAULT_TRAJ_VOCAB = 256  # K
+DEFAULT_TRAJ_VOCAB = 256  # K (the most the build chooses from the train paths)
+# The world model's default window (models.gpt_train.GPTTrainConfig): input frames, output
+# frames, seconds between frames; the build reports splits too short for it.
+GPT_WINDOW = (3, 3, 0.5)
 
 
 # ---------------------------------------------------------------- token vocabulary

@@ -306,14 +306,23 @@ def models_section(info: dict, build: dict) -> str:
     tok = info.get("tokenizer") or {}
     tq = info.get("trajectory_templates") or {}
     fit = tq.get("fit_counts") or {}
+    choice = tq.get("k_choice") or {}
+    if tq.get("pinned"):
+        origin = "pinned by the build's configuration."
+    else:
+        origin = (f"fitted by K-means on the train split ({fit.get('future_paths', 0)} future and "
+                  f"{fit.get('mirrored_past_paths', 0)} mirrored past paths of {fit.get('recordings', 0)} recordings)")
+        if choice.get("rule") == "from_paths":
+            origin += f"; K is {choice['why']} (pin it with `trajectory_quantizer.k`)."
+        elif choice.get("rule") == "pinned":
+            origin += f"; K set by `{choice['why']}`."
+        else:
+            origin += "."
     lines = [
         f"- **Image tokenizer**: variant `{tok.get('variant')}`, token grid {tok.get('grid')}, T = {info['T']} "
         f"tokens per frame, codebook V_img = {info['V_img']}; checkpoint sha256 `{tok.get('sha256')}`.",
         f"- **Trajectory templates** (`meta/trajectory_templates.parquet`): K = {tq.get('K')} templates "
-        f"({tq.get('k_fitted')} fitted), sha256 of templates.npy `{tq.get('sha256')}`, "
-        + ("pinned by the build's configuration." if tq.get("pinned") else
-           f"fitted by K-means on the train split ({fit.get('future_paths', 0)} future and "
-           f"{fit.get('mirrored_past_paths', 0)} mirrored past paths of {fit.get('recordings', 0)} recordings)."),
+        f"({tq.get('k_fitted')} fitted), sha256 of templates.npy `{tq.get('sha256')}`, {origin}",
     ]
     seen: dict[tuple[str, str], list[str]] = {}
     for s in build["stages"]:

@@ -50,6 +50,7 @@ from pipelines.dataset.layout import (
 from pipelines.dataset.stats import SplitStats
 from pipelines.dataset.windows import DEFINITION as WINDOWS_DEFINITION
 from pipelines.dataset.windows import runs as window_runs
+from pipelines.dataset.windows import shortfall as window_shortfall
 from pipelines.dataset.windows import windows_table
 
 UNITS = {
@@ -240,6 +241,7 @@ def write_dataset(root: Path, ctx, cfg, labels: tuple[str, ...], *, t_info: dict
                    if labels else None)
         st = SplitStats(vocab.image_vocab, q.K)
         no_traj, bad_pose_frames, n_windows, n_window_frames = [], 0, 0, 0
+        n_good, longest_run, longest_rec = 0, 0, 0
         for rid in ctx.bar(ids, total=len(ids), desc=split, unit="recordings"):
             r = read_rows(rid)
             cam = r.pop("camera")
@@ -265,6 +267,10 @@ def write_dataset(root: Path, ctx, cfg, labels: tuple[str, ...], *, t_info: dict
                 (r["traj_past_token"] >= 0)
             period = 1e9 / rec_fps
             runs = window_runs(r["timestamp_ns"], good, period, cfg.gap_tolerance, cfg.window_frames)
+            n_good += int(good.sum())
+            longest_rec = max(longest_rec, n)
+            longest_run = max([longest_run] + [length for _, length in window_runs(r["timestamp_ns"], good, period,
+                                                                                     cfg.gap_tolerance, 1)])
             for a, length in runs:
                 win_rows.append((split, rid, int(r["frame_index"][a]), int(length)))
                 n_windows += 1
@@ -280,10 +286,15 @@ def write_dataset(root: Path, ctx, cfg, labels: tuple[str, ...], *, t_info: dict
         if bad_pose_frames:
             warnings.append(f"split '{split}': {bad_pose_frames} frames had a non-finite pose/speed/yaw rate; "
                             "written with the last finite pose and zero speed, their paths invalid")
+        short = window_shortfall(split, rows=st.rows, recordings=len(ids), longest_recording=longest_rec,
+                                 good=n_good, longest_run=longest_run, n_runs=n_windows,
+                                 window_frames=cfg.window_frames, horizon_s=horizon, fps=fps or 0.0)
+        if short:
+            warnings.append(short)
         split_info[split] = {
             "rows": st.rows, "recordings": sum(1 for x in rec_rows if x["split"] == split),
             "shards": sum(1 for f in files if f["file"].startswith(f"{DATA_FOLDER}/{split}-")),
-            "windows": n_windows, "frames_in_windows": n_window_frames,
+            "windows": n_windows, "frames_in_windows": n_window_frames, "longest_window_run": longest_run,
             "recordings_without_valid_trajectories": len(no_traj), "frames_with_nonfinite_pose": bad_pose_frames,
         }
         if not st.rows:
@@ -328,7 +339,8 @@ def write_dataset(root: Path, ctx, cfg, labels: tuple[str, ...], *, t_info: dict
                       "grid": t_info.get("grid")},
         "trajectory_templates": {"sha256": q.sha256, "K": q.K, "k_fitted": q.k_fitted,
                                  "file": TEMPLATES_FILE,
-                                 "fit_counts": q_info.get("fit_counts"), "pinned": q_info.get("pinned")},
+                                 "fit_counts": q_info.get("fit_counts"), "pinned": q_info.get("pinned"),
+                                 "k_choice": q_info.get("k_choice")},
         "windows": {"file": WINDOWS_FILE, "rows_are": "runs",
                     "min_frames": cfg.window_frames, "gap_tolerance": cfg.gap_tolerance,
                     "definition": WINDOWS_DEFINITION},

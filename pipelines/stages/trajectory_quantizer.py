@@ -10,7 +10,10 @@ Input ``trajectories``; output
 ``templates.png``      all templates from above, coloured by mean speed
 
 K-means (:mod:`models.trajectory_quantizer`) on the train recordings' valid future paths
-and mirrored valid past paths, seeded by the stage seed; or pinned templates
+and mirrored valid past paths, seeded by the stage seed, with K chosen from the number of
+those paths unless ``trajectory_quantizer.k`` pins it (one template per 20 paths, between
+``k_min`` 16 and ``k_max`` 256; the choice and why are in ``info.json`` and the card); or
+pinned templates
 (``trajectory_quantizer.templates: PATH`` + ``.sha256: HEX``; PATH relative to the
 config's folder), which are loaded, checked and measured on the train paths, never
 refitted. Metrics (ADE/FDE/DTW, by speed bin) are in-sample on the train paths; the
@@ -19,6 +22,7 @@ held-out ones are in the dataset's ``meta/stats.json`` (validation/test splits).
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,6 +34,8 @@ from pipelines.dataset.writer import fixed_list, write_json
 from pipelines.engine import Stage, StageResult
 from pipelines.stages.trajectories import read_trajectories
 
+log = logging.getLogger(__name__)
+
 RUN_INFO = "info.json"  # sha256, K, k_fitted, waypoints, horizon, fit counts and report, metrics
 
 
@@ -38,8 +44,12 @@ TEMPLATES_TABLE = "templates.parquet"
 
 @dataclass(frozen=True)
 class TrajectoryQuantizerConfig:
-    # Codebook size K (the vocabulary keeps it even when fewer distinct paths exist).
-    k: int = 256
+    # Codebook size K. None = chosen from the train paths (models.trajectory_quantizer.k_for_paths:
+    # paths / 20, between k_min and k_max; with pinned templates, the file's K); a number pins it
+    # (the vocabulary keeps it even when fewer distinct paths exist).
+    k: int | None = None
+    k_min: int = 16
+    k_max: int = 256
     # Pinned templates: a templates.npy (or a folder holding one) and its sha256.
     templates: str | None = None
     sha256: str | None = None
@@ -100,6 +110,7 @@ class TrajectoryQuantizerStage(Stage):
             FitConfig,
             TemplateError,
             TrajectoryQuantizer,
+            k_for_paths,
             mirror,
             plot_templates,
             quantization_report,
@@ -130,6 +141,7 @@ class TrajectoryQuantizerStage(Stage):
                                              waypoints=(width // 2) if width else None)
                 fit = {"method": "pinned", "path": str(cfg.templates), "K": q.K, "k_fitted": q.k_fitted,
                        "n_paths": int(len(paths))}
+                k_choice = {"rule": "templates", "why": f"the K of the pinned templates file {cfg.templates}"}
             else:
                 if not n_rec:
                     raise DatasetError(
@@ -141,7 +153,13 @@ class TrajectoryQuantizerStage(Stage):
                         f"trajectory_quantizer: the {n_rec} train recording(s) have no valid trajectory "
                         "(odometry failed or they are shorter than the past + future horizon); pin templates "
                         "with trajectory_quantizer.templates=PATH and .sha256=HEX or add recordings")
-                q, rep = TrajectoryQuantizer.fit(paths, FitConfig(k=cfg.k, seed=ctx.seed, n_init=cfg.n_init,
+                if cfg.k is not None:
+                    k, k_choice = cfg.k, {"rule": "pinned", "why": f"trajectory_quantizer.k={cfg.k}"}
+                else:
+                    k, why = k_for_paths(len(paths), cfg.k_min, cfg.k_max)
+                    k_choice = {"rule": "from_paths", "why": why, "k_min": cfg.k_min, "k_max": cfg.k_max}
+                    log.info("trajectory_quantizer: K = %d, %s", k, why)
+                q, rep = TrajectoryQuantizer.fit(paths, FitConfig(k=k, seed=ctx.seed, n_init=cfg.n_init,
                                                                   max_iter=cfg.max_iter,
                                                                   minibatch_above=cfg.minibatch_above))
                 fit = rep.to_dict()
@@ -163,7 +181,7 @@ class TrajectoryQuantizerStage(Stage):
             "sha256": sha, "K": q.K, "k_fitted": q.k_fitted, "waypoints": q.waypoints, "horizon_s": horizon,
             "fit_counts": {"recordings": n_rec, "future_paths": int(len(fut_a)),
                            "mirrored_past_paths": int(len(past_a)), "total": int(len(paths))},
-            "fit": fit, "metrics": metrics, "metrics_scope": "in-sample: the train paths",
+            "k_choice": k_choice, "fit": fit, "metrics": metrics, "metrics_scope": "in-sample: the train paths",
             "pinned": cfg.templates is not None, "warnings": warnings,
         }
         write_json(out / RUN_INFO, info)
