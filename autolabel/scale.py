@@ -44,6 +44,17 @@ def road_height(points_cam: np.ndarray, pitch_rad: float, rng: np.random.Generat
     ahead (the lane in front, not the footpaths beside it) are considered. Returns ``(height, inliers)``
     in the points' units, or ``(nan, 0)`` when no plane with ``min_inliers`` is found.
     """
+    h, k, _ = road_plane(points_cam, pitch_rad, rng, iterations, max_tilt_deg, rel_threshold, min_inliers,
+                         max_side_deg)
+    return h, k
+
+
+def road_plane(points_cam: np.ndarray, pitch_rad: float, rng: np.random.Generator,
+               iterations: int = 100, max_tilt_deg: float = 10.0, rel_threshold: float = 0.03,
+               min_inliers: int = 15, max_side_deg: float = 35.0) -> tuple[float, int, np.ndarray | None]:
+    """:func:`road_height` with the plane's unit normal (camera coordinates, pointing up; None
+    without a plane): ``(height, inliers, normal)``. ``pitch_rad`` is the prior the normal must
+    stay within ``max_tilt_deg`` of; :func:`pitch_of_up` reads the camera's pitch off the normal."""
     up = up_in_camera(pitch_rad)
     P = np.asarray(points_cam, np.float64)
     P = P[np.isfinite(P).all(1)]
@@ -51,7 +62,7 @@ def road_height(points_cam: np.ndarray, pitch_rad: float, rng: np.random.Generat
     ahead = np.abs(P[:, 0]) < np.tan(np.radians(max_side_deg)) * np.maximum(P[:, 2], 0)
     P = P[below & (P[:, 2] > 0) & ahead]
     if len(P) < min_inliers:
-        return float("nan"), 0
+        return float("nan"), 0, None
     h0 = float(np.median(-(P @ up)))
     thr = rel_threshold * max(h0, 1e-9)
     cos_tilt = np.cos(np.radians(max_tilt_deg))
@@ -75,7 +86,7 @@ def road_height(points_cam: np.ndarray, pitch_rad: float, rng: np.random.Generat
         if k > best_in:
             best_in, best_n, best_h = k, n, d
     if best_n is None or best_in < min_inliers:
-        return float("nan"), 0
+        return float("nan"), 0, None
     # refine by least squares on the inliers
     inl = np.abs(P @ best_n + best_h) < thr
     Q = P[inl]
@@ -83,7 +94,26 @@ def road_height(points_cam: np.ndarray, pitch_rad: float, rng: np.random.Generat
     _, _, Vt = np.linalg.svd(Q - centre)
     n = Vt[2] if Vt[2] @ up > 0 else -Vt[2]
     h = float(-(n @ centre))
-    return (h if h > 0 else float("nan")), int(inl.sum())
+    return (h if h > 0 else float("nan")), int(inl.sum()), (n if h > 0 else None)
+
+
+def pitch_of_up(up: np.ndarray) -> float:
+    """The camera pitch (rad, positive looking down) whose :func:`up_in_camera` is closest to the
+    unit vector ``up`` (camera coordinates); roll is ignored."""
+    return float(np.arctan2(-up[2], -up[1]))
+
+
+def pitch_from_road(normals: np.ndarray) -> tuple[float, float, int]:
+    """The camera pitch from per-frame road-plane normals (M, 3) (camera coordinates, pointing
+    up; NaN rows skipped): the median of the frames' pitches, their spread (1.4826 x MAD, rad)
+    and how many frames had a plane. NaN pitch when none had."""
+    N = np.asarray(normals, np.float64).reshape(-1, 3)
+    N = N[np.isfinite(N).all(1)]
+    if not len(N):
+        return float("nan"), float("nan"), 0
+    p = np.arctan2(-N[:, 2], -N[:, 1])
+    med = float(np.median(p))
+    return med, float(1.4826 * np.median(np.abs(p - med))), len(N)
 
 
 def robust_smooth(values: np.ndarray, half_window: int, causal: bool = False) -> np.ndarray:

@@ -213,7 +213,8 @@ def sources_section(recs: list[dict], per_lic: dict[str, Licence], fps: float) -
         rows.append([f"`{r['recording_id']}`", r["source"], f"`{r['spec']}`", r["split"], r["frames"],
                      f"{float(r['duration_s']):.1f}", r["windows"], r["traj_future_valid"],
                      f"{r['fx']:.1f}, {r['fy']:.1f}, {r['cx']:.1f}, {r['cy']:.1f}",
-                     "unknown" if h is None else f"{h:.2f}", "unknown" if p is None else f"{p:.3f}",
+                     _estimated("unknown" if h is None else f"{h:.2f}", r, "height"),
+                     _estimated("unknown" if p is None else f"{p:.3f}", r, "pitch"),
                      f"`{r['fingerprint']}`"])
     table = md_table(["recording", "source", "spec", "split", "frames", "duration s", "windows",
                     "valid future paths", "fx, fy, cx, cy (128x256 px)", "camera height m", "pitch rad",
@@ -300,6 +301,13 @@ def stages_detail(build: dict, words: dict[str, str] | None = None) -> str:
     if notes:
         parts.append("Notes on this build record: " + "; ".join(notes) + ".")
     return "\n\n".join(parts)
+
+
+def _estimated(text: str, rec: dict, what: str) -> str:
+    """``text`` marked as estimated when the recording's ``camera_geometry`` says the road
+    plane gave ``what`` (height or pitch) rather than the source."""
+    return f"{text} (estimated from the road plane)" if f"{what}: road_plane" in (rec.get("camera_geometry") or "") \
+        else text
 
 
 def models_section(info: dict, build: dict) -> str:

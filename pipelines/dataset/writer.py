@@ -172,9 +172,10 @@ def recordings_table(rows: list[dict]):
         "gaps": pa.int32(), "windows": pa.int32(), "traj_future_valid": pa.int32(),
         "traj_past_valid": pa.int32(), "width": pa.int32(), "height": pa.int32(), "fx": pa.float64(),
         "fy": pa.float64(), "cx": pa.float64(), "cy": pa.float64(), "dist": pa.list_(pa.float64()),
-        "camera_height_m": pa.float64(), "camera_pitch_rad": pa.float64(), "label_provenance": pa.string(),
+        "camera_height_m": pa.float64(), "camera_pitch_rad": pa.float64(), "camera_geometry": pa.string(),
+        "label_provenance": pa.string(),
     }
-    return pa.table({k: pa.array([r[k] for r in rows], type=t) for k, t in types.items()})
+    return pa.table({k: pa.array([r.get(k) for r in rows], type=t) for k, t in types.items()})
 
 
 def feature_spec(schema) -> dict:

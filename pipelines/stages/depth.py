@@ -72,6 +72,7 @@ from autolabel.depth.sgbm import SGBMConfig
 from pipelines.contracts.errors import D3navError, SourceError
 from pipelines.engine import RAW, Stage, StageResult
 from pipelines.stages.ingest import CAMERA_FILE, FRAMES_FILE, INDEX_FILE
+from pipelines.stages.pose_graph import read_camera_geometry
 from pipelines.stages.tracks import TRACKS_FILE
 from pipelines.stages.vo import LANDMARKS_FILE, VO_FILE
 
@@ -263,8 +264,9 @@ class Depth(Stage):
         K_proc = scale_K(imgs.K, size[1] / (win[2] if use_source else GRID[1]),
                          size[0] / (win[3] if use_source else GRID[0]))
         est = _estimator(cfg)
-        pitch = float(cam.get("camera_pitch_rad") or 0.0)
-        height = cam.get("camera_height_m")
+        geo = read_camera_geometry(ctx.input("pose_graph"), cam)  # the road plane's when the source has none
+        pitch = float(geo["camera_pitch_rad"] or 0.0)
+        height = geo["camera_height_m"]
         up = np.array([0.0, -np.cos(pitch), -np.sin(pitch)])
         self._check_backend(cfg, rec, ctx.recording_id)
 

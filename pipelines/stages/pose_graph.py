@@ -11,19 +11,32 @@ Inputs ``vo``, ``tracks``, ``frames``, ``streams``; output ``pose_graph/``:
                    ``causal_window_start`` int32 + ``causal_window_xyz`` (list of float64: the body
                    positions, metres, of frames start..k as the causal estimate saw them at k)
 ``poses.txt`` / ``causal_poses.txt``  camera poses, KITTI format
-``graph.json``     factor counts, scale source, GPS origin
+``graph.json``     factor counts, scale source, GPS origin, and the camera geometry used:
+                   ``camera_height_m``, ``camera_pitch_rad`` and ``camera_geometry``
+                   (for each, its value, ``source``: ``source`` | ``road_plane`` | ``unknown``,
+                   and how it was estimated)
+
+**Pitch and height from the road.** When the source gives no camera pitch, it is read off
+the road plane of the final VO map: per frame, the plane through the landmarks below the
+camera (RANSAC, normal within :data:`PITCH_SEARCH_DEG` of level), the median of the
+frames' pitches (spread = 1.4826 MAD); the heights are then refitted with it. When the
+source gives no camera height but GPS or wheel speed make the scale metric, the height is
+the median of the frames' road heights in metres. Both are recorded as estimated; the
+shards' ``meta/recordings.parquet`` and the card carry them, so overlays and the report's
+projected paths work on KITTI and on self-calibrated video.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+from pathlib import Path
 
 import numpy as np
 
 from autolabel.geometry import write_kitti_poses
 from autolabel.pose_graph import PoseGraphConfig, PoseGraphInputs, solve
-from autolabel.scale import road_height
+from autolabel.scale import pitch_from_road, road_plane
 from pipelines.contracts.camera import CameraModel
 from pipelines.engine import Stage, StageResult
 from pipelines.stages.ingest import CAMERA_FILE
@@ -31,6 +44,14 @@ from pipelines.stages.tracks import TRACKS_FILE
 from pipelines.stages.vo import LANDMARKS_FILE, VO_FILE
 
 log = logging.getLogger(__name__)
+
+# Road-plane pitch search: the plane's normal may tilt this far from level (a dash cam looks
+# down a few degrees; a steeper plane is a wall or a car's side), and this many frames with
+# a plane are needed before the estimate replaces "unknown".
+PITCH_SEARCH_DEG = 20.0
+PITCH_MIN_FRAMES = 10
+# Scale sources that make the road heights metres (not the camera height itself).
+METRIC_SCALES = ("gps", "speed")
 
 # Files this stage writes.
 GRAPH_FILE = "graph.json"  # factor counts, scale source, GPS origin
@@ -62,8 +83,13 @@ def load_streams(folder):
 
 def final_road_heights(poses: np.ndarray, lm_ids: np.ndarray, lm_xyz: np.ndarray, tracks: dict,
                        pitch: float, seed: int, K: np.ndarray | None = None, dist=None,
-                       max_reproj_px: float = 4.0, iterations: int = 300) -> np.ndarray:
+                       max_reproj_px: float = 4.0, iterations: int = 300, max_tilt_deg: float = 10.0,
+                       normals: np.ndarray | None = None) -> np.ndarray:
     """Camera height over the road per frame from the final VO map (map units), (N,); NaN where unknown.
+
+    ``normals``: an (N, 3) array that receives each frame's road-plane normal (camera
+    coordinates, pointing up; left as it is where no plane was found). ``max_tilt_deg``: how
+    far the plane may tilt from the one ``pitch`` predicts.
 
     ``poses`` (N, 4, 4) final VO camera-to-world; ``lm_ids`` (M,) / ``lm_xyz`` (M, 3) the map;
     ``tracks``: one row per (track, frame), sorted by frame: ``track_id``, ``frame`` and, for
@@ -114,11 +140,34 @@ def final_road_heights(poses: np.ndarray, lm_ids: np.ndarray, lm_xyz: np.ndarray
             Xc = Xc[ok]
             if len(Xc) < 15:
                 continue
-        out[k] = road_height(Xc, pitch, rng, iterations=iterations)[0]
+        h, _, normal = road_plane(Xc, pitch, rng, iterations=iterations, max_tilt_deg=max_tilt_deg)
+        out[k] = h
+        if normals is not None and normal is not None:
+            normals[k] = normal
     if gate:
         log.debug("final road heights: %d landmark observations off their tracks by > %.1f px", rejected,
                   max_reproj_px)
     return out
+
+
+def read_camera_geometry(folder, camera: dict) -> dict:
+    """The camera height (m) and pitch (rad) a recording's later stages use, and where each
+    came from: ``{"camera_height_m", "camera_pitch_rad", "camera_geometry"}``. The pose
+    graph's ``graph.json`` (``folder``: its output) when it records them (the source's
+    values, or the road plane's estimate); else ``camera`` (the frames' ``camera.json``)."""
+    path = Path(folder) / GRAPH_FILE
+    info = json.loads(path.read_text()) if path.is_file() else {}
+    if "camera_geometry" not in info:
+        h, p = camera.get("camera_height_m"), camera.get("camera_pitch_rad")
+        return {"camera_height_m": h, "camera_pitch_rad": p,
+                "camera_geometry": {"height": {"value": h, "source": "source" if h is not None else "unknown"},
+                                    "pitch": {"value": p, "source": "source" if p is not None else "unknown"}}}
+    return {k: info.get(k) for k in ("camera_height_m", "camera_pitch_rad", "camera_geometry")}
+
+
+def geometry_words(geometry: dict) -> str:
+    """``height: source, pitch: road_plane`` (the sources of :func:`read_camera_geometry`)."""
+    return ", ".join(f"{k}: {(geometry.get(k) or {}).get('source', 'unknown')}" for k in ("height", "pitch"))
 
 
 def nearest_gps(gps, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -142,8 +191,9 @@ def nearest_gps(gps, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 class PoseGraph(Stage):
     name = "pose_graph"
     # 2: causal windows (past paths from the estimate available at t);
-    # 3: final road heights only from landmarks that reproject onto their tracks
-    version = "3"
+    # 3: final road heights only from landmarks that reproject onto their tracks;
+    # 4: pitch (and, with a metric scale, height) from the road plane when the source has none
+    version = "4"
     inputs = ("vo", "tracks", "frames", "streams")
     outputs = ("pose_graph",)
     Config = PoseGraphConfig
@@ -168,9 +218,29 @@ class PoseGraph(Stage):
         tracks = {c: tr.column(c).to_numpy() for c in ("track_id", "frame", "u", "v")}
         track_cam = CameraModel.from_dict(json.loads((ctx.input("tracks") / CAMERA_FILE).read_text()))
         lm_xyz = np.stack([lm.column(c).to_numpy() for c in "xyz"], 1) if lm.num_rows else np.zeros((0, 3))
-        heights = final_road_heights(P, lm.column("id").to_numpy(), lm_xyz, tracks,
-                                     0.0 if pitch is None else pitch, ctx.seed,
-                                     K=track_cam.K, dist=np.asarray(track_cam.dist))
+
+        def heights_at(p: float, **kw) -> np.ndarray:
+            return final_road_heights(P, lm.column("id").to_numpy(), lm_xyz, tracks, p, ctx.seed,
+                                      K=track_cam.K, dist=np.asarray(track_cam.dist), **kw)
+
+        warnings = []
+        geometry = {"pitch": {"value": pitch, "source": "source" if pitch is not None else "unknown"},
+                    "height": {"value": height, "source": "source" if height is not None else "unknown"}}
+        if pitch is None:
+            normals = np.full((n, 3), np.nan)
+            heights_at(0.0, max_tilt_deg=PITCH_SEARCH_DEG, normals=normals)
+            est, spread, frames = pitch_from_road(normals)
+            if frames >= PITCH_MIN_FRAMES:
+                pitch = est
+                geometry["pitch"] = {"value": est, "source": "road_plane", "spread_rad": spread, "frames": frames,
+                                     "how": f"median pitch of the road planes of {frames} frames of the VO map"}
+                warnings.append(f"camera pitch estimated from the road plane: {np.degrees(est):.2f} deg "
+                                f"(spread {np.degrees(spread):.2f} deg over {frames} frames)")
+            else:
+                geometry["pitch"]["how"] = f"road plane found in {frames} frames, fewer than {PITCH_MIN_FRAMES}"
+                warnings.append(f"camera pitch unknown: the source gives none and the road plane was found in only "
+                                f"{frames} frames (pitch 0 assumed for the body frame)")
+        heights = heights_at(0.0 if pitch is None else pitch)
         gps, imu, speed = load_streams(ctx.input("streams"))
         inp = PoseGraphInputs(t_ns=t_ns, vo_poses=P, vo_causal=Pc, vo_valid=valid, road_height=heights,
                               road_height_causal=vo.column("road_height_causal").to_numpy(),
@@ -192,11 +262,22 @@ class PoseGraph(Stage):
         }), out / POSES_FILE)
         write_kitti_poses(out / "poses.txt", res.camera)
         write_kitti_poses(out / "causal_poses.txt", res.camera_causal)
+        if height is None and res.counts.get("scale_source") in METRIC_SCALES:
+            metres = heights * res.scale
+            metres = metres[np.isfinite(metres) & (metres > 0)]
+            if len(metres) >= PITCH_MIN_FRAMES:
+                height = float(np.median(metres))
+                geometry["height"] = {"value": height, "source": "road_plane",
+                                      "spread_m": float(1.4826 * np.median(np.abs(metres - height))),
+                                      "frames": int(len(metres)),
+                                      "how": f"median road height of {len(metres)} frames in metres "
+                                             f"({res.counts['scale_source']} scale)"}
+                warnings.append(f"camera height estimated from the road plane: {height:.2f} m "
+                                f"({res.counts['scale_source']} scale, {len(metres)} frames)")
         info = {"counts": res.counts, "origin_latlon": res.origin_latlon,
-                "camera_height_m": height, "camera_pitch_rad": pitch}
+                "camera_height_m": height, "camera_pitch_rad": pitch, "camera_geometry": geometry}
         (out / GRAPH_FILE).write_text(json.dumps(info, indent=1, sort_keys=True, default=float))
         counts = {k: v for k, v in res.counts.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
-        warnings = []
         if res.counts.get("gps_rejected_jumps"):
             warnings.append(f"{res.counts['gps_rejected_jumps']} GPS fixes rejected as jumps")
         if res.counts.get("scale_unknown"):

@@ -33,7 +33,7 @@ from pipelines.engine import Stage, StageResult
 from pipelines.stages.image_tokens import IMAGE_TOKENS_FILE
 from pipelines.stages.image_tokens import RUN_INFO as IMAGE_TOKENS_INFO
 from pipelines.stages.ingest import CAMERA_FILE, INDEX_FILE
-from pipelines.stages.pose_graph import POSES_FILE
+from pipelines.stages.pose_graph import POSES_FILE, geometry_words, read_camera_geometry
 from pipelines.stages.tokenizer import RUN_INFO as TOKENIZER_INFO
 from pipelines.stages.trajectories import TRAJ_FILE, fixed_list_column, read_trajectories
 from pipelines.stages.trajectory_quantizer import RUN_INFO as TEMPLATES_INFO
@@ -283,6 +283,7 @@ class Shards(Stage):
             source = parse_spec(entry.spec).kind
         except Exception:  # noqa: BLE001 - a spec the registry accepted; kind is informative only
             source = entry.spec.split(":", 1)[0]
+        geo = read_camera_geometry(ctx.inputs("pose_graph")[rid], cam)
         return {
             "recording_id": rid, "source": source, "spec": entry.spec, "split": split,
             "fingerprint": entry.fingerprint, "frames": int(len(ts)),
@@ -293,6 +294,7 @@ class Shards(Stage):
             "fx": float(c.get("fx", np.nan)), "fy": float(c.get("fy", np.nan)),
             "cx": float(c.get("cx", np.nan)), "cy": float(c.get("cy", np.nan)),
             "dist": [float(v) for v in c.get("dist", [0.0] * 5)],
-            "camera_height_m": cam.get("camera_height_m"), "camera_pitch_rad": cam.get("camera_pitch_rad"),
+            "camera_height_m": geo["camera_height_m"], "camera_pitch_rad": geo["camera_pitch_rad"],
+            "camera_geometry": geometry_words(geo["camera_geometry"]),
             "label_provenance": json.dumps(prov, sort_keys=True),
         }
