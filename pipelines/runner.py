@@ -138,6 +138,13 @@ def _export(stages, report, cache: Cache, config: Config, base_dir: Path, overwr
     return out
 
 
+def left_out_words(failed: dict[str, str], failed_in: dict[str, str]) -> str:
+    """One line per recording a later stage did without: which stage it failed in and why."""
+    lines = [f"  - '{rid}' failed in stage '{failed_in.get(rid, '?')}': {(err or '').splitlines()[0][:300]}"
+             for rid, err in sorted(failed.items())]
+    return f"{len(failed)} recording(s) were left out because they failed upstream (--keep-going):\n" + "\n".join(lines)
+
+
 def build(pipeline: Pipeline, config: Config, *, base_dir: Path | None = None,
           only=(), from_=(), force=(), keep_going: bool = False, progress: bool = False,
           workers: int | None = None, executor: str | None = None,
@@ -172,6 +179,7 @@ def build(pipeline: Pipeline, config: Config, *, base_dir: Path | None = None,
             pool_cm = LocalPool(config, workers)
         outcomes: list[TaskOutcome] = []
         failed: dict[str, str] = {}
+        failed_in: dict[str, str] = {}  # recording -> the stage it failed in
         report = BuildReport(config, registry, outcomes, 0.0, failed_recordings=failed,
                              cache_root=cache.root)
         try:
@@ -207,10 +215,16 @@ def build(pipeline: Pipeline, config: Config, *, base_dir: Path | None = None,
                             log.error("%s failed: %s", o.task.label, o.error)
                             log.debug("%s", o.traceback)
                             failed[o.task.recording or "<global>"] = o.error or ""
+                            failed_in.setdefault(o.task.recording or "<global>", stage.name)
                     stage_failures = [o for o in results if o.status == "failed"]
                     if stage_failures and (not keep_going or stage.scope == "global"):
                         first = stage_failures[0]
-                        raise StageFailed(stage.name, first.task.recording, first.error or "")
+                        cause = first.error or ""
+                        upstream = {r: e for r, e in failed.items() if r != "<global>" and failed_in[r] != stage.name}
+                        if stage.scope == "global" and upstream:
+                            # the global stage saw fewer recordings than the config lists: say which and why
+                            cause += "\n" + left_out_words(upstream, failed_in)
+                        raise StageFailed(stage.name, first.task.recording, cause)
                 report.exported = _export(stages, report, cache, config, base_dir, overwrite)
         finally:
             report.duration_s = time.perf_counter() - t_start

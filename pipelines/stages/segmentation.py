@@ -22,8 +22,10 @@ Labeller (``mode``): ``auto`` uses ``checkpoint`` when set, else torchvision's C
 (written by ``make segmenter``, verified by its ``.sha256`` sidecar) when present, else the
 recording's own labels (``rec.semantic(i)``; instances from ``rec.instances(i)`` when the
 source has them, else connected components of each class); ``model`` requires a
-checkpoint; ``source`` always uses the recording's labels. With neither a checkpoint nor
-source labels the stage fails with a message that says how to provide weights.
+checkpoint; ``source`` always uses the recording's labels; ``none`` labels nothing (every
+pixel background, no instances: importance then comes from depth and the road alone). With
+neither a checkpoint nor source labels, ``auto`` goes on as ``none``: it says once, loudly,
+how to provide weights, and the run's warnings and provenance say which labeller was used.
 ``StageResult.provenance`` says which labeller made ``semantic`` and ``instances``.
 
 Caching: the cache key covers this config and the identity of the checkpoint in use
@@ -59,8 +61,9 @@ THING_NAMES = ("vehicle", "two_wheeler", "pedestrian")
 
 @dataclass(frozen=True)
 class SegmentationConfig:
-    # auto: checkpoint > coco_checkpoint > default checkpoint if present > source labels.
-    mode: Literal["auto", "model", "source"] = "auto"
+    # auto: checkpoint > coco_checkpoint > default checkpoint if present > source labels > none.
+    # none: no labeller (every pixel background, no instances; importance from depth and the road).
+    mode: Literal["auto", "model", "source", "none"] = "auto"
     # Our checkpoint (train-segmenter) and its sha256 (None: its .sha256 sidecar).
     checkpoint: str | None = None
     checkpoint_sha256: str | None = None
@@ -117,10 +120,25 @@ def _resolve(path: str, base: Path) -> Path:
     return p if p.is_absolute() else base / p
 
 
+def how_to_get_a_segmenter(cfg: SegmentationConfig) -> str:
+    return ("train the synthetic-world segmenter with `make segmenter` (writes "
+            f"{cfg.default_checkpoint} and its .sha256), or set segmentation.checkpoint=PATH "
+            "(+ segmentation.checkpoint_sha256=HEX), or segmentation.coco_checkpoint=PATH to "
+            "torchvision's maskrcnn_resnet50_fpn_coco-bf2d0c1e.pth (+ segmentation.coco_sha256=HEX)")
+
+
+_told_no_labeller = False  # the loud message is logged once per process, not once per recording
+
+
 def choose_labeller(cfg: SegmentationConfig, base_dir: Path, rec) -> tuple[str, Path | None]:
-    """``("model", path)``, ``("coco", path)`` or ``("source", None)`` per ``cfg.mode``."""
+    """``("model", path)``, ``("coco", path)``, ``("source", None)`` or ``("none", None)`` per
+    ``cfg.mode``; ``auto`` falls back to ``none`` (and says so, loudly) when there is neither a
+    checkpoint nor source labels. An explicit ``model`` / ``source`` that cannot be met is an error."""
+    global _told_no_labeller
     from pipelines.sources.base import CAP_SEMANTIC
 
+    if cfg.mode == "none":
+        return "none", None
     has_source = CAP_SEMANTIC in rec.capabilities
     if cfg.mode != "source":
         if cfg.checkpoint:
@@ -132,18 +150,20 @@ def choose_labeller(cfg: SegmentationConfig, base_dir: Path, rec) -> tuple[str, 
             return "model", default
     if cfg.mode != "model" and has_source:
         return "source", None
-    how = ("train the synthetic-world segmenter with `make segmenter` (writes "
-           f"{cfg.default_checkpoint} and its .sha256), or set segmentation.checkpoint=PATH "
-           "(+ segmentation.checkpoint_sha256=HEX), or segmentation.coco_checkpoint=PATH to "
-           "torchvision's maskrcnn_resnet50_fpn_coco-bf2d0c1e.pth (+ segmentation.coco_sha256=HEX)")
+    how = how_to_get_a_segmenter(cfg)
     if cfg.mode == "model":
         raise D3navError(f"segmentation.mode=model but no checkpoint is configured and "
                          f"{default} does not exist: {how}")
     if cfg.mode == "source":
         raise D3navError(f"segmentation.mode=source but recording '{rec.id}' has no source "
                          f"segmentation labels: {how}")
-    raise D3navError(f"recording '{rec.id}' has no source segmentation labels and no segmenter "
-                     f"checkpoint was found ({default} is absent): {how}")
+    if not _told_no_labeller:
+        _told_no_labeller = True
+        log.warning("\n%s\nNO SEGMENTER: no segmenter checkpoint was found (%s is absent) and recording '%s' has no "
+                    "source labels, so the build goes on with segmentation.mode=none: no vehicle, two-wheeler or "
+                    "pedestrian labels, importance from depth and the road alone. To label instances, %s.\n%s",
+                    "=" * 78, default, rec.id, how, "=" * 78)
+    return "none", None
 
 
 def source_instances(rec, index: int, sem: np.ndarray) -> tuple[list[tuple[int, float, np.ndarray]], str]:
@@ -198,7 +218,7 @@ class Segmentation(Stage):
         else the file's own sha256; None when no checkpoint applies (source labels)."""
         from autolabel.segmentation.maskrcnn import read_sidecar, sha256_file
 
-        if cfg.mode == "source":
+        if cfg.mode in ("source", "none"):
             return None
         if cfg.checkpoint:
             path, pinned = _resolve(cfg.checkpoint, base_dir), cfg.checkpoint_sha256
@@ -227,7 +247,19 @@ class Segmentation(Stage):
         warnings: list[str] = []
         models: dict[str, str] = {}
         info: dict = {"labeller": kind}
-        if kind == "source":
+        if kind == "none":
+            plan = writer.plan
+            empty = np.zeros((plan.src_h, plan.src_w), np.uint8)
+            for k in range(len(src_idx)):
+                writer.add(k, empty, [])
+            why = ("segmentation.mode=none" if cfg.mode == "none" else
+                   "no segmenter checkpoint and no source labels (segmentation.mode=auto fell back to none)")
+            prov = {"semantic": f"none: {why}", "instances": f"none: {why}"}
+            info["why"] = why
+            if cfg.mode != "none":
+                warnings.append(f"no labeller: {why}; every frame is labelled background with no instances. To "
+                                f"label instances, {how_to_get_a_segmenter(cfg)}")
+        elif kind == "source":
             how = self._from_source(ctx, rec, src_idx, writer)
             prov = {"semantic": "source-provided", "instances": f"source-provided ({how})"}
             info["instances_from"] = how
@@ -240,7 +272,7 @@ class Segmentation(Stage):
                         processing=[cfg.min_size, cfg.max_size], score_threshold=cfg.score_threshold,
                         nms_threshold=cfg.nms_threshold)
         counts = writer.finish(info)
-        if counts["frames_without_objects"] == counts["frames"] and counts["frames"]:
+        if kind != "none" and counts["frames_without_objects"] == counts["frames"] and counts["frames"]:
             warnings.append("no vehicle, two-wheeler or pedestrian found in any frame")
         metrics = {f"pixel_fraction.{n}": v for n, v in writer.fractions.items()}
         return StageResult(counts=counts, metrics=metrics, models=models, provenance=prov,

@@ -529,14 +529,31 @@ def test_stage_source_labels_then_model(tmp_path, tiny_rec, tiny_ckpt):
         _build(tmp_path / "bad", TINY, ov + ["segmentation.checkpoint_sha256=" + "ab" * 32])
 
 
-def test_stage_without_labels_or_weights_and_frames_without_objects(tmp_path, tiny_rec, tiny_ckpt):
+def test_stage_without_labels_or_weights_and_frames_without_objects(tmp_path, tiny_rec, tiny_ckpt, caplog):
+    import logging
+
     import pyarrow.parquet as pq
 
-    # a bdd-layout recording without seg_img/ and no checkpoint: fail, saying how to get weights
+    import pipelines.stages.segmentation as seg_stage
+
+    # a bdd-layout recording without seg_img/ and no checkpoint: no dead end. The build goes on
+    # with mode=none, says once (loudly) how to get weights, and the provenance says so
     root = tmp_path / "nolabels"
     shutil.copytree(tiny_rec.root, root, ignore=shutil.ignore_patterns("seg_img", "gt"))
-    with pytest.raises(StageFailed, match="make segmenter"):
-        _build(tmp_path / "w", f"bdd:{root}")
+    seg_stage._told_no_labeller = False
+    with caplog.at_level(logging.WARNING, logger="pipelines.stages.segmentation"):
+        r = _build(tmp_path / "w", f"bdd:{root}")
+    assert sum("NO SEGMENTER" in m.getMessage() and "make segmenter" in m.getMessage() for m in caplog.records) == 1
+    res = r.by_status("ran")[-1].result
+    assert res.provenance["semantic"].startswith("none: no segmenter checkpoint and no source labels")
+    assert any("no labeller" in w and "make segmenter" in w for w in res.warnings) and not res.models
+    out = r.output_dir("segmentation", r.by_status("ran")[-1].task.recording) / "segmentation"
+    assert not np.load(out / "semantic_128x256.npy").any() and pq.read_table(out / "instances.parquet").num_rows == 0
+    assert json.loads((out / "info.json").read_text())["labeller"] == "none"
+    # chosen explicitly: the same labels, no warning; an explicit mode=model without weights still fails
+    r = _build(tmp_path / "wn", TINY, ["segmentation.mode=none"])
+    res = r.by_status("ran")[-1].result
+    assert res.provenance["semantic"] == "none: segmentation.mode=none" and not res.warnings
     with pytest.raises(StageFailed, match="mode=model"):
         _build(tmp_path / "w2", TINY, ["segmentation.mode=model"])
     # no objects at all: empty outputs, not an error

@@ -142,6 +142,18 @@ def test_keep_going_finishes_the_rest(tmp_path):
     assert not report.ok
 
 
+def test_a_global_stage_without_inputs_names_the_recordings_that_failed_upstream(tmp_path):
+    cfg = toy_config(tmp_path / "w", ["gen.fail_ids=[synth-s0001, synth-s0002, synth-s0003]"])
+    with pytest.raises(StageFailed) as e:
+        build(toy_pipeline(), cfg, keep_going=True)
+    msg = str(e.value)
+    assert msg.startswith("stage 'fit' failed for global scope")
+    assert "3 recording(s) were left out because they failed upstream (--keep-going)" in msg
+    lines = [ln for ln in msg.splitlines() if ln.startswith("  - ")]
+    assert len(lines) == 3 and all("failed in stage 'gen'" in ln and "toy failure" in ln for ln in lines)
+    assert lines[0].startswith("  - 'synth-s0001'")
+
+
 def test_slicing_only_from_force(tmp_path):
     cfg = toy_config(tmp_path / "w")
     with pytest.raises(PipelineError, match="not built"):
