@@ -72,8 +72,40 @@ def _fail(e: Exception) -> None:
     raise typer.Exit(code=2)
 
 
+def _planned(specs: list[str], cfg, base_dir: Path):
+    """``cfg`` with the recordings of ``d3nav build SPEC ...`` and splits planned for them
+    (:mod:`pipelines.split_plan`); the plan's sentence is logged."""
+    import dataclasses
+
+    from pipelines.config import BuildConfig, RecordingEntry, SplitConfig
+    from pipelines.sources.spec import open_recording, parse_spec
+    from pipelines.split_plan import plan_splits, spec_of
+
+    found = []
+    for text in specs:
+        spec = spec_of(text)
+        rec = open_recording(spec, base_dir=base_dir, cache_dir=Path(cfg.build.workdir) / "sources")
+        ts = rec.timestamps_ns
+        found.append((spec, parse_spec(spec).id or rec.id, float(ts[-1] - ts[0]) / 1e9 if len(ts) else 0.0))
+    horizon = getattr(cfg.stages.get("trajectories"), "horizon_s", 4.0)
+    planned, how = plan_splits(found, horizon)
+    logging.getLogger("d3nav").warning("splits: %s", how)
+    by = {s: tuple(p.id for p in planned if p.split == s) for s in ("train", "validation", "test")}
+    # the default config's name says "synthetic": a build of the user's own drives gets its own
+    name = f"d3nav-{found[0][1]}" if cfg.build.name == BuildConfig().name else cfg.build.name
+    return dataclasses.replace(
+        cfg, build=dataclasses.replace(cfg.build, name=name),
+        recordings=tuple(RecordingEntry(spec=p.spec) for p in planned),
+        splits=SplitConfig(**by, required=("train",)))
+
+
 @app.command()
 def build(
+    specs: list[str] = typer.Argument(None, help="Recording specs or video files to build without a config "
+                                                 "(splits planned for them: whole recordings first, then time "
+                                                 "blocks); e.g. d3nav build drive.mp4"),
+    workdir: Path | None = typer.Option(None, "--workdir", help="Cache, manifests and the dataset go here "
+                                                                "(build.workdir)."),
     config: Path | None = typer.Option(None, "--config", "-c", help=CONFIG_HELP),
     set_: list[str] = typer.Option([], "--set", help=SET_HELP),
     recording: list[str] = typer.Option([], "--recording", "-r", help="Recording spec (replaces the config's list), repeatable."),
@@ -91,6 +123,8 @@ def build(
     """Run the stage DAG; cached stages are skipped.
 
     Example: d3nav build --config my_drives.yaml --workers 2 --keep-going
+
+    Example: d3nav build drive.mp4 --workdir runs/drive   (no config: splits from time blocks)
     """
     _setup_logging(verbose)
     from pipelines.contracts.errors import D3navError
@@ -99,7 +133,13 @@ def build(
     try:
         if ray_address:
             set_ = [*set_, f"build.ray_address={ray_address}"]
+        if workdir is not None:
+            set_ = [f"build.workdir={workdir}", *set_]
+        if specs and recording:
+            raise typer.BadParameter("give recordings as arguments or with --recording, not both")
         pipeline, cfg = _load(config, set_, recording)
+        if specs:
+            cfg = _planned(specs, cfg, Path.cwd())
         report = run_build(pipeline, cfg, only=only, from_=from_, force=force, keep_going=keep_going,
                            progress=not quiet, workers=workers, executor=executor,
                            command=" ".join(["d3nav", *sys.argv[1:]]), overwrite=overwrite)

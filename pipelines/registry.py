@@ -168,7 +168,7 @@ def _common_root(files: list[Path]) -> Path | None:
 def recording_identity(spec_text: str, rec_id: str | None, cfg: Config, base_dir: Path,
                        memo: HashMemo | None = None):
     """Return ``(id, fingerprint)`` of one recording spec."""
-    from pipelines.sources.spec import open_recording, parse_spec
+    from pipelines.sources.spec import clip_text, open_recording, parse_spec
 
     spec = parse_spec(spec_text)
     if spec.kind == "synthetic":
@@ -176,14 +176,20 @@ def recording_identity(spec_text: str, rec_id: str | None, cfg: Config, base_dir
 
         params = dict(spec.params)
         world = WorldConfig.from_params(params)
-        rid = rec_id or spec.id or default_id(world)
-        return rid, stable_hash({"synthetic": spec_identity(world)}, 32)
-    rec = open_recording(spec, base_dir=base_dir, cache_dir=Path(cfg.build.workdir) / "sources")
-    rid = rec_id or rec.id
-    files = rec.files()
-    if not files:
-        raise SpecError(f"recording {spec_text!r} lists no raw files to fingerprint")
-    return rid, fingerprint_files(files, _common_root(files), cfg.build.fingerprint_mtime, memo)
+        rid, fp = rec_id or spec.id or default_id(world), stable_hash({"synthetic": spec_identity(world)}, 32)
+    else:
+        rec = open_recording(spec, base_dir=base_dir, cache_dir=Path(cfg.build.workdir) / "sources")
+        rid = rec_id or rec.id
+        files = rec.files()
+        if not files:
+            raise SpecError(f"recording {spec_text!r} lists no raw files to fingerprint")
+        fp = fingerprint_files(files, _common_root(files), cfg.build.fingerprint_mtime, memo)
+    if spec.clip is None:
+        return rid, fp
+    # a clip is its own recording: its own id (unless given) and a fingerprint of the files and the clip
+    if not (rec_id or spec.id):
+        rid = f"{rid}-clip{clip_text(spec.clip)}"
+    return rid, stable_hash({"files": fp, "clip": list(spec.clip)}, 32)
 
 
 def hash_split(rec_id: str, validation_fraction: float, test_fraction: float) -> str:

@@ -219,8 +219,13 @@ def sources_section(recs: list[dict], per_lic: dict[str, Licence], fps: float) -
     table = md_table(["recording", "source", "spec", "split", "frames", "duration s", "windows",
                     "valid future paths", "fx, fy, cx, cy (128x256 px)", "camera height m", "pitch rad",
                     "fingerprint"], rows)
+    clips = sorted({r["recording_id"] for r in recs if "clip=" in str(r.get("spec", ""))})
+    blocks = (f" Recordings {', '.join(f'`{c}`' for c in clips)} are time blocks of a source recording "
+              "(`clip=START-END` seconds in the spec; `d3nav build SPEC` makes the missing splits so when it is "
+              "given fewer recordings than splits), contiguous, non-overlapping and at least the trajectory "
+              "horizon apart, so no path or window crosses a split." if clips else "")
     return ("\n".join(lines) + f"\n\nEvery recording is resampled by timestamp to {fps:g} Hz; splits are by "
-            "recording (no recording is in two splits). The fingerprint hashes the raw files the source "
+            f"recording (no recording is in two splits).{blocks} The fingerprint hashes the raw files the source "
             "reads (paths, sizes and sampled content).\n\n" + table)
 
 

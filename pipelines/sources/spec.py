@@ -9,7 +9,9 @@ Accepted forms (``kind:PATH?key=value&key=value``)::
     synthetic:seed=3,frames=300          (no path; also synthetic:?seed=3&frames=300)
 
 Every kind also takes ``id=NAME`` (the recording id; default: the reader's choice,
-e.g. the folder or file name). Percent escapes (``%3F`` for ``?``, ``%26`` for ``&``,
+e.g. the folder or file name) and ``clip=START-END`` (only the frames START to END seconds
+after the first; ``d3nav build drive.mp4`` makes its validation and test splits of such
+time blocks). Percent escapes (``%3F`` for ``?``, ``%26`` for ``&``,
 ``%25`` for ``%``) are decoded in paths and values, so any path can be written;
 :meth:`RecordingSpec.to_text` writes them where needed and round-trips.
 
@@ -34,7 +36,7 @@ from pipelines.sources.sensors_csv import DEFAULT_COLUMNS
 _FORMS_TEXT = (
     "accepted forms: "
     + "; ".join(kind.form for kind in KINDS.values())
-    + "; every kind also takes id=NAME"
+    + "; every kind also takes id=NAME and clip=START-END (seconds)"
 )
 # Kinds whose sensor CSV column mapping can be given as ``col.<logical>=<header>``.
 _COLUMN_KINDS = tuple(name for name, kind in KINDS.items() if kind.columns)
@@ -64,6 +66,9 @@ class RecordingSpec:
     path: str | None = None
     params: tuple[tuple[str, str], ...] = ()
     id: str | None = None
+    # ``clip=START-END``: only the source frames START <= t - t_first < END seconds (any kind;
+    # the ingest stage applies it). One recording in several splits is several clips.
+    clip: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
         items = self.params.items() if isinstance(self.params, Mapping) else self.params
@@ -82,7 +87,8 @@ class RecordingSpec:
 
     def to_text(self) -> str:
         """The spec as text; ``parse_spec(spec.to_text()) == spec``."""
-        items = list(self.params) + ([("id", self.id)] if self.id is not None else [])
+        items = list(self.params) + ([("id", self.id)] if self.id is not None else []) \
+            + ([("clip", clip_text(self.clip))] if self.clip is not None else [])
         items.sort()
         q = [f"{_escape(k, '')}={_escape(v, '&=,?#')}" for k, v in items]
         kind = KINDS.get(self.kind)
@@ -90,6 +96,20 @@ class RecordingSpec:
             return f"{self.kind}:" + ",".join(q)
         text = f"{self.kind}:{_escape(self.path or '', '?#')}"
         return text + ("?" + "&".join(q) if q else "")
+
+
+def clip_text(clip: tuple[float, float]) -> str:
+    return f"{clip[0]:g}-{clip[1]:g}"
+
+
+def parse_clip(value: str) -> tuple[float, float]:
+    """``"START-END"`` (seconds from the recording's first frame) as ``(start, end)``; ValueError
+    unless 0 <= START < END."""
+    a, sep, b = value.partition("-")
+    start, end = float(a), float(b)
+    if not sep or not (0 <= start < end) or end == float("inf"):
+        raise ValueError(value)
+    return start, end
 
 
 def _fail(text: str, why: str) -> SpecError:
@@ -162,6 +182,7 @@ def parse_spec(text: str) -> RecordingSpec:
             raise _fail(text, f"{kind} needs a path before '?'")
     params: dict[str, str] = {}
     rec_id: str | None = None
+    clip: tuple[float, float] | None = None
     for item in re.split(f"[{re.escape(seps)}]", query) if query.strip() else []:
         item = item.strip()
         if not item:
@@ -173,8 +194,15 @@ def parse_spec(text: str) -> RecordingSpec:
             raise _fail(text, f"bad parameter name '{k}'")
         if not v:
             raise _fail(text, f"parameter '{k}' has an empty value")
-        if k in params or (k == "id" and rec_id is not None):
+        if k in params or (k == "id" and rec_id is not None) or (k == "clip" and clip is not None):
             raise _fail(text, f"parameter '{k}' given twice")
+        if k == "clip":
+            try:
+                clip = parse_clip(v)
+            except ValueError:
+                raise _fail(text, f"clip '{v}' must be START-END in seconds with 0 <= START < END, e.g. "
+                                  "clip=0-60") from None
+            continue
         if k == "id":
             if _ID_BAD.search(v) or v in (".", "..") or len(v) > 200:
                 raise _fail(
@@ -189,7 +217,7 @@ def parse_spec(text: str) -> RecordingSpec:
     for k in KINDS[kind].required:
         if k not in params:
             raise _fail(text, f"{kind} needs the parameter '{k}='")
-    return RecordingSpec(kind=kind, path=path, params=tuple(sorted(params.items())), id=rec_id)
+    return RecordingSpec(kind=kind, path=path, params=tuple(sorted(params.items())), id=rec_id, clip=clip)
 
 
 def open_recording(

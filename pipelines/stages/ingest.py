@@ -74,12 +74,22 @@ class Ingest(Stage):
         import pyarrow as pa
         import pyarrow.parquet as pq
 
+        from pipelines.sources.spec import parse_spec
+
         cfg: IngestConfig = ctx.config
         rec = ctx.open_recording()
         n_src = len(rec)
         if n_src == 0:
             raise SourceError(None, f"recording '{ctx.recording_id}' has no frames")
         grid, src_idx, gaps = resample_indices(rec.timestamps_ns, cfg.fps, cfg.tolerance)
+        clip = parse_spec(ctx.entry.spec).clip
+        if clip is not None:
+            t0 = int(rec.timestamps_ns[0])
+            keep = (grid >= t0 + clip[0] * 1e9) & (grid < t0 + clip[1] * 1e9)
+            if not keep.any():
+                raise SourceError(None, f"recording '{ctx.recording_id}': clip={clip[0]:g}-{clip[1]:g} s holds no "
+                                        f"frame (the recording lasts {(rec.timestamps_ns[-1] - t0) / 1e9:.1f} s)")
+            grid, src_idx = grid[keep], src_idx[keep]
         if cfg.max_frames is not None:
             grid, src_idx = grid[: cfg.max_frames], src_idx[: cfg.max_frames]
         cam = rec.camera
