@@ -39,9 +39,9 @@ class LocalPool:
             out = []
             it = jobs
             if progress and len(jobs) > 1:
-                from tqdm import tqdm
+                from pipelines.progress import track
 
-                it = tqdm(jobs, desc=desc, unit="recording")
+                it = track(jobs, desc=desc, unit="recording")
             for j in it:
                 out.append(run_task(*j, progress=progress))
             return out
@@ -50,9 +50,9 @@ class LocalPool:
         out = []
         it = as_completed(futures)
         if progress:
-            from tqdm import tqdm
+            from pipelines.progress import track
 
-            it = tqdm(it, total=len(futures), desc=desc, unit="recording")
+            it = track(it, total=len(futures), desc=desc, unit="recording")
         for f in it:
             out.append(f.result())
         return out

@@ -82,9 +82,9 @@ def _run_odometry(rec, out: Path, tracker: TrackerConfig, vo: VOConfig, progress
     def bar(it, **kw):
         if not progress:
             return it
-        from tqdm import tqdm
+        from pipelines.progress import track
 
-        return tqdm(it, unit="frames", **kw)
+        return track(it, unit="frames", **kw)
 
     t0 = time.perf_counter()
     table = track_recording(rec, np.arange(n), tracker, bar=bar)

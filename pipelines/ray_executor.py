@@ -85,9 +85,9 @@ class RayPool:
         refs = pending
         bar = None
         if progress:
-            from tqdm import tqdm
+            from pipelines.progress import progress_bar
 
-            bar = tqdm(total=len(refs), desc=desc, unit="recording")
+            bar = progress_bar(len(refs), desc, "recording")
         while pending:
             done, pending = self._ray.wait(pending, num_returns=1)
             try:

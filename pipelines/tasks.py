@@ -92,13 +92,14 @@ class StageContext:
         return self._recording
 
     def bar(self, iterable, total: int | None = None, desc: str = "", unit: str = "frames"):
-        """A progress bar when the build shows progress; the plain iterable otherwise."""
+        """Progress when the build shows it (a bar in a terminal, a log line every ~10 s
+        otherwise: :mod:`pipelines.progress`); the plain iterable when it does not."""
         if not self.progress:
             return iterable
-        from tqdm import tqdm
+        from pipelines.progress import track
 
         label = f"{self.stage.name}[{self.recording_id}] {desc}".strip() if self.recording_id else self.stage.name
-        return tqdm(iterable, total=total, desc=label, unit=unit, leave=False)
+        return track(iterable, total=total, desc=label, unit=unit, leave=False)
 
 
 def seed_everything(seed: int, threads: int, torch_too: bool) -> None:

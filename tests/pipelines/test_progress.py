@@ -1,0 +1,44 @@
+"""Progress in a log stays readable: one line per ~10 s with count, rate and ETA, one at
+the end, and no carriage-return redraws when stderr is not a terminal."""
+
+from __future__ import annotations
+
+import logging
+import subprocess
+import sys
+
+from pipelines.progress import LineProgress, is_terminal, track
+from tests.conftest import REPO
+
+
+def test_line_progress_logs_at_its_interval_with_rate_and_eta(caplog):
+    now = [0.0]
+    bar = LineProgress(100, "vo[r1]", "frames", interval_s=10.0, clock=lambda: now[0])
+    with caplog.at_level(logging.INFO, logger="d3nav.progress"):
+        for _ in range(100):
+            now[0] += 0.5  # 2 frames/s
+            bar.update(1)
+        bar.close()
+        bar.close()  # closing twice logs once
+    lines = [r.getMessage() for r in caplog.records]
+    assert len(lines) == 100 * 0.5 // 10 + 1  # every 10 s of 50, then the end
+    assert lines[0] == "vo[r1]: 20/100 frames (2.0 frames/s, ETA 40 s)"
+    assert lines[-1] == "vo[r1]: 100 frames in 50.0 s"
+
+
+def test_track_is_the_iterable_and_logs_when_not_a_terminal(caplog):
+    assert not is_terminal()  # pytest captures stderr
+    with caplog.at_level(logging.INFO, logger="d3nav.progress"):
+        assert list(track(range(5), desc="x", unit="rec")) == list(range(5))
+    assert [r.getMessage() for r in caplog.records][-1].startswith("x: 5 rec in ")
+
+
+def test_progress_written_to_a_file_has_no_redraws(tmp_path):
+    log = tmp_path / "build.log"
+    code = ("import logging; logging.basicConfig(level=logging.INFO)\n"
+            "from pipelines.progress import track\n"
+            "for _ in track(range(300), desc='ingest[r]', unit='frames'): pass\n")
+    with log.open("w") as f:  # stderr is a file, as under nohup or 2> build.log
+        r = subprocess.run([sys.executable, "-c", code], cwd=REPO, stderr=f, stdout=subprocess.DEVNULL, timeout=60)
+    text = log.read_text()
+    assert r.returncode == 0 and "\r" not in text and text.count("\n") <= 3 and "ingest[r]: 300 frames in" in text
