@@ -624,6 +624,8 @@ def solve(inp: PoseGraphInputs, cfg: PoseGraphConfig = PoseGraphConfig()) -> Pos
     heading_fixed = not bool(bc.gps_by_frame)
     t_s = inp.t_ns.astype(np.float64) / 1e9
     win_start = np.searchsorted(t_s, t_s - cfg.causal_window_s - 1e-9).astype(np.int64)
+    # the soft anchor of a frame the graph cannot determine yet: 0.5 rad, 50 m (a prediction, not a measurement)
+    loose_prior = gtsam.noiseModel.Diagonal.Sigmas(np.array([0.5, 0.5, 0.5, 50.0, 50.0, 50.0]))
     windows: list[np.ndarray] = []
     for k in range(n):
         g2 = gtsam.NonlinearFactorGraph()
@@ -635,11 +637,19 @@ def solve(inp: PoseGraphInputs, cfg: PoseGraphConfig = PoseGraphConfig()) -> Pos
         for f in bc.factors(k, lambda j, guess=guess, k=k: est.get(j, guess) if j < k else guess):
             g2.add(f)
         try:
-            isam.update(g2, v2)
+            try:
+                isam.update(g2, v2)
+            except RuntimeError:
+                # underdetermined (e.g. no VO factor for this frame yet): anchor the new pose softly
+                # at its prediction and retry, so it enters the graph and later factors can use it
+                g2.add(gtsam.PriorFactorPose3(bc.X(k), gtsam.Pose3(guess), loose_prior))
+                isam.update(g2, v2)
+                counts["causal_soft_anchored"] = counts.get("causal_soft_anchored", 0) + 1
             cur = isam.calculateEstimate()
             pose_k = cur.atPose3(bc.X(k)).matrix()
-            seen = np.stack([cur.atPose3(bc.X(j)).translation() for j in range(int(win_start[k]), k + 1)])
-        except RuntimeError as e:  # indeterminant: keep the prediction
+            seen = np.stack([cur.atPose3(bc.X(j)).translation() if cur.exists(bc.X(j)) else est[j][:3, 3]
+                             for j in range(int(win_start[k]), k + 1)])
+        except RuntimeError as e:  # still indeterminate: keep the prediction
             log.warning("causal pose graph: update at frame %d failed (%s); keeping the prediction", k, e)
             pose_k = guess
             seen = np.stack([est[j][:3, 3] for j in range(int(win_start[k]), k)] + [guess[:3, 3]])
@@ -650,7 +660,8 @@ def solve(inp: PoseGraphInputs, cfg: PoseGraphConfig = PoseGraphConfig()) -> Pos
             # once the heading is observable, later predictions start from the updated estimates
             heading_fixed = True
             for j in range(k + 1):
-                est[j] = cur.atPose3(bc.X(j)).matrix()
+                if cur.exists(bc.X(j)):  # a frame whose update failed is not in the graph
+                    est[j] = cur.atPose3(bc.X(j)).matrix()
     counts.update({f"causal_{k}": v for k, v in bc.counts.items() if k.endswith("rejected_jumps")})
     flags = np.where(informed, PG_OK, PG_DEAD_RECKONING).astype(np.int8)
     bad = ~np.isfinite(body).all((1, 2))

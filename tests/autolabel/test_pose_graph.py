@@ -222,3 +222,17 @@ def test_final_road_heights_skip_landmarks_off_their_tracks():
     # too few landmarks on their tracks: no height
     few = final_road_heights(poses, lm_ids[30:], lm_xyz[30:], tracks, pitch, seed=0, K=K)
     assert np.isnan(few).all()
+
+
+def test_causal_graph_survives_frames_it_cannot_determine_yet():
+    """No VO for the first frames and no IMU: the causal updates of those frames are
+    underdetermined until GPS fixes the heading; the graph must go on (it used to stop with
+    'key x4 does not exist' once the heading became observable) and stay accurate."""
+    inp, cam = make_inputs(n=120)
+    valid = np.ones(120, bool)
+    valid[:3] = False
+    res = solve(dataclasses.replace(inp, vo_valid=valid, imu=None))
+    assert np.isfinite(res.camera_causal).all() and pct(res, cam) < 1.0
+    assert len(res.causal_window) == 120 and all(len(w) == k - s + 1 for k, (s, w) in
+                                                 enumerate(zip(res.causal_window_start, res.causal_window,
+                                                               strict=True)))
