@@ -3,11 +3,21 @@
 ``run_odometry`` tracks every source frame of a recording (no resampling: one output
 line per input frame), runs the VO and writes into ``out``:
 
-- ``poses.txt`` (KITTI format, final windowed poses), ``causal_poses.txt``,
+- ``poses.txt`` (KITTI format, final windowed poses, VO units), ``causal_poses.txt``,
+- ``metric_poses.txt`` (KITTI format, metres, one pose per input frame as ``poses.txt``):
+  the pose graph's fusion of the VO with the recording's GPS / IMU / wheel speed and the
+  camera-height scale (the build's ``pose_graph`` stage on the same frames); pitch from the
+  road plane when the source gives none, ``metric.json`` says how the scale was fixed,
+- ``camera.json``: the camera the run used, keys ``fx``, ``fy``, ``cx``, ``cy``, ``width``,
+  ``height`` (pixels of the input frames), ``dist``, ``source`` (``file``: the recording's
+  calibration; ``prior`` / ``spec``: assumed or stated field of view, see
+  :mod:`pipelines.sources.camera_prior`), ``calibration`` (the details), and the camera
+  height / pitch with their sources,
 - ``vo.parquet`` (per-frame outputs, see pipelines/stages/vo.py), ``landmarks.parquet``,
 - ``tracks.png`` (tracks drawn on a frame),
 - when the recording has ground-truth poses: ``birdseye.png`` (estimate Sim(3)-aligned
-  to the ground truth) and ``metrics.json`` (ATE SE(3) and Sim(3), RPE, scale drift).
+  to the ground truth) and ``metrics.json`` (ATE SE(3) and Sim(3), RPE, scale drift; and
+  ``metric``: the metric poses' SE(3) ATE, metres and percent of the path length).
 
 Everything is written to a temporary sibling folder first and moved into ``out`` only when
 the run succeeded, so a failed run leaves a previous run's files as they were, and a run
@@ -27,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from autolabel.geometry import align, evaluate, read_kitti_poses, to44
+from autolabel.geometry import align, evaluate, read_kitti_poses, to44, write_kitti_poses
 from autolabel.tracking import TrackerConfig, draw_tracks
 from autolabel.vo_config import VOConfig
 from pipelines.stages.vo import LANDMARKS_FILE, VO_FILE
@@ -70,8 +80,8 @@ def run_odometry(rec, out: Path, tracker: TrackerConfig = TrackerConfig(), vo: V
     return summary
 
 
-OUTPUTS = ("poses.txt", "causal_poses.txt", VO_FILE, LANDMARKS_FILE, "tracks.png", "birdseye.png",
-           "metrics.json")
+OUTPUTS = ("poses.txt", "causal_poses.txt", "metric_poses.txt", "metric.json", "camera.json", VO_FILE,
+           LANDMARKS_FILE, "tracks.png", "birdseye.png", "metrics.json")
 
 
 def _run_odometry(rec, out: Path, tracker: TrackerConfig, vo: VOConfig, progress: bool) -> dict:
@@ -92,7 +102,21 @@ def _run_odometry(rec, out: Path, tracker: TrackerConfig, vo: VOConfig, progress
     res = vo_from_tracks(table, n, rec.camera, vo, bar=bar, pitch_rad=rec.camera_pitch_rad)
     t2 = time.perf_counter()
     write_vo(out, res, rec.timestamps_ns)
-    summary = {"frames": n, "tracking_s": t1 - t0, "vo_s": t2 - t1, "counts": res.counts}
+    fused = metric_poses(rec, res, table)
+    metric = fused["result"].camera
+    write_kitti_poses(out / "metric_poses.txt", metric)
+    geometry = fused["camera_geometry"]
+    (out / "metric.json").write_text(json.dumps({
+        "scale_source": fused["result"].counts.get("scale_source"), "camera_height_m": fused["camera_height_m"],
+        "camera_pitch_rad": fused["camera_pitch_rad"], "camera_geometry": geometry,
+        "warnings": fused["warnings"]}, indent=1, sort_keys=True, default=float))
+    (out / "camera.json").write_text(json.dumps(camera_record(rec, fused), indent=1, sort_keys=True, default=float))
+    for w in fused["warnings"]:
+        log.warning("%s: %s", rec.id, w)
+    t3 = time.perf_counter()
+    summary = {"frames": n, "tracking_s": t1 - t0, "vo_s": t2 - t1, "pose_graph_s": t3 - t2, "counts": res.counts,
+               "scale_source": fused["result"].counts.get("scale_source"),
+               "camera_source": camera_record(rec, fused)["source"]}
     import cv2
 
     mid = n // 2
@@ -110,6 +134,14 @@ def _run_odometry(rec, out: Path, tracker: TrackerConfig, vo: VOConfig, progress
             log.warning("%s: no metrics: %s", rec.id, e)
             return summary
         summary["metrics"] = {**m.to_dict(), "alignment_note": "ate_se3_m: SE(3) alignment; ate_sim3_m: Sim(3)"}
+        fm = np.isfinite(metric).all((1, 2)) & np.isfinite(gt).all((1, 2))
+        if fm.sum() >= 3:
+            mm = evaluate(metric[fm], gt[fm])
+            summary["metrics"]["metric"] = {
+                "ate_se3_m": mm.ate_se3_m, "path_length_m": mm.path_length_m,
+                "ate_se3_pct": 100.0 * mm.ate_se3_m / max(mm.path_length_m, 1e-9),
+                "scale_source": fused["result"].counts.get("scale_source"),
+                "note": "metric_poses.txt after SE(3) alignment (no scale fitted)"}
         from autolabel.plots import birdseye
 
         f = np.isfinite(gt).all((1, 2)) & np.isfinite(res.poses).all((1, 2))  # frames with both poses
@@ -119,6 +151,33 @@ def _run_odometry(rec, out: Path, tracker: TrackerConfig, vo: VOConfig, progress
                  flags=res.flags[f])
         (out / "metrics.json").write_text(json.dumps(summary["metrics"], indent=1))
     return summary
+
+
+def metric_poses(rec, res, table: dict) -> dict:
+    """The pose graph (:func:`pipelines.stages.pose_graph.fuse`) on this run's VO ``res`` and
+    track ``table``, with the recording's streams and camera height / pitch: its dict
+    (``result`` with ``camera`` (N, 4, 4) metres, ``camera_geometry``, ``warnings``, ...)."""
+    from autolabel.pose_graph import PoseGraphConfig
+    from pipelines.stages.pose_graph import fuse
+
+    cam = {"camera_height_m": rec.camera_height_m, "camera_pitch_rad": rec.camera_pitch_rad,
+           "calibration": rec.calibration}
+    n = len(res.flags)
+    rh = res.road_height_causal if res.road_height_causal is not None else np.full(n, np.nan)
+    return fuse(np.asarray(rec.timestamps_ns, np.int64), res.poses, res.causal, res.valid, rh,
+                res.landmark_ids, res.landmarks if len(res.landmarks) else np.zeros((0, 3)), table, rec.camera,
+                cam, rec.gps(), rec.imu(), rec.speed(), PoseGraphConfig(), 0)
+
+
+def camera_record(rec, fused: dict) -> dict:
+    """``camera.json`` of a run (module docstring)."""
+    c = rec.camera
+    intr = (rec.calibration.get("intrinsics") or {})
+    source = intr.get("source", "file")
+    return {"fx": c.fx, "fy": c.fy, "cx": c.cx, "cy": c.cy, "width": c.width, "height": c.height,
+            "dist": list(c.dist), "source": "file" if source in ("file", "source") else source,
+            "calibration": rec.calibration, "camera_height_m": fused["camera_height_m"],
+            "camera_pitch_rad": fused["camera_pitch_rad"], "camera_geometry": fused["camera_geometry"]}
 
 
 def _fps(t_ns: np.ndarray) -> float | None:

@@ -212,7 +212,7 @@ def sources_section(recs: list[dict], per_lic: dict[str, Licence], fps: float) -
         h, p = r.get("camera_height_m"), r.get("camera_pitch_rad")
         rows.append([f"`{r['recording_id']}`", r["source"], f"`{r['spec']}`", r["split"], r["frames"],
                      f"{float(r['duration_s']):.1f}", r["windows"], r["traj_future_valid"],
-                     f"{r['fx']:.1f}, {r['fy']:.1f}, {r['cx']:.1f}, {r['cy']:.1f}",
+                     _estimated(f"{r['fx']:.1f}, {r['fy']:.1f}, {r['cx']:.1f}, {r['cy']:.1f}", r, "intrinsics"),
                      _estimated("unknown" if h is None else f"{h:.2f}", r, "height"),
                      _estimated("unknown" if p is None else f"{p:.3f}", r, "pitch"),
                      f"`{r['fingerprint']}`"])
@@ -224,6 +224,15 @@ def sources_section(recs: list[dict], per_lic: dict[str, Licence], fps: float) -
               "(`clip=START-END` seconds in the spec; `d3nav build SPEC` makes the missing splits so when it is "
               "given fewer recordings than splits), contiguous, non-overlapping and at least the trajectory "
               "horizon apart, so no path or window crosses a split." if clips else "")
+    assumed = sorted(r["recording_id"] for r in recs if "intrinsics: prior" in (r.get("camera_geometry") or ""))
+    if assumed:
+        from pipelines.sources.camera_prior import PRIOR_HEIGHT_M, PRIOR_HFOV_DEG
+
+        blocks += (f" **No calibration** for {', '.join(f'`{a}`' for a in assumed)}: their camera is assumed "
+                   f"(square pixels, principal point at the centre, no distortion, a {PRIOR_HFOV_DEG:g} degree "
+                   f"horizontal field of view and, unless given, a {PRIOR_HEIGHT_M:g} m camera height; pitch from "
+                   "the road plane), so their trajectories carry the error of that assumption. Give `calib=` or "
+                   "`hfov=` in the spec to replace it.")
     return ("\n".join(lines) + f"\n\nEvery recording is resampled by timestamp to {fps:g} Hz; splits are by "
             f"recording (no recording is in two splits).{blocks} The fingerprint hashes the raw files the source "
             "reads (paths, sizes and sampled content).\n\n" + table)
@@ -309,10 +318,15 @@ def stages_detail(build: dict, words: dict[str, str] | None = None) -> str:
 
 
 def _estimated(text: str, rec: dict, what: str) -> str:
-    """``text`` marked as estimated when the recording's ``camera_geometry`` says the road
-    plane gave ``what`` (height or pitch) rather than the source."""
-    return f"{text} (estimated from the road plane)" if f"{what}: road_plane" in (rec.get("camera_geometry") or "") \
-        else text
+    """``text`` marked as estimated (the road plane) or assumed (the no-calibration prior) or
+    stated in the spec when the recording's ``camera_geometry`` says so for ``what``
+    (height, pitch or intrinsics) rather than the source's files."""
+    geo = rec.get("camera_geometry") or ""
+    for source, words in (("road_plane", "estimated from the road plane"), ("prior", "assumed: no calibration"),
+                          ("spec", "given in the spec")):
+        if f"{what}: {source}" in geo:
+            return f"{text} ({words})"
+    return text
 
 
 def models_section(info: dict, build: dict) -> str:

@@ -113,6 +113,14 @@ class Recording(abc.ABC):
         """Camera pitch, radians, positive = looking down, if known."""
         return None
 
+    @property
+    def calibration(self) -> dict:
+        """Where the camera model and mounting came from: ``{"intrinsics": {"source": ...}}``
+        (``source``: ``file`` for the recording's own calibration; ``prior`` / ``spec`` for an
+        assumed camera, see :mod:`pipelines.sources.camera_prior`), plus ``height`` when
+        that was assumed or given in the spec."""
+        return {"intrinsics": {"source": "file"}}
+
     # --- streams --------------------------------------------------------------
     def gps(self) -> GpsStream | None:
         return None
@@ -165,6 +173,7 @@ class Recording(abc.ABC):
             "camera": self.camera.to_dict(),
             "camera_height_m": self.camera_height_m,
             "camera_pitch_rad": self.camera_pitch_rad,
+            "calibration": self.calibration,
             "capabilities": sorted(self.capabilities),
             "read_report": self.report.to_dict(),
         }

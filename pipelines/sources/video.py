@@ -1,5 +1,5 @@
-"""Any video OpenCV can decode, with an ORB-SLAM calibration YAML and an optional sensor CSV
-(``video:FILE?calib=cam.yaml&csv=sensors.csv&fps=10``).
+"""Any video OpenCV can decode, with an optional ORB-SLAM calibration YAML and sensor CSV
+(``video:FILE?calib=cam.yaml&csv=sensors.csv&fps=10``; ``video:FILE`` alone works too).
 
 Opening scans the file once: every frame is *grabbed* (demuxed and decoded by
 FFmpeg, no colour conversion, nothing kept) to count the decodable frames and read
@@ -43,6 +43,12 @@ phone videos.
   to be the first frame (the logger started with the camera; report note).
 - **Mounting**: ``Camera.mount_height`` (m) and ``Camera.mount_pitch`` (rad, positive
   = looking down) of the calibration, when present.
+- **No calibration** (``calib`` absent or ``calib=auto``): the camera is assumed
+  (:mod:`pipelines.sources.camera_prior`): square pixels, centred principal point, no
+  distortion, a 70 degree horizontal field of view (``hfov=DEG`` to state yours) and a
+  1.3 m camera height (``height_m=M``); pitch from the road plane downstream. The
+  recording's :attr:`calibration` records what was assumed, a warning says so and the
+  report keeps a note (the manifest and the card show both).
 """
 
 from __future__ import annotations
@@ -75,6 +81,14 @@ from pipelines.sources.base import (
     check_timestamps,
 )
 from pipelines.sources.calib import load_calibration
+from pipelines.sources.camera_prior import (
+    HFOV_RANGE_DEG,
+    PRIOR_HEIGHT_M,
+    PRIOR_HFOV_DEG,
+    prior_camera,
+    prior_record,
+    prior_words,
+)
 from pipelines.sources.paths import param_path
 from pipelines.sources.sensors_csv import SensorTable, read_sensor_csv, spec_columns
 
@@ -181,7 +195,8 @@ class VideoRecording(Recording):
 
     Args:
         path: the video file.
-        calib: ORB-SLAM-style calibration YAML (:func:`load_calibration`).
+        calib: ORB-SLAM-style calibration YAML (:func:`load_calibration`); None: assume the
+            camera of :mod:`pipelines.sources.camera_prior` (warning).
         sensors_csv: optional phone sensor CSV (:func:`read_sensor_csv`).
         fps: frame rate to sample to, Hz; None keeps every frame.
         columns: sensor CSV column mapping, logical name -> CSV header.
@@ -189,6 +204,9 @@ class VideoRecording(Recording):
         source_fps: force timestamps ``i / source_fps`` instead of the container's.
         sensor_offset_ms: time of the first video frame on the CSV clock, ms.
         strict: raise on a truncated file (default) instead of keeping the decodable frames.
+        hfov_deg: horizontal field of view (degrees) of the camera assumed without ``calib``.
+        height_m: camera height above the road (m) without ``calib`` (or a file without
+            ``Camera.mount_height``); None: the prior's without a file, unknown with one.
     """
 
     source = "video"
@@ -196,7 +214,7 @@ class VideoRecording(Recording):
     def __init__(
         self,
         path: Path | str,
-        calib: Path | str,
+        calib: Path | str | None = None,
         sensors_csv: Path | str | None = None,
         fps: float | None = None,
         columns: dict[str, str] | None = None,
@@ -205,6 +223,8 @@ class VideoRecording(Recording):
         source_fps: float | None = None,
         sensor_offset_ms: float | None = None,
         strict: bool = True,
+        hfov_deg: float | None = None,
+        height_m: float | None = None,
     ):
         super().__init__()
         path = Path(path)
@@ -213,19 +233,36 @@ class VideoRecording(Recording):
         for name, v in (("fps", fps), ("source_fps", source_fps)):
             if v is not None and not (math.isfinite(v) and v > 0):
                 raise SourceError(path, f"{name}={v}: expected a positive frame rate in Hz")
+        lo, hi = HFOV_RANGE_DEG
+        if hfov_deg is not None and not (math.isfinite(hfov_deg) and lo <= hfov_deg <= hi):
+            raise SourceError(path, f"hfov={hfov_deg}: expected a horizontal field of view in [{lo:g}, {hi:g}] "
+                                    "degrees")
+        if height_m is not None and not (math.isfinite(height_m) and 0 < height_m < 10):
+            raise SourceError(path, f"height_m={height_m}: expected the camera height above the road in metres "
+                                    "(0 to 10)")
+        if calib is not None and hfov_deg is not None:
+            raise SourceError(path, "both calib= and hfov= given: the calibration file has the intrinsics; "
+                                    "drop one")
         self.path = path
         self.id = rec_id or path.stem
         self.fps = fps
-        self._calib_path = Path(calib)
+        self._calib_path = None if calib is None else Path(calib)
         self._csv_path = None if sensors_csv is None else Path(sensors_csv)
         self._cursor: _Cursor | None = None
         self._seek_unreliable = False
 
         self._scan(strict)
-        cam, extras = load_calibration(self._calib_path, fallback_size=self._size)
-        self._camera = self._fit_calibration(cam)
-        self._height_m: float | None = extras["mount_height"]
-        self._pitch_rad: float | None = extras["mount_pitch"]
+        if self._calib_path is not None:
+            cam, extras = load_calibration(self._calib_path, fallback_size=self._size)
+            self._camera = self._fit_calibration(cam)
+            self._height_m: float | None = extras["mount_height"] if height_m is None else height_m
+            self._pitch_rad: float | None = extras["mount_pitch"]
+            self._calibration = {"intrinsics": {"source": "file", "file": self._calib_path.name}}
+            if height_m is not None:
+                self._calibration["height"] = {"source": "spec", "value": float(height_m),
+                                               "how": f"height_m={height_m:g} from the spec"}
+        else:
+            self._assume_camera(hfov_deg, height_m)
         self._timestamps(source_fps)
         self._sample(fps)
 
@@ -277,6 +314,28 @@ class VideoRecording(Recording):
             self.report.notes.append(f"{self.path.name}: {msg}; kept {n} frames")
         elif announced > 0 and n > announced:
             log.info("%s: %d frames decode, the container announced %d", self.path, n, announced)
+
+    def _assume_camera(self, hfov_deg: float | None, height_m: float | None) -> None:
+        """No calibration file: the prior camera (or the spec's field of view and height)."""
+        w, h = self._size
+        if h > w:
+            log.warning("%s: portrait frames (%dx%d); the field of view is taken across the width. A video "
+                        "filmed upright and stored rotated decodes sideways: rotate it first", self.path, w, h)
+        self._camera = prior_camera(w, h, PRIOR_HFOV_DEG if hfov_deg is None else hfov_deg)
+        self._height_m = PRIOR_HEIGHT_M if height_m is None else float(height_m)
+        self._pitch_rad = None
+        self._calibration = prior_record(w, PRIOR_HFOV_DEG if hfov_deg is None else hfov_deg,
+                                         hfov_deg is not None, self._height_m, height_m is not None)
+        msg = f"no calibration file (calib=): {prior_words(self._calibration)}"
+        if hfov_deg is None:
+            msg += ("; give calib=cam.yaml or hfov=DEG (the lens's horizontal field of view) for better "
+                    "trajectories")
+        log.warning("%s: %s", self.path, msg)
+        self.report.notes.append(msg)
+
+    @property
+    def calibration(self) -> dict:
+        return self._calibration
 
     def _fit_calibration(self, cam: CameraModel) -> CameraModel:
         w, h = self._size
@@ -464,7 +523,8 @@ class VideoRecording(Recording):
         return frozenset(caps)
 
     def files(self) -> list[Path]:
-        return sorted([self.path, self._calib_path] + ([self._csv_path] if self._csv_path else []))
+        extra = [p for p in (self._calib_path, self._csv_path) if p is not None]
+        return sorted([self.path] + extra)
 
     def describe(self) -> dict:
         d = super().describe()
@@ -478,9 +538,11 @@ class VideoRecording(Recording):
 def _open(spec: SpecView, path: Path, cache_dir: Path) -> VideoRecording:
     strict = spec.get("strict")
     offset = spec.get("offset_ms")
+    calib = None if (spec.get("calib") or "").lower() == "auto" else param_path(spec, "calib", path.parent)
+    hfov, height = spec.get("hfov"), spec.get("height_m")
     return VideoRecording(
         path,
-        calib=param_path(spec, "calib", path.parent),
+        calib=calib,
         sensors_csv=param_path(spec, "csv", path.parent),
         fps=None if spec.get("fps") is None else float(spec.get("fps")),
         columns=spec_columns(spec),
@@ -488,15 +550,18 @@ def _open(spec: SpecView, path: Path, cache_dir: Path) -> VideoRecording:
         source_fps=None if spec.get("source_fps") is None else float(spec.get("source_fps")),
         sensor_offset_ms=None if offset is None else float(offset),
         strict=True if strict is None else strict.lower() in TRUE_WORDS,
+        hfov_deg=None if hfov is None else float(hfov),
+        height_m=None if height is None else float(height),
     )
 
 
 KIND = SourceKind(
     name="video",
-    help="any video OpenCV decodes + ORB-SLAM calibration YAML + optional sensor CSV "
-    "(video:FILE?calib=cam.yaml&csv=sensors.csv&fps=10)",
-    form="video:FILE?calib=YAML[&csv=CSV][&fps=10]",
-    words="video files with calibration and optional sensor logs",
+    help="any video OpenCV decodes + optional ORB-SLAM calibration YAML and sensor CSV "
+    "(video:FILE?calib=cam.yaml&csv=sensors.csv&fps=10; without calib: a 70 deg field of view is "
+    "assumed, hfov=DEG states yours)",
+    form="video:FILE[?calib=YAML|hfov=DEG][&height_m=M][&csv=CSV][&fps=10]",
+    words="video files with optional calibration and sensor logs",
     params={
         "calib": "path",
         "csv": "path",
@@ -504,8 +569,9 @@ KIND = SourceKind(
         "source_fps": "positive",
         "offset_ms": "float",
         "strict": "bool",
+        "hfov": "positive",
+        "height_m": "positive",
     },
-    required=("calib",),
     columns=True,
     open=_open,
     licence=None,  # the user's own recordings: the licence is declared per build

@@ -125,6 +125,7 @@ class Ingest(Stage):
             "crop_plan": plan.to_dict(),
             "camera_height_m": rec.camera_height_m,
             "camera_pitch_rad": rec.camera_pitch_rad,
+            "calibration": rec.calibration,
             "fps": cfg.fps,
         }, indent=1, sort_keys=True))
 

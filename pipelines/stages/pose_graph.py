@@ -13,8 +13,9 @@ Inputs ``vo``, ``tracks``, ``frames``, ``streams``; output ``pose_graph/``:
 ``poses.txt`` / ``causal_poses.txt``  camera poses, KITTI format
 ``graph.json``     factor counts, scale source, GPS origin, and the camera geometry used:
                    ``camera_height_m``, ``camera_pitch_rad`` and ``camera_geometry``
-                   (for each, its value, ``source``: ``source`` | ``road_plane`` | ``unknown``,
-                   and how it was estimated)
+                   (for each, its value, ``source``: ``source`` | ``road_plane`` | ``prior`` |
+                   ``spec`` | ``unknown``, and how it was estimated; ``intrinsics``: ``source``,
+                   or ``prior`` / ``spec`` for a video without a calibration file)
 
 **Pitch and height from the road.** When the source gives no camera pitch, it is read off
 the road plane of the final VO map: per frame, the plane through the landmarks below the
@@ -159,15 +160,34 @@ def read_camera_geometry(folder, camera: dict) -> dict:
     info = json.loads(path.read_text()) if path.is_file() else {}
     if "camera_geometry" not in info:
         h, p = camera.get("camera_height_m"), camera.get("camera_pitch_rad")
-        return {"camera_height_m": h, "camera_pitch_rad": p,
-                "camera_geometry": {"height": {"value": h, "source": "source" if h is not None else "unknown"},
-                                    "pitch": {"value": p, "source": "source" if p is not None else "unknown"}}}
+        return {"camera_height_m": h, "camera_pitch_rad": p, "camera_geometry": source_geometry(camera)}
     return {k: info.get(k) for k in ("camera_height_m", "camera_pitch_rad", "camera_geometry")}
 
 
+def source_geometry(camera: dict) -> dict:
+    """Height, pitch and intrinsics as the source gave them (``camera``: the frames'
+    ``camera.json``): ``{"height": {"value", "source"}, "pitch": ..., "intrinsics": ...}``;
+    ``source`` is ``source`` (the recording's own files), ``prior`` / ``spec`` (assumed or
+    stated in the spec, :mod:`pipelines.sources.camera_prior`) or ``unknown``."""
+    h, p = camera.get("camera_height_m"), camera.get("camera_pitch_rad")
+    calib = camera.get("calibration") or {}
+    geo = {"height": {"value": h, "source": "source" if h is not None else "unknown"},
+           "pitch": {"value": p, "source": "source" if p is not None else "unknown"},
+           "intrinsics": {"source": "source"}}
+    if (calib.get("height") or {}).get("source") in ("prior", "spec"):
+        geo["height"].update({k: v for k, v in calib["height"].items() if k != "value"})
+    intr = calib.get("intrinsics") or {}
+    if intr.get("source") in ("prior", "spec"):
+        geo["intrinsics"] = dict(intr)
+    return geo
+
+
 def geometry_words(geometry: dict) -> str:
-    """``height: source, pitch: road_plane`` (the sources of :func:`read_camera_geometry`)."""
-    return ", ".join(f"{k}: {(geometry.get(k) or {}).get('source', 'unknown')}" for k in ("height", "pitch"))
+    """``height: source, pitch: road_plane, intrinsics: prior`` (the sources of
+    :func:`read_camera_geometry`; intrinsics only when not the recording's own)."""
+    keys = ["height", "pitch"] + (["intrinsics"] if (geometry.get("intrinsics") or {}).get("source", "source")
+                                  != "source" else [])
+    return ", ".join(f"{k}: {(geometry.get(k) or {}).get('source', 'unknown')}" for k in keys)
 
 
 def nearest_gps(gps, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -186,6 +206,64 @@ def nearest_gps(gps, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     close = np.abs(gt[best] - t_ns) <= period
     lat[close], lon[close] = glat[best[close]], glon[best[close]]
     return lat, lon
+
+
+def fuse(t_ns: np.ndarray, P: np.ndarray, Pc: np.ndarray, valid: np.ndarray, road_height_causal: np.ndarray,
+         lm_ids: np.ndarray, lm_xyz: np.ndarray, tracks: dict, track_cam: CameraModel, cam: dict,
+         gps, imu, speed, cfg: PoseGraphConfig, seed: int) -> dict:
+    """The stage's work on arrays, also used by ``d3nav odometry`` for ``metric_poses.txt``.
+
+    ``t_ns`` (N,) int64; ``P`` / ``Pc`` (N, 4, 4) final / causal VO camera-to-world (VO units);
+    ``valid`` (N,) bool; ``road_height_causal`` (N,) the VO's causal road heights;
+    ``lm_ids`` (M,) / ``lm_xyz`` (M, 3) the final map; ``tracks`` the track table
+    (``track_id``, ``frame``, ``u``, ``v``); ``track_cam`` the tracks' camera; ``cam`` the
+    frames' ``camera.json`` (height, pitch, calibration); ``gps`` / ``imu`` / ``speed``
+    streams or None. Returns ``result`` (:class:`PoseGraphResult`), ``heights`` (N,) final
+    road heights (VO units), ``camera_height_m``, ``camera_pitch_rad``, ``camera_geometry``
+    and ``warnings``: pitch (and height) from the road plane when the source has none.
+    """
+    height, pitch = cam.get("camera_height_m"), cam.get("camera_pitch_rad")
+    n = len(t_ns)
+
+    def heights_at(p: float, **kw) -> np.ndarray:
+        return final_road_heights(P, lm_ids, lm_xyz, tracks, p, seed,
+                                  K=track_cam.K, dist=np.asarray(track_cam.dist), **kw)
+
+    warnings = []
+    geometry = source_geometry(cam)
+    if pitch is None:
+        normals = np.full((n, 3), np.nan)
+        heights_at(0.0, max_tilt_deg=PITCH_SEARCH_DEG, normals=normals)
+        est, spread, frames = pitch_from_road(normals)
+        if frames >= PITCH_MIN_FRAMES:
+            pitch = est
+            geometry["pitch"] = {"value": est, "source": "road_plane", "spread_rad": spread, "frames": frames,
+                                 "how": f"median pitch of the road planes of {frames} frames of the VO map"}
+            warnings.append(f"camera pitch estimated from the road plane: {np.degrees(est):.2f} deg "
+                            f"(spread {np.degrees(spread):.2f} deg over {frames} frames)")
+        else:
+            geometry["pitch"]["how"] = f"road plane found in {frames} frames, fewer than {PITCH_MIN_FRAMES}"
+            warnings.append(f"camera pitch unknown: the source gives none and the road plane was found in only "
+                            f"{frames} frames (pitch 0 assumed for the body frame)")
+    heights = heights_at(0.0 if pitch is None else pitch)
+    inp = PoseGraphInputs(t_ns=t_ns, vo_poses=P, vo_causal=Pc, vo_valid=valid, road_height=heights,
+                          road_height_causal=road_height_causal,
+                          camera_height_m=height, camera_pitch_rad=pitch, gps=gps, imu=imu, speed=speed)
+    res = solve(inp, cfg)
+    if height is None and res.counts.get("scale_source") in METRIC_SCALES:
+        metres = heights * res.scale
+        metres = metres[np.isfinite(metres) & (metres > 0)]
+        if len(metres) >= PITCH_MIN_FRAMES:
+            height = float(np.median(metres))
+            geometry["height"] = {"value": height, "source": "road_plane",
+                                  "spread_m": float(1.4826 * np.median(np.abs(metres - height))),
+                                  "frames": int(len(metres)),
+                                  "how": f"median road height of {len(metres)} frames in metres "
+                                         f"({res.counts['scale_source']} scale)"}
+            warnings.append(f"camera height estimated from the road plane: {height:.2f} m "
+                            f"({res.counts['scale_source']} scale, {len(metres)} frames)")
+    return {"result": res, "heights": heights, "camera_height_m": height, "camera_pitch_rad": pitch,
+            "camera_geometry": geometry, "warnings": warnings}
 
 
 class PoseGraph(Stage):
@@ -212,40 +290,19 @@ class PoseGraph(Stage):
         Pc[:, :3, :] = np.stack(vo.column("causal_pose").to_numpy(zero_copy_only=False)).reshape(n, 3, 4)
         valid = vo.column("valid").to_numpy(zero_copy_only=False)
         cam = json.loads((ctx.input("frames") / CAMERA_FILE).read_text())
-        height, pitch = cam.get("camera_height_m"), cam.get("camera_pitch_rad")
         lm = pq.read_table(ctx.input("vo") / LANDMARKS_FILE)
         tr = pq.read_table(ctx.input("tracks") / TRACKS_FILE, columns=["track_id", "frame", "u", "v"])
         tracks = {c: tr.column(c).to_numpy() for c in ("track_id", "frame", "u", "v")}
         track_cam = CameraModel.from_dict(json.loads((ctx.input("tracks") / CAMERA_FILE).read_text()))
         lm_xyz = np.stack([lm.column(c).to_numpy() for c in "xyz"], 1) if lm.num_rows else np.zeros((0, 3))
 
-        def heights_at(p: float, **kw) -> np.ndarray:
-            return final_road_heights(P, lm.column("id").to_numpy(), lm_xyz, tracks, p, ctx.seed,
-                                      K=track_cam.K, dist=np.asarray(track_cam.dist), **kw)
-
-        warnings = []
-        geometry = {"pitch": {"value": pitch, "source": "source" if pitch is not None else "unknown"},
-                    "height": {"value": height, "source": "source" if height is not None else "unknown"}}
-        if pitch is None:
-            normals = np.full((n, 3), np.nan)
-            heights_at(0.0, max_tilt_deg=PITCH_SEARCH_DEG, normals=normals)
-            est, spread, frames = pitch_from_road(normals)
-            if frames >= PITCH_MIN_FRAMES:
-                pitch = est
-                geometry["pitch"] = {"value": est, "source": "road_plane", "spread_rad": spread, "frames": frames,
-                                     "how": f"median pitch of the road planes of {frames} frames of the VO map"}
-                warnings.append(f"camera pitch estimated from the road plane: {np.degrees(est):.2f} deg "
-                                f"(spread {np.degrees(spread):.2f} deg over {frames} frames)")
-            else:
-                geometry["pitch"]["how"] = f"road plane found in {frames} frames, fewer than {PITCH_MIN_FRAMES}"
-                warnings.append(f"camera pitch unknown: the source gives none and the road plane was found in only "
-                                f"{frames} frames (pitch 0 assumed for the body frame)")
-        heights = heights_at(0.0 if pitch is None else pitch)
         gps, imu, speed = load_streams(ctx.input("streams"))
-        inp = PoseGraphInputs(t_ns=t_ns, vo_poses=P, vo_causal=Pc, vo_valid=valid, road_height=heights,
-                              road_height_causal=vo.column("road_height_causal").to_numpy(),
-                              camera_height_m=height, camera_pitch_rad=pitch, gps=gps, imu=imu, speed=speed)
-        res = solve(inp, ctx.config)
+        fused = fuse(t_ns, P, Pc, valid, vo.column("road_height_causal").to_numpy(),
+                     lm.column("id").to_numpy(), lm_xyz, tracks, track_cam, cam, gps, imu, speed,
+                     ctx.config, ctx.seed)
+        res, height, pitch, geometry = (fused[k] for k in ("result", "camera_height_m", "camera_pitch_rad",
+                                                            "camera_geometry"))
+        warnings = list(fused["warnings"])
         lat, lon = nearest_gps(gps, t_ns)
         out = ctx.output("pose_graph")
         flat = lambda A: pa.array(list(A[:, :3, :].reshape(n, 12)), type=pa.list_(pa.float64(), 12))  # noqa: E731
@@ -262,18 +319,6 @@ class PoseGraph(Stage):
         }), out / POSES_FILE)
         write_kitti_poses(out / "poses.txt", res.camera)
         write_kitti_poses(out / "causal_poses.txt", res.camera_causal)
-        if height is None and res.counts.get("scale_source") in METRIC_SCALES:
-            metres = heights * res.scale
-            metres = metres[np.isfinite(metres) & (metres > 0)]
-            if len(metres) >= PITCH_MIN_FRAMES:
-                height = float(np.median(metres))
-                geometry["height"] = {"value": height, "source": "road_plane",
-                                      "spread_m": float(1.4826 * np.median(np.abs(metres - height))),
-                                      "frames": int(len(metres)),
-                                      "how": f"median road height of {len(metres)} frames in metres "
-                                             f"({res.counts['scale_source']} scale)"}
-                warnings.append(f"camera height estimated from the road plane: {height:.2f} m "
-                                f"({res.counts['scale_source']} scale, {len(metres)} frames)")
         info = {"counts": res.counts, "origin_latlon": res.origin_latlon,
                 "camera_height_m": height, "camera_pitch_rad": pitch, "camera_geometry": geometry}
         (out / GRAPH_FILE).write_text(json.dumps(info, indent=1, sort_keys=True, default=float))

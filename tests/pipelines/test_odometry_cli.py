@@ -30,12 +30,22 @@ def test_odometry_outputs_and_a_failed_rerun_leaves_them(rec, tmp_path, monkeypa
 
     out = tmp_path / "vo"
     s = od.run_odometry(rec, out)
-    names = {"poses.txt", "causal_poses.txt", "vo.parquet", "landmarks.parquet", "tracks.png", "birdseye.png",
-             "metrics.json"}
+    names = {"poses.txt", "causal_poses.txt", "metric_poses.txt", "metric.json", "camera.json", "vo.parquet",
+             "landmarks.parquet", "tracks.png", "birdseye.png", "metrics.json"}
     assert set(_files(out)) == names
     assert len(read_kitti_poses(out / "poses.txt")) == len(rec) == s["frames"]
     m = json.loads((out / "metrics.json").read_text())
     assert m["frames"] == len(rec) and m["ate_sim3_m"] < 0.05 * m["path_length_m"]
+    # the pose graph's metric poses: same frames, metres from the camera-height / speed / GPS scale
+    metric = read_kitti_poses(out / "metric_poses.txt")
+    assert len(metric) == len(rec) and np.isfinite(metric).all()
+    gt = to44(rec.ground_truth.poses())
+    assert m["metric"]["ate_se3_m"] == pytest.approx(evaluate(metric, gt).ate_se3_m)
+    assert m["metric"]["ate_se3_pct"] < 5.0, m["metric"]  # metric without any scale fitted
+    cam = json.loads((out / "camera.json").read_text())
+    assert {k: cam[k] for k in ("fx", "fy", "cx", "cy", "width", "height")} == pytest.approx(
+        {k: getattr(rec.camera, k) for k in ("fx", "fy", "cx", "cy", "width", "height")})
+    assert cam["source"] == "file" and s["camera_source"] == "file"
     before = _files(out)
 
     # a run failing after its poses were written (here: in the plot) changes nothing in out

@@ -78,7 +78,7 @@ def test_spec_forms_agree_and_accessors():
         ("", "empty recording spec"),
         ("just/a/path.mp4", "expected 'kind:'"),
         ("video:", "needs a path"),
-        ("video:x.mp4", "needs the parameter 'calib='"),
+        ("video:x.mp4?hfov=wide", "'hfov=wide' must be a number"),
         ("video:x.mp4?calib=c.yaml&fps=fast", "'fps=fast' must be a number"),
         ("video:x.mp4?calib=c.yaml&fps=-2", "must be a positive number"),
         ("kitti:seq?camera", "is not key=value"),

@@ -167,6 +167,51 @@ def test_video_garbage_and_missing(tmp_path):
         VideoRecording(write_video(tmp_path / "ok.avi", n=3), tmp_path / "missing.yaml")
 
 
+def test_video_without_calibration_assumes_a_stated_camera(tmp_path, caplog):
+    from pipelines.sources.camera_prior import PRIOR_HEIGHT_M, PRIOR_HFOV_DEG, focal_from_hfov
+    from pipelines.sources.spec import open_recording
+
+    path = write_video(tmp_path / "drive.avi", n=5)
+    with caplog.at_level(logging.WARNING):
+        rec = VideoRecording(path)
+    f = W / 2 / np.tan(np.radians(PRIOR_HFOV_DEG) / 2)
+    assert (rec.camera.fx, rec.camera.fy, rec.camera.cx, rec.camera.cy) == pytest.approx((f, f, 31.5, 23.5))
+    assert rec.camera.dist == (0.0,) * 5 and rec.camera_height_m == PRIOR_HEIGHT_M and rec.camera_pitch_rad is None
+    assert rec.calibration["intrinsics"]["source"] == "prior" and rec.calibration["height"]["source"] == "prior"
+    assert "drive.avi" in caplog.text and "no calibration file" in caplog.text and "hfov=DEG" in caplog.text
+    assert any("70 deg horizontal field of view" in n for n in rec.report.notes)
+    assert rec.describe()["calibration"] == rec.calibration and rec.files() == [path]
+    # the spec's calib=auto is the same; hfov= and height_m= state the camera instead of assuming it
+    spec = open_recording(f"video:{path}?calib=auto", cache_dir=tmp_path / "c")
+    assert spec.camera == rec.camera
+    stated = open_recording(f"video:{path}?hfov=100&height_m=1.6", cache_dir=tmp_path / "c")
+    assert stated.camera.fx == pytest.approx(focal_from_hfov(W, 100.0)) and stated.camera_height_m == 1.6
+    assert stated.calibration["intrinsics"]["source"] == "spec" and stated.calibration["height"]["source"] == "spec"
+    # a calibration file wins for the intrinsics; height_m= still overrides its mount height
+    filed = VideoRecording(path, write_calib(tmp_path / "cam.yaml"), height_m=1.2)
+    assert filed.calibration["intrinsics"]["source"] == "file" and filed.camera_height_m == 1.2
+    with pytest.raises(SourceError, match="both calib= and hfov="):
+        VideoRecording(path, write_calib(tmp_path / "cam.yaml"), hfov_deg=90.0)
+    for bad in (5.0, 175.0, float("nan")):
+        with pytest.raises(SourceError, match="hfov=.*horizontal field of view in"):
+            VideoRecording(path, hfov_deg=bad)
+    with pytest.raises(SourceError, match="height_m=-1.0"):
+        VideoRecording(path, height_m=-1.0)
+
+
+def test_video_without_calibration_bad_input(tmp_path, caplog):
+    # not a video at all: named, with what was expected
+    bad = tmp_path / "notes.mp4"
+    bad.write_text("these are my notes, not a video\n" * 50)
+    with pytest.raises(CorruptFileError, match="notes.mp4.*OpenCV cannot open the video"):
+        VideoRecording(bad)
+    # portrait frames: usable, with a warning that a rotated video decodes sideways
+    with caplog.at_level(logging.WARNING):
+        rec = VideoRecording(write_video(tmp_path / "portrait.avi", n=3, size=(H, W)))
+    assert (rec.camera.width, rec.camera.height) == (H, W) and "portrait frames" in caplog.text
+    assert rec.camera.cx == pytest.approx((H - 1) / 2)
+
+
 def test_video_frame_size_vs_calibration(tmp_path):
     path = write_video(tmp_path / "v.avi", n=3)
     # same aspect, twice the resolution: intrinsics scaled to the frames
