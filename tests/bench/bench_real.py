@@ -1,0 +1,152 @@
+"""Real-drive benchmarks: a video without a calibration file, metric scale from the camera
+height alone, and what labelling a real-resolution recording costs (KITTI 06, 1226x370).
+
+- ``real.kitti06_metric_ate_pct``: ``d3nav odometry kitti:...`` (tracks + VO + pose graph,
+  default configs), ``metric_poses.txt`` against the ground truth after an SE(3)
+  alignment (no scale fitted), percent of the path length. The only scale is KITTI's
+  published 1.65 m camera height; the pitch comes from the road plane.
+- ``real.selfcalib_fx_err_pct`` / ``real.selfcalib_ate_ratio``: KITTI 06 written as an
+  MJPG video and opened with no calibration, so the camera is the assumed one of
+  :mod:`pipelines.sources.camera_prior` (d3nav does not estimate the focal length from the
+  video; the figure names are the issue's). The focal length error of that camera, and its
+  VO Sim(3) ATE over the same video opened with the true calibration.
+- ``real.s_per_frame.<stage>``: one build of the per-recording stages (ingest to importance,
+  default configs, one worker) on KITTI 06, seconds per frame from the manifest's stage
+  times; ``real.projected_71k_frames_h`` sums them over the 71k frames of a one-hour-plus drive
+  (one worker; the global stages, tokenizer training and shards, are not per frame and not in it).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import tempfile
+from pathlib import Path
+
+from tests.bench.harness import Figure, register
+
+log = logging.getLogger(__name__)
+
+SOURCES = ["pipelines/odometry.py", "pipelines/sources/video.py", "pipelines/sources/camera_prior.py",
+           "pipelines/sources/kitti.py", "pipelines/sources/calib.py", "pipelines/stages", "pipelines/runner.py",
+           "pipelines/engine.py", "autolabel/tracking.py", "autolabel/vo.py", "autolabel/pose_graph.py",
+           "autolabel/scale.py"]
+PER_RECORDING = ("ingest", "tracks", "vo", "pose_graph", "depth", "segmentation", "trajectories", "importance")
+DRIVE_FRAMES = 71_000
+
+
+def _kitti(quick: bool):
+    from pipelines.sources.kitti import KittiRecording
+    from tests.conftest import SHARED_DATA
+
+    root = SHARED_DATA / "kitti06"
+    rec = KittiRecording(root)
+    return root, rec, (20 if quick else len(rec))
+
+
+def _write_video(rec, n: int, path: Path) -> Path:
+    import cv2
+
+    first = rec.frame(0)
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (first.shape[1], first.shape[0]))
+    for _, img in rec.frames(range(n)):
+        vw.write(cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    vw.release()
+    return path
+
+
+def _calib_yaml(cam, path: Path) -> Path:
+    path.write_text("\n".join(f"Camera.{k}: {v}" for k, v in (
+        ("fx", cam.fx), ("fy", cam.fy), ("cx", cam.cx), ("cy", cam.cy), ("k1", 0.0), ("k2", 0.0), ("p1", 0.0),
+        ("p2", 0.0), ("width", cam.width), ("height", cam.height))) + "\n")
+    return path
+
+
+@register("real", figures=["real.kitti06_metric_ate_pct", "real.selfcalib_fx_err_pct", "real.selfcalib_ate_ratio"],
+          sources=SOURCES, needs=["kitti06"])
+def bench_camera(quick: bool) -> list[Figure]:
+    import cv2
+
+    from autolabel.geometry import evaluate, to44
+    from pipelines.odometry import run_odometry
+    from pipelines.sources.camera_prior import PRIOR_HFOV_DEG
+    from pipelines.sources.video import VideoRecording
+
+    root, rec, n = _kitti(quick)
+    gt = to44(rec.poses())[:n]
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        cv2.setRNGSeed(0)
+        if n == len(rec):
+            s = run_odometry(rec, tmp / "kitti")
+        else:  # quick: the first frames as a video with the true calibration
+            s = None
+        video = _write_video(rec, n, tmp / "kitti06.avi")
+        runs = {}
+        for name, calib in (("calibrated", _calib_yaml(rec.camera, tmp / "cam.yaml")), ("assumed", None)):
+            v = VideoRecording(video, calib, rec_id="kitti06")
+            cv2.setRNGSeed(0)
+            run_odometry(v, tmp / name)
+            from autolabel.geometry import read_kitti_poses
+
+            runs[name] = (v.camera.fx, evaluate(read_kitti_poses(tmp / name / "poses.txt"), gt).ate_sim3_m,
+                          read_kitti_poses(tmp / name / "metric_poses.txt"))
+        if s is not None:
+            m = s["metrics"]["metric"]
+            metric_pct, path_m, scale = m["ate_se3_pct"], m["path_length_m"], m["scale_source"]
+        else:
+            mm = evaluate(runs["calibrated"][2], gt)
+            metric_pct, path_m, scale = 100 * mm.ate_se3_m / mm.path_length_m, mm.path_length_m, "camera_height"
+    fx_true = rec.camera.fx
+    fx_assumed, ate_assumed, _ = runs["assumed"]
+    _, ate_cal, _ = runs["calibrated"]
+    return [
+        Figure("real.kitti06_metric_ate_pct", metric_pct, "%", target=1.5, target_op="<=",
+               note=f"d3nav odometry on kitti:kitti06 ({n} frames, {path_m:.1f} m): metric_poses.txt SE(3)-aligned "
+                    f"(no scale fitted), {scale} scale from the published 1.65 m camera height, pitch from the road "
+                    "plane"),
+        Figure("real.selfcalib_fx_err_pct", 100 * abs(fx_assumed - fx_true) / fx_true, "%", target=3.0,
+               target_op="<=",
+               note=f"not a self-calibration: the camera assumed without a calibration file ({PRIOR_HFOV_DEG:g} deg "
+                    f"horizontal field of view) has fx {fx_assumed:.1f} px, KITTI's is {fx_true:.1f} px; d3nav does not "
+                    "estimate the focal length from the video (a nearly straight drive does not determine it)"),
+        Figure("real.selfcalib_ate_ratio", ate_assumed / ate_cal, "x", target=1.2, target_op="<=",
+               note=f"VO Sim(3) ATE on KITTI 06 as an MJPG video ({n} frames) opened without a calibration "
+                    f"({ate_assumed:.4f} m) over the same video with the true one ({ate_cal:.4f} m)"),
+    ]
+
+
+@register("real", figures=[*(f"real.s_per_frame.{s}" for s in PER_RECORDING), "real.projected_71k_frames_h"],
+          sources=SOURCES, needs=["kitti06"])
+def bench_cost(quick: bool) -> list[Figure]:
+    from pipelines.config import load_config
+    from pipelines.engine import Pipeline
+    from pipelines.runner import build
+    from pipelines.stages import default_stages
+
+    root, rec, n = _kitti(quick)
+    stages = [s for s in default_stages() if s.name in PER_RECORDING]
+    pipe = Pipeline(stages)
+    spec = f"kitti:{root}?id=kitti06" + (f"&clip=0-{(n - 1) / 10:g}" if n < len(rec) else "")
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = load_config(None, [f"build.workdir={tmp}", "build.workers=1", f"recordings={json.dumps([spec])}",
+                                 'splits.train=["kitti06"]', "splits.required=[]"], pipe.config_classes())
+        report = build(pipe, cfg, base_dir=Path(tmp))
+        failed = [(o.task.label, o.error) for o in report.outcomes if o.status == "failed"]
+        if failed:
+            raise RuntimeError(f"build of {spec} failed: {failed}")
+        secs = {o.task.stage: o.duration_s for o in report.outcomes if o.task.stage in PER_RECORDING}
+        frames = next(o.result.counts["frames"] for o in report.outcomes if o.task.stage == "ingest")
+        seg = next(o.result.provenance for o in report.outcomes if o.task.stage == "segmentation")
+    per = {s: secs[s] / frames for s in PER_RECORDING}
+    total = sum(per.values())
+    figs = [Figure(f"real.s_per_frame.{s}", v, "s/frame",
+                   note=f"stage {s} on KITTI 06 (1226x370 source, {frames} frames at 10 Hz), default config, one "
+                        "worker" + (f"; labeller: {json.dumps(seg)}" if s == "segmentation" else ""))
+            for s, v in per.items()]
+    figs.append(Figure("real.projected_71k_frames_h", total * DRIVE_FRAMES / 3600, "h",
+                       note=f"{total:.3f} s/frame over the per-recording stages x {DRIVE_FRAMES} frames, one worker "
+                            f"on this machine; slowest {max(per, key=per.get)} ({max(per.values()):.3f} s/frame); "
+                            "the segmentation figure is the labeller the default build found (see its note)"))
+    log.info("real: %s", {k: round(v, 4) for k, v in per.items()})
+    return figs
