@@ -262,6 +262,16 @@ def fuse(t_ns: np.ndarray, P: np.ndarray, Pc: np.ndarray, valid: np.ndarray, roa
                                          f"({res.counts['scale_source']} scale)"}
             warnings.append(f"camera height estimated from the road plane: {height:.2f} m "
                             f"({res.counts['scale_source']} scale, {len(metres)} frames)")
+    if not np.asarray(valid, bool).any():
+        warnings.append(f"the VO found no camera motion in {n} frames (a parked car, a static camera, frames "
+                        "without texture, or a clip too short to start from): every pose is the start pose and no trajectory is usable")
+    elif res.counts.get("scale_unknown"):
+        if height is not None and not np.isfinite(heights).any():
+            warnings.append(f"the VO scale is unknown: the camera height ({height:g} m) is known but the road plane "
+                            f"was found in none of the {n} frames (too short, too little road texture) and there "
+                            "is no speed or GPS (poses not metric)")
+        else:
+            warnings.append("no speed, camera height or GPS: the VO scale is unknown (poses not metric)")
     return {"result": res, "heights": heights, "camera_height_m": height, "camera_pitch_rad": pitch,
             "camera_geometry": geometry, "warnings": warnings}
 
@@ -325,8 +335,6 @@ class PoseGraph(Stage):
         counts = {k: v for k, v in res.counts.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
         if res.counts.get("gps_rejected_jumps"):
             warnings.append(f"{res.counts['gps_rejected_jumps']} GPS fixes rejected as jumps")
-        if res.counts.get("scale_unknown"):
-            warnings.append("no speed, camera height or GPS: the VO scale is unknown (poses not metric)")
         return StageResult(counts=counts, metrics={"valid_fraction": float(res.valid.mean())},
                            provenance={"pose": f"pose graph ({res.counts.get('scale_source')} scale)"},
                            warnings=warnings)

@@ -136,3 +136,51 @@ def test_eval_odometry_cli_prints_json_or_one_line_error(rec, tmp_path):
     assert r.exit_code == 0 and json.loads(r.stdout)["frames"] == 40
     r = CliRunner().invoke(app, ["eval-odometry", str(tmp_path / "missing.txt"), str(good)])
     assert r.exit_code != 0 and "missing.txt: not found" in r.output and "Traceback" not in r.output
+
+
+def _video(path, frames):
+    import cv2
+
+    h, w = frames[0].shape[:2]
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (w, h))
+    for f in frames:
+        vw.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+    vw.release()
+    return path
+
+
+def test_uncalibrated_videos_that_cannot_give_a_trajectory_say_why(rec, tmp_path, caplog):
+    """A dash-cam video with no calibration: the camera is assumed (camera.json says so); a
+    parked car, a clip too short for a road plane and a black first second each go through
+    with a message, not a crash."""
+    from pipelines.odometry import run_odometry
+    from pipelines.sources.video import VideoRecording
+
+    imgs = [img for _, img in rec.frames()]
+    with caplog.at_level(logging.WARNING):
+        s = run_odometry(VideoRecording(_video(tmp_path / "drive.avi", imgs)), tmp_path / "drive")
+    cam = json.loads((tmp_path / "drive" / "camera.json").read_text())
+    assert cam["source"] == "prior" and cam["calibration"]["intrinsics"]["hfov_deg"] == 70.0
+    assert cam["camera_height_m"] == 1.3 and cam["camera_geometry"]["height"]["source"] == "prior"
+    assert s["camera_source"] == "prior"
+    assert json.loads((tmp_path / "drive" / "metric.json").read_text())["scale_source"] == s["scale_source"]
+    assert len(read_kitti_poses(tmp_path / "drive" / "metric_poses.txt")) == len(imgs)
+    # 40 frames at 256x128: too few road landmarks for a plane, so no metric scale, and it says so
+    assert s["scale_source"] == "none"
+    assert "the VO scale is unknown: the camera height (1.3 m) is known but the road plane was found in none" \
+        in caplog.text
+
+    caplog.clear()
+    with caplog.at_level(logging.WARNING):
+        run_odometry(VideoRecording(_video(tmp_path / "parked.avi", [imgs[0]] * 30)), tmp_path / "parked")
+    assert "the VO found no camera motion in 30 frames (a parked car" in caplog.text
+    assert len(read_kitti_poses(tmp_path / "parked" / "metric_poses.txt")) == 30
+
+    caplog.clear()
+    with caplog.at_level(logging.WARNING):
+        run_odometry(VideoRecording(_video(tmp_path / "short.avi", imgs[:4])), tmp_path / "short")
+    assert "no camera motion in 4 frames" in caplog.text and "a clip too short to start from" in caplog.text
+
+    black = [np.zeros_like(imgs[0])] * 10 + imgs[10:]
+    s = run_odometry(VideoRecording(_video(tmp_path / "black.avi", black)), tmp_path / "black")
+    assert s["counts"]["frames_no_features"] == 10 and s["counts"]["frames_ok"] > 0
