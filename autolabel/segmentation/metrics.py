@@ -1,7 +1,8 @@
 """Segmentation metrics (DESIGN.md "Metric definitions").
 
 - **Per-class pixel IoU** of the semantic map: for class c, over all evaluated frames,
-  ``sum |pred == c & gt == c| / sum |pred == c | gt == c|`` (NaN when c never occurs).
+  ``sum |pred == c & gt == c| / sum |pred == c | gt == c|`` (NaN when c never occurs),
+  over the labelled pixels only where the ground truth has unlabelled ones (CamVid).
 - **Instance-matched mask IoU**: per frame and class, ground-truth and predicted
   instances are matched one-to-one by the Hungarian algorithm maximising the summed
   mask IoU; each ground-truth instance scores the IoU of its match, 0 when unmatched
@@ -136,12 +137,16 @@ class SegmentationMeter:
     inst_bf: dict[int, list[float]] = field(default_factory=dict)
     frames: int = 0
 
-    def update_semantic(self, pred: np.ndarray, gt: np.ndarray) -> None:
-        """One frame's predicted and ground-truth class maps (H, W), same shape."""
-        if pred.shape != gt.shape:
-            raise ValueError(f"prediction {pred.shape} and ground truth {gt.shape} differ in shape")
+    def update_semantic(self, pred: np.ndarray, gt: np.ndarray, valid: np.ndarray | None = None) -> None:
+        """One frame's predicted and ground-truth class maps (H, W), same shape; ``valid`` (H, W)
+        bool marks the labelled pixels (None: all), the others count for no class."""
+        if pred.shape != gt.shape or (valid is not None and valid.shape != gt.shape):
+            raise ValueError(f"prediction {pred.shape}, ground truth {gt.shape} and valid mask "
+                             f"{None if valid is None else valid.shape} differ in shape")
         for c in self.classes:
             p, g = pred == c, gt == c
+            if valid is not None:
+                p, g = p & valid, g & valid
             self.inter[c] = self.inter.get(c, 0) + int((p & g).sum())
             self.union[c] = self.union.get(c, 0) + int((p | g).sum())
         self.frames += 1
@@ -211,7 +216,7 @@ def evaluate_truths(model, truths: Sequence, inf, batch_size: int = 2, pictures:
             masks, scores, classes = d.masks[keep], d.scores[keep], classes[keep]
             sem = semantic_from_instances(classes, scores, masks, t.frame.shape[:2])
             if t.semantic is not None:
-                meter.update_semantic(sem, t.semantic)
+                meter.update_semantic(sem, t.semantic, t.valid)
             gm, gc = instances_from_ids(t.ids, t.classes)
             meter.update_instances(gm, gc, masks, classes)
             if len(samples) < pictures:

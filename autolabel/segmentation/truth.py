@@ -26,7 +26,9 @@ class FrameTruth:
     """One frame with its instance ground truth at the source resolution.
 
     ``frame`` (H, W, 3) uint8 RGB; ``ids`` (H, W) uint16 instance ids, 0 = none;
-    ``classes`` {id: d3nav class id}; ``semantic`` (H, W) uint8 d3nav ids or None.
+    ``classes`` {id: d3nav class id}; ``semantic`` (H, W) uint8 d3nav ids or None;
+    ``valid`` (H, W) bool, the pixels the ground truth labels (None: all; CamVid's
+    unlabelled pixels are False and the pixel metrics skip them).
     """
 
     frame: np.ndarray
@@ -34,6 +36,7 @@ class FrameTruth:
     classes: dict[int, int]
     semantic: np.ndarray | None
     source: str = ""
+    valid: np.ndarray | None = None
 
 
 def ground_truth_semantic(rec, index: int) -> np.ndarray | None:
@@ -84,8 +87,9 @@ def read_truth(rec, indices: Sequence[int]) -> list[FrameTruth]:
     out = []
     for i in indices:
         ids, classes = ground_truth_instances(rec, int(i))
+        valid = rec.semantic_valid(int(i)) if hasattr(rec, "semantic_valid") else None
         out.append(FrameTruth(rec.frame(int(i)), ids, classes, ground_truth_semantic(rec, int(i)),
-                              f"{rec.id}#{int(i)}"))
+                              f"{rec.id}#{int(i)}", valid))
     return out
 
 

@@ -461,6 +461,25 @@ def test_cityscapes_sample_reader_and_metrics(cityscapes_sample, tmp_path, tiny_
         read_truth(CityscapesRecording(bad, split="val"), [0])
 
 
+def test_camvid_frames_evaluate_and_train_like_any_source(tmp_path, tiny_ckpt, cache):
+    from autolabel.segmentation.evaluate import eval_segmentation
+    from tests.conftest import SHARED_DATA
+
+    root = SHARED_DATA / "camvid"
+    if not root.exists():
+        pytest.skip(f"{root} absent")
+    spec = f"camvid:{root}?split=val"
+    res = eval_segmentation([open_recording(spec, cache_dir=cache)], str(tiny_ckpt), out=str(tmp_path / "ev"),
+                            min_size=128, max_size=256, max_frames=2)
+    assert res["all"]["frames"] == 2 and set(res["all"]["pixel_iou"]) >= {"vehicle", "pedestrian", "two_wheeler"}
+    assert (tmp_path / "ev" / "overlay.png").is_file()
+    cfg = TrainConfig(train=(f"camvid:{root}?split=train&seq=0001TP",), heldout=(), arch=TINY_ARCH,
+                      min_size=128, max_size=256, steps=1, warmup_steps=1, frame_stride=30)
+    rep = train_segmenter(open_recording, cfg, RunConfig(out=str(tmp_path / "cv.pt"), cache_dir=str(cache), threads=1,
+                                                         progress=False))
+    assert rep["train_frames"] == 3 and rep["train_instances"] > 0
+
+
 # ----------------------------------------------------------------------------- the stage
 
 

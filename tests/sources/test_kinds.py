@@ -13,14 +13,14 @@ from pipelines.sources.spec import open_recording, parse_spec
 
 def test_every_reader_declares_its_kind():
     table = source_kinds()
-    assert list(table) == ["bdd", "video", "kitti", "cityscapes", "synthetic"]
+    assert list(table) == ["bdd", "video", "kitti", "cityscapes", "camvid", "synthetic"]
     assert [m.KIND for m in kinds.READERS] == list(table.values())
     assert SOURCES == {name: k.help for name, k in table.items()}
     for name, kind in table.items():
         assert source_kind(name) is kind and kind.name == name and kind.form.startswith(name + ":")
         assert kind.words and kind.help
     assert [n for n, k in table.items() if k.licence is None] == ["bdd", "video"]  # the user's own
-    assert [n for n, k in table.items() if k.citation] == ["kitti", "cityscapes"]
+    assert [n for n, k in table.items() if k.citation] == ["kitti", "cityscapes", "camvid"]
     with pytest.raises(SpecError, match="unknown recording kind 'lidar'; known kinds: bdd, "):
         source_kind("lidar")
 

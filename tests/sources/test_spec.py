@@ -103,7 +103,7 @@ def test_unknown_kind_lists_known_kinds():
         parse_spec("lidar:/data/x")
     for kind in SOURCES:
         assert kind in str(e.value)
-    assert set(SOURCES) == {"bdd", "video", "kitti", "cityscapes", "synthetic"}
+    assert set(SOURCES) == {"bdd", "video", "kitti", "cityscapes", "camvid", "synthetic"}
     with pytest.raises(SpecError, match="unknown recording kind"):
         open_recording(RecordingSpec("lidar", "x"))
     with pytest.raises(SpecError, match="inconsistent RecordingSpec"):
