@@ -134,7 +134,7 @@ def build(
         if ray_address:
             set_ = [*set_, f"build.ray_address={ray_address}"]
         if workdir is not None:
-            set_ = [f"build.workdir={workdir}", *set_]
+            set_ = [*workdir_overrides(workdir), *set_]
         if specs and recording:
             raise typer.BadParameter("give recordings as arguments or with --recording, not both")
         pipeline, cfg = _load(config, set_, recording)
@@ -157,6 +157,13 @@ def build(
     _summary(report)
     if not report.ok:
         raise typer.Exit(code=1)
+
+
+def workdir_overrides(workdir: Path) -> list[str]:
+    """``--workdir DIR``: the cache, manifests *and* the dataset go under DIR (a config's
+    ``build.output`` would otherwise put the dataset of every workdir in the same folder);
+    ``--set build.output=...`` after it still wins."""
+    return [f"build.workdir={workdir}", f"build.output={Path(workdir) / 'dataset'}"]
 
 
 def _summary(report) -> None:

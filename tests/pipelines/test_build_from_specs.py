@@ -98,3 +98,16 @@ def test_build_from_one_spec_ingests_each_block_only(tmp_path):
         assert ts.min() >= lo - 1e-6 and ts.max() < hi + 0.1 and len(ts) == pytest.approx((hi - lo) * 10, abs=1)
     # each block is its own recording, with its own fingerprint
     assert len({e.fingerprint for e in report.registry.entries}) == 3
+
+
+def test_workdir_puts_the_dataset_there_too(tmp_path):
+    from pipelines.cli import default_config_path, workdir_overrides
+    from pipelines.config import load_config
+    from pipelines.stages import default_pipeline
+
+    classes = default_pipeline().config_classes()
+    cfg = load_config(default_config_path(), workdir_overrides(tmp_path / "runs"), classes)
+    assert cfg.build.workdir == str(tmp_path / "runs") and cfg.build.output == str(tmp_path / "runs" / "dataset")
+    cfg = load_config(default_config_path(), [*workdir_overrides(tmp_path / "runs"), "build.output=/data/ds"], classes)
+    assert cfg.build.output == "/data/ds"
+    assert load_config(default_config_path(), [], classes).build.output == "work/dataset"  # make dataset as before
