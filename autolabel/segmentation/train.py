@@ -224,6 +224,12 @@ def _init_model(cfg: TrainConfig) -> Segmenter:
 
     from autolabel.segmentation.maskrcnn import CHECKPOINT_FORMAT
 
+    if cfg.init == "coco":  # torchvision's weights API + torch hub's cache (autolabel.weights)
+        from autolabel.weights import coco_maskrcnn, fetch
+
+        model = load_coco_maskrcnn(fetch(coco_maskrcnn())[0], cfg.init_sha256)[0]
+        model.refinable = True
+        return model
     path = Path(cfg.init)
     try:
         head = _t.load(path, map_location="cpu", weights_only=True)
@@ -405,7 +411,8 @@ def parse_args(argv: Sequence[str] | None) -> tuple[TrainConfig, RunConfig]:
     p.add_argument("--min-size", type=int, default=d.min_size, help="processing resolution: short side")
     p.add_argument("--max-size", type=int, default=d.max_size, help="processing resolution: long side cap")
     p.add_argument("--frame-stride", type=int, default=d.frame_stride)
-    p.add_argument("--init", default=None, help="start from this checkpoint (ours or torchvision's COCO file)")
+    p.add_argument("--init", default=None, help="start from this checkpoint (ours or torchvision's COCO file), "
+                                                "or 'coco': torchvision's COCO weights from torch hub's cache")
     p.add_argument("--init-sha256", default=None)
     p.add_argument("--freeze-detector", action="store_true", help="train the point head only")
     p.add_argument("--seed", type=int, default=d.seed)

@@ -70,6 +70,9 @@ class SegmentationConfig:
     # torchvision's maskrcnn_resnet50_fpn_coco-bf2d0c1e.pth and its sha256.
     coco_checkpoint: str | None = None
     coco_sha256: str | None = None
+    # coco: torchvision's COCO Mask R-CNN through its weights API, from torch hub's cache
+    # (downloaded into it when online; offline, the message says which file to put where).
+    weights: Literal["none", "coco"] = "none"
     # Extra detector label -> d3nav class entries (e.g. {autorickshaw: vehicle}).
     class_map: dict[str, str] = field(default_factory=dict)
     # Used in auto mode when present (relative paths: from the build's base folder).
@@ -123,7 +126,8 @@ def _resolve(path: str, base: Path) -> Path:
 def how_to_get_a_segmenter(cfg: SegmentationConfig) -> str:
     return ("train the synthetic-world segmenter with `make segmenter` (writes "
             f"{cfg.default_checkpoint} and its .sha256), or set segmentation.checkpoint=PATH "
-            "(+ segmentation.checkpoint_sha256=HEX), or segmentation.coco_checkpoint=PATH to "
+            "(+ segmentation.checkpoint_sha256=HEX), or segmentation.weights=coco for torchvision's COCO Mask "
+            "R-CNN (downloaded into torch hub's cache when online), or segmentation.coco_checkpoint=PATH to "
             "torchvision's maskrcnn_resnet50_fpn_coco-bf2d0c1e.pth (+ segmentation.coco_sha256=HEX)")
 
 
@@ -145,6 +149,10 @@ def choose_labeller(cfg: SegmentationConfig, base_dir: Path, rec) -> tuple[str, 
             return "model", _resolve(cfg.checkpoint, base_dir)
         if cfg.coco_checkpoint:
             return "coco", _resolve(cfg.coco_checkpoint, base_dir)
+        if cfg.weights == "coco":
+            from autolabel.weights import coco_maskrcnn, fetch
+
+            return "coco", fetch(coco_maskrcnn())[0]
         default = _resolve(cfg.default_checkpoint, base_dir)
         if default.is_file():
             return "model", default
@@ -224,6 +232,11 @@ class Segmentation(Stage):
             path, pinned = _resolve(cfg.checkpoint, base_dir), cfg.checkpoint_sha256
         elif cfg.coco_checkpoint:
             path, pinned = _resolve(cfg.coco_checkpoint, base_dir), cfg.coco_sha256
+        elif cfg.weights == "coco":  # identified by what torchvision publishes, fetched only when it runs
+            from autolabel.weights import coco_maskrcnn
+
+            w = coco_maskrcnn()
+            return {"weights": w.url, "sha256_prefix": w.sha256}
         else:
             path, pinned = _resolve(cfg.default_checkpoint, base_dir), None
             if not path.is_file():
