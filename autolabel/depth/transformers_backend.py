@@ -1,4 +1,5 @@
-"""Monocular depth networks of Hugging Face ``transformers`` (DPT, Depth-Anything) from a local folder.
+"""Monocular depth networks of Hugging Face ``transformers`` (DPT, Depth-Anything) from a local
+folder, or from the Hugging Face Hub at a pinned revision (:func:`hub_snapshot`).
 
 The user points ``path`` at a folder written by ``save_pretrained`` (``config.json``
 plus ``model.safetensors`` or ``pytorch_model.bin``, optionally
@@ -75,6 +76,43 @@ def weights_sha256(folder: Path) -> str:
         return _sha256_file(files[0])
     text = "".join(f"{p.name} {_sha256_file(p)}\n" for p in files)
     return hashlib.sha256(text.encode()).hexdigest()
+
+
+HUB_FILES = ("config.json", "preprocessor_config.json", "*.safetensors", "*.bin", "*.json")
+_REVISION = __import__("re").compile(r"^[0-9a-f]{40}$")
+
+
+def hub_snapshot(repo: str, revision: str, cache_dir: str | Path | None = None) -> Path:
+    """The folder of ``repo`` at ``revision`` (a 40-hex commit: a pinned revision, never a
+    branch) from the Hugging Face cache (``HF_HOME`` / ``HF_HUB_CACHE``), downloaded into it
+    with ``huggingface_hub.snapshot_download`` when absent and online. Offline and absent:
+    a :class:`MissingFileError` saying which files to put where. The weights are still
+    checked against ``depth.transformers_sha256`` by :class:`TransformersDepth`."""
+    try:
+        import huggingface_hub
+        from huggingface_hub.errors import LocalEntryNotFoundError
+    except ImportError as e:
+        raise D3navError("depth.transformers_repo needs huggingface_hub (installed with the transformers extra: "
+                         "pip install 'd3nav[transformers]')") from e
+    if not _REVISION.match(str(revision or "")):
+        raise DepthCheckpointError(f"depth.transformers_revision={revision!r}: expected the 40-hex commit of "
+                                   f"{repo} to pin (a branch or tag moves); see the repo's history on the Hub")
+    kw = dict(repo_id=repo, revision=revision, cache_dir=None if cache_dir is None else str(cache_dir),
+              allow_patterns=list(HUB_FILES))
+    try:
+        return Path(huggingface_hub.snapshot_download(local_files_only=True, **kw))
+    except LocalEntryNotFoundError:
+        pass
+    cache = Path(cache_dir) if cache_dir is not None else Path(huggingface_hub.constants.HF_HUB_CACHE)
+    where = cache / f"models--{repo.replace('/', '--')}" / "snapshots" / revision
+    log.warning("depth model %s@%s is not in the Hugging Face cache, downloading it", repo, revision[:8])
+    try:
+        return Path(huggingface_hub.snapshot_download(**kw))
+    except Exception as e:  # noqa: BLE001 - offline (connection, DNS, HTTP) errors of every kind end here
+        raise MissingFileError(where, f"{repo} at revision {revision} is not in the Hugging Face cache and could "
+                                      f"not be downloaded ({type(e).__name__}: {e}); on a machine with internet run "
+                                      f"`huggingface-cli download {repo} --revision {revision}` and copy its cache, "
+                                      "or save the model with save_pretrained and set depth.transformers_path") from e
 
 
 def require_transformers():

@@ -103,9 +103,13 @@ class DepthConfig:
     max_neighbour_offset: int = 15
     # Camera poses for multiview: the pose graph's (estimated) or the recording's own (evaluation).
     poses: Literal["pose_graph", "source"] = "pose_graph"
-    # transformers backend: a save_pretrained folder and the sha256 of its weights.
+    # transformers backend: a save_pretrained folder and the sha256 of its weights, or a Hub
+    # repo (e.g. depth-anything/Depth-Anything-V2-Small-hf) at a pinned 40-hex commit revision,
+    # fetched through huggingface_hub into its cache (offline: from the cache only).
     transformers_path: str | None = None
     transformers_sha256: str | None = None
+    transformers_repo: str | None = None
+    transformers_revision: str | None = None
     # Metric scale of relative outputs: auto = source depth > VO landmarks > road plane.
     scale: Literal["auto", "landmarks", "road", "source"] = "auto"
     # Depths beyond this are written as invalid, metres.
@@ -177,9 +181,17 @@ def _estimator(cfg: DepthConfig) -> DepthEstimator:
         return make_estimator("sgbm", config=cfg.sgbm)
     if cfg.backend == "source":
         return make_estimator("source", max_depth_m=cfg.max_depth_m)
+    if cfg.transformers_repo is not None:
+        if cfg.transformers_path is not None:
+            raise D3navError("depth.transformers_path and depth.transformers_repo both set: give one")
+        from autolabel.depth.transformers_backend import hub_snapshot
+
+        folder = hub_snapshot(cfg.transformers_repo, cfg.transformers_revision)
+        return make_estimator("transformers", path=folder, sha256=cfg.transformers_sha256)
     if cfg.transformers_path is None:
         raise D3navError("depth.backend=transformers needs depth.transformers_path (a folder written by "
-                         "save_pretrained) and depth.transformers_sha256")
+                         "save_pretrained) or depth.transformers_repo + depth.transformers_revision (the Hub), "
+                         "and depth.transformers_sha256")
     return make_estimator("transformers", path=cfg.transformers_path, sha256=cfg.transformers_sha256)
 
 

@@ -37,7 +37,7 @@ from autolabel.depth.multiview import (
     select_neighbours,
 )
 from autolabel.depth.pointcloud import backproject, semantic_occupancy, write_ply
-from pipelines.contracts.errors import D3navError
+from pipelines.contracts.errors import D3navError, MissingFileError
 
 MOVING = (6, 7, 8)  # synthetic ground-truth classes vehicle, two_wheeler, pedestrian
 WORLD = {"seed": 5, "frames": 24}  # 512x256 like the default build
@@ -441,6 +441,39 @@ def test_transformers_backend_output_is_made_metric_by_the_road(tmp_path, world)
     rel = np.abs(out.values[v] - gt[v]) / gt[v]
     # resampling blurs the depth edges (the tails); the surfaces come back within a few %
     assert v.mean() > 0.5 and np.median(rel) < 0.05 and np.mean(rel < 0.25) > 0.9
+
+
+def test_transformers_backend_from_the_hub_cache_at_a_pinned_revision(tmp_path, monkeypatch):
+    """depth.transformers_repo + _revision: huggingface_hub's cache layout (written here, so
+    no network), the weights still checked by sha256; offline and absent, the message says
+    what to fetch; a branch name is refused."""
+    pytest.importorskip("transformers", reason="transformers is not installed (the 'transformers' extra)")
+    import huggingface_hub
+
+    from autolabel.depth.transformers_backend import DepthCheckpointError, hub_snapshot
+    from pipelines.stages.depth import DepthConfig, _estimator
+
+    rev = "0123456789abcdef0123456789abcdef01234567"
+    cache = tmp_path / "hf"
+    snap = cache / "models--someone--tiny-depth" / "snapshots" / rev
+    sha = _tiny_depth_anything(snap)
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_CACHE", str(cache))
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_OFFLINE", True)
+    assert hub_snapshot("someone/tiny-depth", rev) == snap
+    est = _estimator(DepthConfig(backend="transformers", transformers_repo="someone/tiny-depth",
+                                 transformers_revision=rev, transformers_sha256=sha))
+    assert est.models == {f"depth_anything:{rev}": sha}
+    with pytest.raises(DepthCheckpointError, match="weights sha256 is .* expected 000"):
+        _estimator(DepthConfig(backend="transformers", transformers_repo="someone/tiny-depth",
+                               transformers_revision=rev, transformers_sha256="0" * 64))
+    with pytest.raises(MissingFileError, match="models--someone--absent/snapshots/" + rev + ".*huggingface-cli download "
+                                               "someone/absent --revision " + rev):
+        hub_snapshot("someone/absent", rev)
+    with pytest.raises(DepthCheckpointError, match="expected the 40-hex commit"):
+        hub_snapshot("someone/tiny-depth", "main")
+    with pytest.raises(D3navError, match="transformers_path and depth.transformers_repo both set"):
+        _estimator(DepthConfig(backend="transformers", transformers_repo="someone/tiny-depth",
+                               transformers_revision=rev, transformers_path=str(snap)))
 
 
 def test_transformers_backend_refuses_bad_checkpoints(tmp_path):
