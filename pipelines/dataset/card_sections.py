@@ -419,27 +419,37 @@ FRAME_COLUMN_STAGE = {
 
 
 def provenance_section(info: dict, build: dict, recs: list[dict]) -> str:
+    """One row per (column, source): the dataset-wide provenance of ``info.json`` and the
+    stages' per-recording provenance, with the recordings each applies to ("all" only
+    when it is every recording)."""
     n_rec = len(recs)
     per: dict[str, dict[str, set]] = {}
     for s in build["stages"]:
         for r in s["runs"]:
             for col, src in (r.get("provenance") or {}).items():
                 per.setdefault(col, {}).setdefault(f"{src} (stage `{s['name']}`)", set()).add(r["recording"] or "all")
-    rows = []
+    for col, srcs in per.items():  # a global stage repeating what the per-recording runs said adds nothing
+        if any("all" not in rids for rids in srcs.values()):
+            for k in [k for k, rids in srcs.items() if rids == {"all"}]:
+                del srcs[k]
+
+    def who(rids: set) -> str:
+        return "all" if "all" in rids or len(rids) >= n_rec else ", ".join(f"`{x}`" for x in sorted(rids))
+
+    rows, shown = [], set()
     for col, src in sorted((info.get("provenance") or {}).items()):
-        rows.append([f"`{col}`", src, "all"])
+        same = [k for k in per.get(col, {}) if k.startswith(src)]
+        rids = set().union(*(per[col][k] for k in same)) if same else {"all"}
+        shown.update((col, k) for k in same)
+        rows.append([f"`{col}`", src, who(rids)])
     for col, srcs in sorted(per.items()):
         for src, rids in sorted(srcs.items()):
-            if any(row[0] == f"`{col}`" and src.startswith(row[1]) for row in rows):
-                continue
-            who = "all" if "all" in rids or len(rids) == n_rec else ", ".join(f"`{x}`" for x in sorted(rids))
-            rows.append([f"`{col}`", src, who])
-    pose_src = next((r[1] for r in rows if r[0] == "`pose`"), None)
-    derived = []
+            if (col, src) not in shown:
+                rows.append([f"`{col}`", src, who(rids)])
+    pose_rows = [r for r in rows if r[0] == "`pose`"]
+    pose_src = pose_rows[0][1] if len(pose_rows) == 1 else ("the `pose` rows above" if pose_rows else None)
     for col in ("traj_future", "traj_past", "speed_mps", "yaw_rate"):
         if not any(r[0] == f"`{col}`" for r in rows):
-            derived.append([f"`{col}`", "computed from the poses" + (f"; `pose`: {pose_src}" if pose_src else ""),
-                            "all"])
-    rows += derived
+            rows.append([f"`{col}`", "computed from the poses" + (f"; `pose`: {pose_src}" if pose_src else ""), "all"])
     return md_table(["column", "provenance", "recordings"], rows)
 
