@@ -428,7 +428,7 @@ def provenance_section(info: dict, build: dict, recs: list[dict]) -> str:
         for r in s["runs"]:
             for col, src in (r.get("provenance") or {}).items():
                 per.setdefault(col, {}).setdefault(f"{src} (stage `{s['name']}`)", set()).add(r["recording"] or "all")
-    for col, srcs in per.items():  # a global stage repeating what the per-recording runs said adds nothing
+    for srcs in per.values():  # a global stage repeating what the per-recording runs said adds nothing
         if any("all" not in rids for rids in srcs.values()):
             for k in [k for k, rids in srcs.items() if rids == {"all"}]:
                 del srcs[k]

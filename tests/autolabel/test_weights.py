@@ -58,7 +58,11 @@ def test_a_wrong_download_or_cached_file_is_refused_and_not_kept(hub, tmp_path):
 
 
 def test_coco_weights_are_torchvisions_and_the_stage_keys_on_them(hub, tmp_path):
-    from pipelines.stages.segmentation import Segmentation, SegmentationConfig, how_to_get_a_segmenter
+    from pipelines.stages.segmentation import (
+        Segmentation,
+        SegmentationConfig,
+        how_to_get_a_segmenter,
+    )
 
     w = coco_maskrcnn()
     assert w.file_name == "maskrcnn_resnet50_fpn_coco-bf2d0c1e.pth" and w.sha256 == "bf2d0c1e"
