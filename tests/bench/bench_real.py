@@ -14,6 +14,11 @@ height alone, and what labelling a real-resolution recording costs (KITTI 06, 12
   default configs, one worker) on KITTI 06, seconds per frame from the manifest's stage
   times; ``real.projected_71k_frames_h`` sums them over the 71k frames of a one-hour-plus drive
   (one worker; the global stages, tokenizer training and shards, are not per frame and not in it).
+- ``real.tokenizer_camvid_psnr_gain_db``: the build's tokenizer recipe (default ``TrainConfig``,
+  600 steps, ``cpu`` preset, importance maps from the recordings' labels) trained on real
+  frames only (CamVid's three train drives and KITTI 06, through the build's ``ingest`` and
+  ``importance`` stages) and measured on CamVid's val drive (101 frames it never saw), PSNR
+  over the 8x16 area-downsample + bicubic code (24 bits per cell against 10 per token).
 """
 
 from __future__ import annotations
@@ -27,7 +32,8 @@ from tests.bench.harness import Figure, register
 
 log = logging.getLogger(__name__)
 
-SOURCES = ["pipelines/odometry.py", "pipelines/sources/video.py", "pipelines/sources/camera_prior.py",
+SOURCES = ["models/tokenizer_train.py", "models/vqvae.py", "models/vqvae_config.py", "pipelines/sources/camvid.py",
+           "pipelines/odometry.py", "pipelines/sources/video.py", "pipelines/sources/camera_prior.py",
            "pipelines/sources/kitti.py", "pipelines/sources/calib.py", "pipelines/stages", "pipelines/runner.py",
            "pipelines/engine.py", "autolabel/tracking.py", "autolabel/vo.py", "autolabel/pose_graph.py",
            "autolabel/scale.py"]
@@ -150,3 +156,47 @@ def bench_cost(quick: bool) -> list[Figure]:
                             "the segmentation figure is the labeller the default build found (see its note)"))
     log.info("real: %s", {k: round(v, 4) for k, v in per.items()})
     return figs
+
+
+@register("real", figures=["real.tokenizer_camvid_psnr_gain_db"], sources=SOURCES, needs=["camvid", "kitti06"])
+def bench_tokenizer_camvid(quick: bool) -> list[Figure]:
+    import numpy as np
+
+    from pipelines.config import load_config
+    from pipelines.engine import Pipeline
+    from pipelines.runner import build
+    from pipelines.stages.importance import Importance
+    from pipelines.stages.ingest import Ingest
+    from tests.bench.bench_tokenizer import _baseline_metrics, _metrics, _train
+    from tests.conftest import REPO, SHARED_DATA
+
+    cv, k6 = SHARED_DATA / "camvid", SHARED_DATA / "kitti06"
+    train = {f"camvid_train_{s}": f"camvid:{cv}?split=train&seq={s}" for s in ("0001TP", "0006R0", "0016E5")}
+    train["kitti06"] = f"kitti:{k6}?id=kitti06"
+    held = {"camvid_val_0016E5": f"camvid:{cv}?split=val&seq=0016E5"}
+    work = REPO / "work" / "bench" / "real"
+    pipe = Pipeline([Ingest(), Importance()])
+    cfg = load_config(None, [f"build.workdir={work}", "build.workers=1",
+                             f"recordings={json.dumps([*train.values(), *held.values()])}",
+                             f"splits.train={json.dumps(list(train))}", "splits.required=[train]"],
+                      pipe.config_classes())
+    report = build(pipe, cfg, base_dir=work)
+    if not report.ok:
+        raise RuntimeError(f"real tokenizer data failed: {report.failed_recordings}")
+    data = {rid: {"frames": report.output_dir("ingest", rid) / "frames",
+                  "importance": report.output_dir("importance", rid) / "importance"} for rid in [*train, *held]}
+    model = _train("real-camvid-kitti", data, list(train), importance=True, steps=20 if quick else 600)
+    rid = next(iter(held))
+    frames = np.load(data[rid]["frames"] / "frames.npy")
+    maps = np.load(data[rid]["importance"] / "importance.npy").astype(np.float32)
+    m, b = _metrics(model, frames, maps), _baseline_metrics(frames, maps, model.cfg.grid)
+    n_train = sum(len(np.load(data[r]["frames"] / "frames.npy", mmap_mode="r")) for r in train)
+    return [Figure("real.tokenizer_camvid_psnr_gain_db", m["psnr"] - b["psnr"], "dB",
+                   baselines={"8x16 area downsample + bicubic (0 dB by definition)": 0.0}, better="higher",
+                   target=1.0, target_op=">=",
+                   note=f"trained on {n_train} real frames (CamVid train drives + KITTI 06, 128x256 after the "
+                        f"build's crop), {20 if quick else 600} steps, importance-weighted; CamVid val "
+                        f"({len(frames)} frames, never seen): PSNR {m['psnr']:.2f} dB vs bicubic {b['psnr']:.2f} dB, "
+                        f"RMSE {m['rmse']:.4f} vs {b['rmse']:.4f}, masked RMSE {m.get('masked_rmse', float('nan')):.4f} "
+                        f"vs {b.get('masked_rmse', float('nan')):.4f} (importance from CamVid's labels), codes used "
+                        f"{m['codebook_usage']:.3f}")]
