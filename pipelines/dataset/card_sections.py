@@ -451,5 +451,16 @@ def provenance_section(info: dict, build: dict, recs: list[dict]) -> str:
     for col in ("traj_future", "traj_past", "speed_mps", "yaw_rate"):
         if not any(r[0] == f"`{col}`" for r in rows):
             rows.append([f"`{col}`", "computed from the poses" + (f"; `pose`: {pose_src}" if pose_src else ""), "all"])
-    return md_table(["column", "provenance", "recordings"], rows)
+    text = md_table(["column", "provenance", "recordings"], rows)
+    depth_cfg = (build.get("config") or {}).get("depth")
+    if any(r[0] == "`depth`" for r in rows) and isinstance(depth_cfg, dict):
+        if depth_cfg.get("boost"):
+            text += ("\n\nThe `depth` column is **boosted** (`depth.boost=true`): the backend ran at a low and a high "
+                     "resolution of the source frames, merged by edge density, with patch refinement.")
+        else:
+            text += ("\n\nThe `depth` column is **not boosted** (`depth.boost=false`, the default): at the build's "
+                     "128x256 processing, boosting (which reads the source frames) sharpens the depth edges but "
+                     "costs several times the depth stage's CPU time and did not lower AbsRel on held-out synthetic "
+                     "frames (bench figures `depth.default_boost_*`); set `depth.boost=true` for sharper edges.")
+    return text
 

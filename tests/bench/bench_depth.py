@@ -8,6 +8,10 @@
 - ``depth.boost_edge_f_ratio`` / ``depth.boost_absrel_ratio``: boosted multiview vs the
   better of its own low- and high-resolution inputs (same backend, same poses) on the
   512x256 source frames: depth-edge F-score, and AbsRel on the pixels all three cover;
+- ``depth.default_boost_edge_f_ratio`` / ``depth.default_boost_absrel_ratio`` /
+  ``depth.default_boost_cpu_ratio``: the depth stage as the default build runs it
+  (128x256 output) with ``depth.boost=true`` over the same stage without it, same seeds and
+  poses: edge F, static AbsRel and CPU time (whether boosting pays at the build's size);
 - ``depth.fps.<backend>`` / ``depth.fps.<backend>.boosted``: frames per CPU second (one
   thread) at 512x256; ``depth.stage_cpu_s_per_frame``: the default stage's whole cost.
 
@@ -100,7 +104,8 @@ def _build_and_evaluate(workdir: Path, seeds, frames: int, overrides=()):
 @register("depth", figures=[
     "depth.multiview_absrel", "depth.multiview_delta1", "depth.multiview_gt_poses_absrel",
     "depth.multiview_gt_poses_delta1", "depth.multiview_coverage", "depth.multiview_moving_absrel",
-    "depth.multiview_edge_f", "depth.stage_cpu_s_per_frame"], sources=SOURCES)
+    "depth.multiview_edge_f", "depth.stage_cpu_s_per_frame", "depth.default_boost_edge_f_ratio",
+    "depth.default_boost_absrel_ratio", "depth.default_boost_cpu_ratio"], sources=SOURCES)
 def bench_multiview(quick: bool) -> list[Figure]:
     seeds = HELD_OUT[:1] if quick else HELD_OUT
     frames = 40 if quick else 80
@@ -108,11 +113,24 @@ def bench_multiview(quick: bool) -> list[Figure]:
         wd = Path(tmp) / "w"
         _, est, cpu = _build_and_evaluate(wd, seeds, frames)
         _, gt, _ = _build_and_evaluate(wd, seeds, frames, ["depth.poses=source"])
+        # quick: a smoke run of the boosted stage on one recording (boosting costs ~5x)
+        b_seeds = seeds[:1] if quick else seeds
+        _, boosted, cpu_b = _build_and_evaluate(wd, b_seeds, frames, ["depth.boost=true"] +
+                                                (["depth.boosting.patches=false"] if quick else []))
     s_est, s_gt = _pooled(est, "static"), _pooled(gt, "static")
     mov = _pooled(est, "moving")
     flagged = sum(e["frames_flagged"] for e in est)
     n_frames = len(seeds) * frames
     edges = float(np.mean([e["edges"]["f"] for e in est]))
+    plain = est[:len(boosted)]
+    e_plain, e_b = float(np.mean([e["edges"]["f"] for e in plain])), float(np.mean([e["edges"]["f"] for e in boosted]))
+    a_plain, a_b = _pooled(plain, "static")["abs_rel"], _pooled(boosted, "static")["abs_rel"]
+    cpu_plain = cpu * len(boosted) / len(est)
+    boost_note = (f"depth stage at the build's 128x256 with depth.boost=true (reads the 512x256 source frames) vs "
+                  f"without, {len(boosted)} held-out seed(s) x {frames} frames, estimated poses: edge F "
+                  f"{e_b:.3f} vs {e_plain:.3f}, static AbsRel {a_b:.3f} vs {a_plain:.3f}, coverage "
+                  f"{_pooled(boosted, 'static')['coverage']:.2f} vs {_pooled(plain, 'static')['coverage']:.2f}, "
+                  f"CPU {cpu_b / (len(boosted) * frames):.2f} vs {cpu_plain / (len(boosted) * frames):.2f} s/frame")
     common = (f"{len(seeds)} held-out seeds ({', '.join(map(str, seeds))}) x {frames} frames, 128x256, static "
               f"pixels within {MAX_DEPTH:.0f} m; {flagged} of {n_frames} frames flagged (ego stopped, ...) and "
               f"left out; coverage {s_est['coverage']:.2f} of the ground-truth pixels (exact poses "
@@ -131,6 +149,9 @@ def bench_multiview(quick: bool) -> list[Figure]:
                note=f"moving-object pixels (classes 6, 7, 8): delta1 {mov['delta1']:.3f}, coverage "
                     f"{mov['coverage']:.2f} — the static-scene assumption fails there"),
         Figure("depth.multiview_edge_f", edges, "", note="depth-edge F-score at 128x256, tolerance 2 px"),
+        Figure("depth.default_boost_edge_f_ratio", e_b / max(e_plain, 1e-9), "x", note=boost_note),
+        Figure("depth.default_boost_absrel_ratio", a_b / max(a_plain, 1e-9), "x", note=boost_note),
+        Figure("depth.default_boost_cpu_ratio", cpu_b / max(cpu_plain, 1e-9), "x", note=boost_note),
         Figure("depth.stage_cpu_s_per_frame", cpu / n_frames, "s", target=0.3, target_op="<=",
                note="whole depth stage (default config: multiview at 128x256, 4 neighbours, reading frames, "
                     "writing npy/png/parquet), CPU seconds per frame with one thread"),

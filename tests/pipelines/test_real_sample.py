@@ -49,3 +49,4 @@ def test_real_sample_config_builds_a_valid_dataset_whose_card_names_each_labelle
     assert {s: info["splits"][s]["rows"] > 0 for s in ("train", "validation", "test")} == \
         {"train": True, "validation": True, "test": True}
     assert "CamVid" in card and "Cityscapes" in card and "KITTI" in card  # each source's licence and citation
+    assert "The `depth` column is **not boosted** (`depth.boost=false`, the default)" in card
