@@ -52,6 +52,7 @@ from pipelines.sources.base import (
     SpecView,
     check_timestamps,
 )
+from pipelines.sources.camera_prior import PRIOR_HFOV_DEG, prior_camera, prior_record, prior_words
 from pipelines.sources.images import png_size, read_image, to_rgb
 from pipelines.sources.paths import list_inside, resolve_inside
 
@@ -158,12 +159,17 @@ class KittiRecording(Recording):
         rec_id: recording id (default: the folder name).
         camera: ``auto`` (the first of ``image_0``, ``image_l``, ``image_2`` that holds
             PNGs) or one of those folder names.
+        calib: ``file`` (calib.txt's intrinsics) or ``auto``: withhold them and assume the
+            camera of :mod:`pipelines.sources.camera_prior` (no stereo), e.g. to measure what
+            a missing calibration costs against the ground truth.
     """
 
     source = "kitti"
 
-    def __init__(self, root: Path | str, rec_id: str | None = None, camera: str = "auto"):
+    def __init__(self, root: Path | str, rec_id: str | None = None, camera: str = "auto", calib: str = "file"):
         super().__init__()
+        if calib not in ("file", "auto"):
+            raise SourceError(root, f"calib={calib!r}: expected 'file' (calib.txt) or 'auto' (an assumed camera)")
         root = Path(root)
         if not root.is_dir():
             raise MissingFileError(
@@ -229,6 +235,16 @@ class KittiRecording(Recording):
         )
         # Offset of this camera from camera 0 in metres (camera-0 coordinates), from P.
         self._cam_offset = np.linalg.solve(self._camera.K, P[:, 3])
+        self._calibration = {"intrinsics": {"source": "file", "file": calib_path.name}}
+        if calib == "auto":
+            self._camera = prior_camera(self._width, self._height)
+            self._calibration = prior_record(self._width, PRIOR_HFOV_DEG, False, None, False)
+            self._calibration["intrinsics"]["how"] = ("calib=auto: calib.txt's intrinsics withheld; assumed "
+                                                      f"{PRIOR_HFOV_DEG:g} deg horizontal field of view, square "
+                                                      "pixels, centred principal point, no distortion, no stereo")
+            msg = f"calib=auto: {prior_words(self._calibration)}"
+            log.warning("%s: %s", root, msg)
+            self.report.notes.append(msg)
 
         # right camera
         self._right: list[Path] | None = None
@@ -242,7 +258,9 @@ class KittiRecording(Recording):
                         f"{len(right)} images whose names do not match the {len(self._left)} "
                         f"images of {left_dir}; expected one right image per left image",
                     )
-                if p_right not in rows:
+                if calib == "auto":
+                    log.info("%s: calib=auto, right camera %s not used (no stereo calibration)", root, right_dir)
+                elif p_right not in rows:
                     log.warning(
                         "%s: no %s row; right camera %s ignored", calib_path, p_right, right_dir
                     )
@@ -366,6 +384,10 @@ class KittiRecording(Recording):
         return self._camera
 
     @property
+    def calibration(self) -> dict:
+        return self._calibration
+
+    @property
     def camera_height_m(self) -> float | None:
         return KITTI_CAMERA_HEIGHT_M
 
@@ -392,16 +414,16 @@ class KittiRecording(Recording):
 
 
 def _open(spec: SpecView, path: Path, cache_dir: Path) -> KittiRecording:
-    return KittiRecording(path, rec_id=spec.id, camera=spec.get("camera", "auto"))
+    return KittiRecording(path, rec_id=spec.id, camera=spec.get("camera", "auto"), calib=spec.get("calib", "file"))
 
 
 KIND = SourceKind(
     name="kitti",
     help="KITTI odometry sequence: image_0/ or image_l/, calib.txt, times.txt, "
     "optional poses.txt (kitti:DIR)",
-    form="kitti:DIR[?camera=image_0]",
+    form="kitti:DIR[?camera=image_0][&calib=auto]",
     words="KITTI odometry sequences",
-    params={"camera": "str"},
+    params={"camera": "str", "calib": "str"},
     open=_open,
     licence=Licence(
         "cc-by-nc-sa-3.0",

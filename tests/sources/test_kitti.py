@@ -102,6 +102,24 @@ def test_kitti_round_trip_stereo(tmp_path, labels, left, right):
     assert rec.poses()[3, 2, 3] == pytest.approx(2.4)
 
 
+def test_kitti_calibration_withheld_assumes_a_camera(tmp_path, caplog):
+    import logging
+
+    from pipelines.sources.camera_prior import prior_camera
+    from pipelines.sources.spec import open_recording
+
+    root = make_kitti(tmp_path / "seq")
+    with caplog.at_level(logging.WARNING):
+        rec = open_recording(f"kitti:{root}?calib=auto", cache_dir=tmp_path / "c")
+    assert rec.camera == prior_camera(W, H) and rec.camera.bf is None
+    assert rec.calibration["intrinsics"]["source"] == "prior" and "calib=auto" in caplog.text
+    assert rec.capabilities == frozenset({CAP_POSES}) and rec.right_frame(0) is None  # no stereo without calib
+    assert rec.poses()[3, 2, 3] == pytest.approx(2.4)  # poses and timing as before
+    assert KittiRecording(root).calibration["intrinsics"]["source"] == "file"
+    with pytest.raises(SourceError, match="calib='maybe': expected 'file'"):
+        KittiRecording(root, calib="maybe")
+
+
 def test_kitti_colour_camera_moves_poses(tmp_path):
     root = make_kitti(tmp_path / "seq", left="image_2", right="image_3")
     rec = KittiRecording(root, rec_id="colour")

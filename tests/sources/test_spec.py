@@ -84,7 +84,7 @@ def test_spec_forms_agree_and_accessors():
         ("kitti:seq?camera", "is not key=value"),
         ("kitti:seq?camera=", "empty value"),
         ("kitti:seq?camera=a&camera=b", "given twice"),
-        ("kitti:seq?calib=x", "unknown parameter 'calib' for kitti"),
+        ("kitti:seq?lens=x", "unknown parameter 'lens' for kitti"),
         ("kitti:seq?col.timestamp=T", "apply to bdd and video only"),
         ("bdd:d?col.lattitude=Lat", "unknown logical column 'lattitude'"),
         ("kitti:seq?id=../x", "id '../x' must be a file name"),
