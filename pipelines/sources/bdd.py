@@ -104,7 +104,8 @@ class BddRecording(Recording):
 
     Args:
         root: the recording folder.
-        calib: calibration YAML (default: found in ``root``).
+        calib: calibration YAML (default: found in ``root``), or ``"auto"``: no file, the
+            camera of :mod:`pipelines.sources.camera_prior` is assumed (recorded, warned).
         columns: sensor CSV column mapping, logical name -> header, overriding
             :data:`pipelines.sources.sensors_csv.DEFAULT_COLUMNS`; the trajectory CSV's
             headers can be mapped with the keys ``traj_timestamp``, ``traj_x``,
@@ -211,6 +212,21 @@ class BddRecording(Recording):
     def _read_calibration(self, calib: Path | str | None) -> tuple[CameraModel, dict]:
         from pipelines.sources.calib import load_calibration
 
+        if isinstance(calib, str) and calib == "auto":
+            from pipelines.sources.camera_prior import (
+                PRIOR_HEIGHT_M,
+                PRIOR_HFOV_DEG,
+                prior_camera,
+                prior_record,
+                prior_words,
+            )
+
+            w, h = self._size
+            self._calibration = prior_record(w, PRIOR_HFOV_DEG, False, PRIOR_HEIGHT_M, False)
+            msg = f"calib=auto: {prior_words(self._calibration)}"
+            log.warning("%s: %s", self.root, msg)
+            self.report.notes.append(msg)
+            return prior_camera(w, h), {"mount_height": PRIOR_HEIGHT_M, "mount_pitch": None}
         path = self._find_calibration(calib)
         if calib is None:
             path = resolve_inside(path, self.root, what="calibration YAML")
@@ -219,7 +235,12 @@ class BddRecording(Recording):
             raise CalibrationError(path, f"calibration is for {cam.width}x{cam.height} frames but the "
                                    f"frames are {self._size[0]}x{self._size[1]}")
         self._files.append(Path(path))
+        self._calibration = {"intrinsics": {"source": "file", "file": Path(path).name}}
         return cam, extras
+
+    @property
+    def calibration(self) -> dict:
+        return self._calibration
 
     def _companions(self, sub: str) -> list[Path | None] | None:
         """Per-frame files ``<sub>/<same name>.png``; None when the folder is absent."""
@@ -495,8 +516,9 @@ def _align_poses(t: np.ndarray, pos: np.ndarray, rot: np.ndarray, frames_t: np.n
 
 
 def _open(spec: SpecView, path: Path, cache_dir: Path) -> BddRecording:
+    auto = (spec.get("calib") or "").lower() == "auto"
     return BddRecording(
-        path, calib=param_path(spec, "calib", path), columns=spec_columns(spec), rec_id=spec.id
+        path, calib="auto" if auto else param_path(spec, "calib", path), columns=spec_columns(spec), rec_id=spec.id
     )
 
 
@@ -504,7 +526,7 @@ KIND = SourceKind(
     name="bdd",
     help="Bengaluru Driving Dataset folder: rgb_img/<ms>.png, <id>.csv, calibration YAML "
     "(bdd:DIR?calib=calib.yaml)",
-    form="bdd:DIR[?calib=YAML]",
+    form="bdd:DIR[?calib=YAML|auto]",
     words="Bengaluru Driving Dataset-layout recordings (phone video with GPS / IMU)",
     params={"calib": "path"},
     columns=True,

@@ -173,6 +173,14 @@ def test_calibration_errors_and_fallbacks(tmp_path):
     ext = tmp_path / "shared_calib.yaml"  # an explicit calibration may live elsewhere
     ext.write_text(CALIB)
     assert BddRecording(root, calib=ext).camera.fx == 30.5
+    assert BddRecording(root, calib=ext).calibration["intrinsics"]["source"] == "file"
+    # no calibration at all: calib=auto assumes the stated camera instead of refusing
+    from pipelines.sources.camera_prior import PRIOR_HEIGHT_M, prior_camera
+    from pipelines.sources.spec import open_recording
+
+    rec = open_recording(f"bdd:{root}?calib=auto", cache_dir=tmp_path / "c")
+    assert rec.camera == prior_camera(W, H) and rec.camera_height_m == PRIOR_HEIGHT_M
+    assert rec.calibration["intrinsics"]["source"] == "prior" and any("calib=auto" in n for n in rec.report.notes)
 
 
 def test_corrupt_and_foreign_frames(tmp_path):
