@@ -21,6 +21,8 @@ TOKENIZER = ["tokenizer.model.stem_stride=8", "tokenizer.model.widths=[16, 16]",
 @pytest.mark.skipif(not all((SHARED_DATA / n).exists() for n in NEEDS),
                     reason=f"the real samples {', '.join(NEEDS)} are not all under {SHARED_DATA}")
 def test_real_sample_config_builds_a_valid_dataset_whose_card_names_each_labeller(tmp_path):
+    import yaml
+
     from pipelines.config import load_config
     from pipelines.dataset.card_render import write_card
     from pipelines.dataset.validate import validate_dataset
@@ -28,8 +30,12 @@ def test_real_sample_config_builds_a_valid_dataset_whose_card_names_each_labelle
     from pipelines.stages import default_pipeline
 
     pipe = default_pipeline()
-    cfg = load_config(REPO / "pipelines" / "configs" / "real-sample.yaml",
+    path = REPO / "pipelines" / "configs" / "real-sample.yaml"
+    # the config names ../shared/data from the repo root; the samples may live elsewhere (D3NAV_SHARED_DATA)
+    recs = [r.replace("../shared/data", str(SHARED_DATA)) for r in yaml.safe_load(path.read_text())["recordings"]]
+    cfg = load_config(path,
                       [f"build.workdir={tmp_path / 'w'}", f"build.output={tmp_path / 'ds'}", "build.workers=1",
+                       f"recordings={json.dumps(recs)}",
                        "segmentation.default_checkpoint=" + str(tmp_path / "no-segmenter.pt"), *TOKENIZER],
                       pipe.config_classes())
     report = build(pipe, cfg, base_dir=REPO)
