@@ -104,9 +104,10 @@ def resample_indices(t_ns: np.ndarray, fps: float, tolerance: float = 0.5):
     hi = np.clip(pos, 0, len(t) - 1)
     nearest = np.where(np.abs(t[hi] - grid) < np.abs(grid - t[lo]), hi, lo)
     ok = np.abs(t[nearest] - grid) <= tolerance * period
-    # a source frame serves one grid time only (the first)
-    _, first = np.unique(nearest, return_index=True)
-    once = np.zeros_like(ok)
-    once[first] = True
-    ok &= once
-    return grid[ok], nearest[ok], int((~ok).sum())
+    # a source frame serves one grid time only: the first one within tolerance (a sparse
+    # source, e.g. 1 Hz stills, is nearest to grid times it is too far from before its own)
+    cand = np.flatnonzero(ok)
+    _, first = np.unique(nearest[cand], return_index=True)
+    keep = np.zeros_like(ok)
+    keep[cand[first]] = True
+    return grid[keep], nearest[keep], int((~keep).sum())

@@ -97,3 +97,7 @@ def test_resample_indices():
     t5 = (np.arange(0, 11) * 200_000_000).astype(np.int64)  # 5 Hz source: every other grid slot is a gap
     grid, idx, gaps = resample_indices(t5, 10.0)
     assert len(idx) == 11 and gaps == 10
+    # 1 Hz stills (CamVid's train drives): every still is kept on the grid time it falls on
+    t1 = (np.arange(0, 6) * 1_000_000_000).astype(np.int64)
+    grid, idx, gaps = resample_indices(t1, 10.0)
+    assert idx.tolist() == list(range(6)) and np.array_equal(grid, t1) and gaps == 51 - 6
