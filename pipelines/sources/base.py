@@ -77,6 +77,8 @@ class Recording(abc.ABC):
 
     def __init__(self) -> None:
         self.report = ReadReport()
+        # readers replace it when the camera was assumed (see :attr:`calibration`)
+        self._calibration: dict = {"intrinsics": {"source": "file"}}
 
     # --- frames -------------------------------------------------------------
     @abc.abstractmethod
@@ -119,7 +121,7 @@ class Recording(abc.ABC):
         (``source``: ``file`` for the recording's own calibration; ``prior`` / ``spec`` for an
         assumed camera, see :mod:`pipelines.sources.camera_prior`), plus ``height`` when
         that was assumed or given in the spec."""
-        return {"intrinsics": {"source": "file"}}
+        return self._calibration
 
     # --- streams --------------------------------------------------------------
     def gps(self) -> GpsStream | None:

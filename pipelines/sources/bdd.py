@@ -216,6 +216,7 @@ class BddRecording(Recording):
             from pipelines.sources.camera_prior import (
                 PRIOR_HEIGHT_M,
                 PRIOR_HFOV_DEG,
+                announce,
                 prior_camera,
                 prior_record,
                 prior_words,
@@ -223,9 +224,7 @@ class BddRecording(Recording):
 
             w, h = self._size
             self._calibration = prior_record(w, PRIOR_HFOV_DEG, False, PRIOR_HEIGHT_M, False)
-            msg = f"calib=auto: {prior_words(self._calibration)}"
-            log.warning("%s: %s", self.root, msg)
-            self.report.notes.append(msg)
+            announce(self.root, f"calib=auto: {prior_words(self._calibration)}", self.report)
             return prior_camera(w, h), {"mount_height": PRIOR_HEIGHT_M, "mount_pitch": None}
         path = self._find_calibration(calib)
         if calib is None:
@@ -237,10 +236,6 @@ class BddRecording(Recording):
         self._files.append(Path(path))
         self._calibration = {"intrinsics": {"source": "file", "file": Path(path).name}}
         return cam, extras
-
-    @property
-    def calibration(self) -> dict:
-        return self._calibration
 
     def _companions(self, sub: str) -> list[Path | None] | None:
         """Per-frame files ``<sub>/<same name>.png``; None when the folder is absent."""

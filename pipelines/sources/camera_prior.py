@@ -25,9 +25,13 @@ behind the windscreen of a passenger car.
 
 from __future__ import annotations
 
+import logging
 import math
+from pathlib import Path
 
 from pipelines.contracts.camera import CameraModel
+
+log = logging.getLogger(__name__)
 
 PRIOR_HFOV_DEG = 70.0  # horizontal field of view assumed without a calibration, degrees
 PRIOR_HEIGHT_M = 1.3  # camera height above the road assumed without one, metres
@@ -48,15 +52,16 @@ def prior_camera(width: int, height: int, hfov_deg: float = PRIOR_HFOV_DEG) -> C
 
 
 def prior_record(width: int, hfov_deg: float, hfov_given: bool, height_m: float | None,
-                 height_given: bool) -> dict:
+                 height_given: bool, how: str | None = None) -> dict:
     """What the recording's ``calibration`` entry says about an assumed camera: the source
-    of the intrinsics and of the height (``prior`` or ``spec``), the values and how they were made."""
+    of the intrinsics and of the height (``prior`` or ``spec``), the values and how they were
+    made (``how``: the source's own words for the intrinsics, e.g. why it has no calibration)."""
     f = focal_from_hfov(width, hfov_deg)
     out = {"intrinsics": {
         "source": "spec" if hfov_given else "prior", "hfov_deg": float(hfov_deg), "fx": f,
-        "how": (f"hfov={hfov_deg:g} from the spec" if hfov_given else
-                f"no calibration file: assumed {hfov_deg:g} deg horizontal field of view") +
-               ", square pixels, principal point at the image centre, no distortion"}}
+        "how": how or ((f"hfov={hfov_deg:g} from the spec" if hfov_given else
+                        f"no calibration file: assumed {hfov_deg:g} deg horizontal field of view") +
+                       ", square pixels, principal point at the image centre, no distortion")}}
     if height_m is not None:
         out["height"] = {"source": "spec" if height_given else "prior", "value": float(height_m),
                          "how": f"height_m={height_m:g} from the spec" if height_given else
@@ -76,3 +81,16 @@ def prior_words(calibration: dict) -> str:
     if ht.get("source") in ("prior", "spec"):
         parts.append(f"camera height {ht['value']:g} m ({'given in the spec' if ht['source'] == 'spec' else 'assumed'})")
     return "; ".join(parts)
+
+
+_TOLD: set[str] = set()  # sources whose assumed camera this process has warned about
+
+
+def announce(where: Path, msg: str, report, loud: bool = True) -> None:
+    """Say that ``where`` (a video, a recording folder) has an assumed camera: a warning the
+    first time in this process (the registry and each stage open a recording again), debug
+    after, and always a note in the recording's ``report`` (manifest, card)."""
+    key = str(Path(where).resolve())
+    log.log(logging.WARNING if loud and key not in _TOLD else logging.DEBUG, "%s: %s", where, msg)
+    _TOLD.add(key)
+    report.notes.append(msg)

@@ -46,7 +46,13 @@ from pipelines.contracts.errors import (
 )
 from pipelines.contracts.licence import Licence
 from pipelines.sources.base import CAP_INSTANCE, CAP_SEMANTIC, Recording, SourceKind, SpecView
-from pipelines.sources.camera_prior import PRIOR_HFOV_DEG, prior_camera, prior_record, prior_words
+from pipelines.sources.camera_prior import (
+    PRIOR_HFOV_DEG,
+    announce,
+    prior_camera,
+    prior_record,
+    prior_words,
+)
 from pipelines.sources.images import read_image, to_rgb
 from pipelines.sources.paths import list_inside, resolve_inside
 
@@ -161,11 +167,12 @@ class CamVidRecording(Recording):
         self._size = (int(first.shape[1]), int(first.shape[0]))
         w, h = self._size
         self._camera = prior_camera(w, h)
-        self._calibration = prior_record(w, PRIOR_HFOV_DEG, False, None, False)
-        self._calibration["intrinsics"]["how"] = ("CamVid publishes no intrinsics for these frames: assumed "
-                                                  f"{PRIOR_HFOV_DEG:g} deg horizontal field of view, square pixels, "
-                                                  "centred principal point, no distortion")
-        self.report.notes.append(f"camera assumed: {prior_words(self._calibration)}")
+        self._calibration = prior_record(
+            w, PRIOR_HFOV_DEG, False, None, False,
+            how=f"CamVid publishes no intrinsics for these frames: assumed {PRIOR_HFOV_DEG:g} deg horizontal field "
+                "of view, square pixels, centred principal point, no distortion")
+        # expected for every CamVid drive: a note for the manifest and card, no warning
+        announce(root, f"camera assumed: {prior_words(self._calibration)}", self.report, loud=False)
         self._lut = _lut()
         self._cache: tuple[int, np.ndarray] | None = None
         log.info("camvid %s: %d frames %dx%d (%s/%s), %.1f s", self.id, len(self._images), w, h, split, seq,
@@ -194,10 +201,6 @@ class CamVidRecording(Recording):
     @property
     def camera(self) -> CameraModel:
         return self._camera
-
-    @property
-    def calibration(self) -> dict:
-        return self._calibration
 
     # --- labels -------------------------------------------------------------------------
     def camvid_ids(self, index: int) -> np.ndarray:

@@ -52,7 +52,13 @@ from pipelines.sources.base import (
     SpecView,
     check_timestamps,
 )
-from pipelines.sources.camera_prior import PRIOR_HFOV_DEG, prior_camera, prior_record, prior_words
+from pipelines.sources.camera_prior import (
+    PRIOR_HFOV_DEG,
+    announce,
+    prior_camera,
+    prior_record,
+    prior_words,
+)
 from pipelines.sources.images import png_size, read_image, to_rgb
 from pipelines.sources.paths import list_inside, resolve_inside
 
@@ -238,13 +244,11 @@ class KittiRecording(Recording):
         self._calibration = {"intrinsics": {"source": "file", "file": calib_path.name}}
         if calib == "auto":
             self._camera = prior_camera(self._width, self._height)
-            self._calibration = prior_record(self._width, PRIOR_HFOV_DEG, False, None, False)
-            self._calibration["intrinsics"]["how"] = ("calib=auto: calib.txt's intrinsics withheld; assumed "
-                                                      f"{PRIOR_HFOV_DEG:g} deg horizontal field of view, square "
-                                                      "pixels, centred principal point, no distortion, no stereo")
-            msg = f"calib=auto: {prior_words(self._calibration)}"
-            log.warning("%s: %s", root, msg)
-            self.report.notes.append(msg)
+            self._calibration = prior_record(
+                self._width, PRIOR_HFOV_DEG, False, None, False,
+                how=f"calib=auto: calib.txt's intrinsics withheld; assumed {PRIOR_HFOV_DEG:g} deg horizontal field "
+                    "of view, square pixels, centred principal point, no distortion, no stereo")
+            announce(root, f"calib=auto: {prior_words(self._calibration)}", self.report)
 
         # right camera
         self._right: list[Path] | None = None
@@ -382,10 +386,6 @@ class KittiRecording(Recording):
     @property
     def camera(self) -> CameraModel:
         return self._camera
-
-    @property
-    def calibration(self) -> dict:
-        return self._calibration
 
     @property
     def camera_height_m(self) -> float | None:

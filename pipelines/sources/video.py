@@ -85,6 +85,7 @@ from pipelines.sources.camera_prior import (
     HFOV_RANGE_DEG,
     PRIOR_HEIGHT_M,
     PRIOR_HFOV_DEG,
+    announce,
     prior_camera,
     prior_record,
     prior_words,
@@ -98,7 +99,6 @@ MAX_GRAB_AHEAD = 120  # frames; farther forward jumps (and any backward one) see
 SAMPLING_TOLERANCE_NS = 1_000_000  # a frame up to 1 ms before a target time counts as "at" it
 ASPECT_TOLERANCE = 0.005  # relative; calibration at another resolution of the same aspect is scaled
 SEEK_TOLERANCE_NS = 500_000  # a seek landing within 0.5 ms of the scanned timestamp is exact
-_TOLD_ASSUMED: set[str] = set()  # videos whose assumed camera this process has warned about
 
 
 def _open_capture(path: Path):
@@ -331,15 +331,7 @@ class VideoRecording(Recording):
         if hfov_deg is None:
             msg += ("; give calib=cam.yaml or hfov=DEG (the lens's horizontal field of view) for better "
                     "trajectories")
-        # loud once per video and process (the registry and each stage open it again)
-        key = str(self.path.resolve())
-        log.log(logging.WARNING if key not in _TOLD_ASSUMED else logging.DEBUG, "%s: %s", self.path, msg)
-        _TOLD_ASSUMED.add(key)
-        self.report.notes.append(msg)
-
-    @property
-    def calibration(self) -> dict:
-        return self._calibration
+        announce(self.path, msg, self.report)
 
     def _fit_calibration(self, cam: CameraModel) -> CameraModel:
         w, h = self._size
