@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from pipelines.contracts.camera import CameraModel
-from pipelines.contracts.classes import CLASS_ID, THING_IDS
+from pipelines.contracts.classes import CLASS_ID, thing_components
 from pipelines.contracts.errors import (
     CorruptFileError,
     FrameSizeError,
@@ -175,6 +175,7 @@ class CamVidRecording(Recording):
         announce(root, f"camera assumed: {prior_words(self._calibration)}", self.report, loud=False)
         self._lut = _lut()
         self._cache: tuple[int, np.ndarray] | None = None
+        self._inst_cache: tuple[int, np.ndarray, dict[int, int]] | None = None
         log.info("camvid %s: %d frames %dx%d (%s/%s), %.1f s", self.id, len(self._images), w, h, split, seq,
                  self._t_ns[-1] / 1e9)
 
@@ -238,19 +239,10 @@ class CamVidRecording(Recording):
         return self._instances(index)[1]
 
     def _instances(self, index: int) -> tuple[np.ndarray, dict[int, int]]:
-        import cv2
-
-        sem = self.semantic(index)
-        ids = np.zeros(sem.shape, np.uint16)
-        classes: dict[int, int] = {}
-        nxt = 1
-        for c in THING_IDS:
-            n, comp = cv2.connectedComponents((sem == c).astype(np.uint8), connectivity=8)
-            for k in range(1, n):
-                ids[comp == k] = nxt
-                classes[nxt] = int(c)
-                nxt += 1
-        return ids, classes
+        # instances() and instance_classes() are asked in turn for the same frame
+        if self._inst_cache is None or self._inst_cache[0] != index:
+            self._inst_cache = (index, *thing_components(self.semantic(index)))
+        return self._inst_cache[1], self._inst_cache[2]
 
     @property
     def capabilities(self) -> frozenset[str]:

@@ -180,10 +180,8 @@ def source_instances(rec, index: int, sem: np.ndarray) -> tuple[list[tuple[int, 
     ``rec.instances(i)`` (classes from ``instance_classes`` or the semantic majority) when
     the source has it, else 8-connected components of each thing class of ``sem``.
     """
-    import cv2
-
     from autolabel.segmentation.truth import majority_classes
-    from pipelines.contracts.classes import CLASS_ID
+    from pipelines.contracts.classes import CLASS_ID, thing_components
     from pipelines.sources.base import CAP_INSTANCE
 
     things = {CLASS_ID[n] for n in THING_NAMES}
@@ -202,11 +200,8 @@ def source_instances(rec, index: int, sem: np.ndarray) -> tuple[list[tuple[int, 
                     if m.any():
                         out.append((int(cls[k]), 1.0, m))
             return out, "source-provided instance ids"
-    for c in sorted(things):
-        n, lab = cv2.connectedComponents((sem == c).astype(np.uint8), connectivity=8)
-        for k in range(1, n):
-            out.append((c, 1.0, lab == k))
-    return out, "connected components of the source semantic map"
+    ids, cls = thing_components(sem)
+    return [(cls[k], 1.0, ids == k) for k in sorted(cls)], "connected components of the source semantic map"
 
 
 class Segmentation(Stage):
