@@ -25,6 +25,9 @@ from pipelines.contracts.fsutil import sha256_file
 log = logging.getLogger(__name__)
 
 
+_VERIFIED: dict[tuple[str, int, int], str] = {}  # (path, size, mtime_ns) -> sha256 of a checked file
+
+
 class WeightsError(D3navError):
     """Pretrained weights whose sha256 does not match what was published."""
 
@@ -73,10 +76,14 @@ def fetch(weights: PublishedWeights, download: bool = True) -> tuple[Path, str]:
     place = (f"download {weights.url} (on a machine with internet) and place it at {path} "
              f"(its sha256 starts with {want[:8]}); TORCH_HOME moves the cache")
     if path.is_file():
-        digest = sha256_file(path)
+        st = path.stat()
+        key = (str(path), st.st_size, st.st_mtime_ns)
+        # the segmentation stage asks once per recording: hash a 170 MB file once per process
+        digest = _VERIFIED.get(key) or sha256_file(path)
         if not digest.startswith(want):
             raise WeightsError(f"{path}: sha256 {digest} is not that of {weights.name} ({want}...): the file is "
                                f"corrupt or another model; delete it and {place}")
+        _VERIFIED[key] = digest
         return path, digest
     if not download:
         raise MissingFileError(path, f"{weights.name} is not in torch hub's cache: {place}")

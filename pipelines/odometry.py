@@ -110,13 +110,14 @@ def _run_odometry(rec, out: Path, tracker: TrackerConfig, vo: VOConfig, progress
         "scale_source": fused["result"].counts.get("scale_source"), "camera_height_m": fused["camera_height_m"],
         "camera_pitch_rad": fused["camera_pitch_rad"], "camera_geometry": geometry,
         "warnings": fused["warnings"]}, indent=1, sort_keys=True, default=float))
-    (out / "camera.json").write_text(json.dumps(camera_record(rec, fused), indent=1, sort_keys=True, default=float))
+    camera = camera_record(rec, fused)
+    (out / "camera.json").write_text(json.dumps(camera, indent=1, sort_keys=True, default=float))
     for w in fused["warnings"]:
         log.warning("%s: %s", rec.id, w)
     t3 = time.perf_counter()
     summary = {"frames": n, "tracking_s": t1 - t0, "vo_s": t2 - t1, "pose_graph_s": t3 - t2, "counts": res.counts,
                "scale_source": fused["result"].counts.get("scale_source"),
-               "camera_source": camera_record(rec, fused)["source"]}
+               "camera_source": camera["source"]}
     import cv2
 
     mid = n // 2

@@ -35,6 +35,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import re
 from pathlib import Path
 
 import numpy as np
@@ -79,7 +80,7 @@ def weights_sha256(folder: Path) -> str:
 
 
 HUB_FILES = ("config.json", "preprocessor_config.json", "*.safetensors", "*.bin", "*.json")
-_REVISION = __import__("re").compile(r"^[0-9a-f]{40}$")
+_REVISION = re.compile(r"^[0-9a-f]{40}$")
 
 
 def hub_snapshot(repo: str, revision: str, cache_dir: str | Path | None = None) -> Path:

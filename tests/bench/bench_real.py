@@ -73,7 +73,7 @@ def _calib_yaml(cam, path: Path) -> Path:
 def bench_camera(quick: bool) -> list[Figure]:
     import cv2
 
-    from autolabel.geometry import evaluate, to44
+    from autolabel.geometry import evaluate, read_kitti_poses, to44
     from pipelines.odometry import run_odometry
     from pipelines.sources.camera_prior import PRIOR_HFOV_DEG
     from pipelines.sources.video import VideoRecording
@@ -93,8 +93,6 @@ def bench_camera(quick: bool) -> list[Figure]:
             v = VideoRecording(video, calib, rec_id="kitti06")
             cv2.setRNGSeed(0)
             run_odometry(v, tmp / name)
-            from autolabel.geometry import read_kitti_poses
-
             runs[name] = (v.camera.fx, evaluate(read_kitti_poses(tmp / name / "poses.txt"), gt).ate_sim3_m,
                           read_kitti_poses(tmp / name / "metric_poses.txt"))
         if s is not None:
