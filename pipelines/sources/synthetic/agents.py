@@ -12,6 +12,8 @@ with rejection sampling so no agent ever overlaps the ego vehicle's footprint an
 moving agents do not overlap each other: vehicles weave and change their lateral
 position (no lanes), oncoming traffic keeps to the right half, some vehicles overtake
 and cut in front of the ego vehicle, pedestrians walk, stand, or cross anywhere.
+The agents the ego vehicle reacts to (:mod:`~pipelines.sources.synthetic.causes`) come
+first, on the paths the ego's drive planned for them; the rest are drawn around them.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import numpy as np
 
 import pipelines.sources.synthetic.meshes as mh
 from pipelines.contracts.classes import CLASS_ID
+from pipelines.sources.synthetic.causes import CauseTrack
 from pipelines.sources.synthetic.config import WorldConfig
 from pipelines.sources.synthetic.ego import (
     EGO_HALF_WIDTH,
@@ -180,6 +183,7 @@ class Agent:
     yaw: np.ndarray
     phase: np.ndarray  # walk-cycle phase, rad
     active: np.ndarray  # bool: on the built stretch of road
+    event: int = -1  # index into EgoTrack.causes when this agent is the cause of an ego event
 
     @property
     def klass(self) -> int:
@@ -388,6 +392,29 @@ class _Planner:
         yaw = np.where((f > 0) & (f < 1), math.atan2(d1 - d0, ds), idle)
         return _Path(s, d, 1.0, 0.3, 0.3, yaw_rel=yaw)
 
+    def cause_path(self, tr: CauseTrack, tpl: Template) -> _Path:
+        """The path of an agent the ego vehicle reacts to (planned with the ego's drive).
+
+        A vehicle parked on the ego's line is moved towards the kerb, if need be, until
+        the ego's actual path clears it by the margin :meth:`free` asks of everyone.
+        """
+        hl, hw = tpl.size[0] / 2, tpl.size[1] / 2
+        if tr.kind == "pedestrian":
+            direction = 1.0 if tr.d[-1] >= tr.d[0] else -1.0
+            return _Path(tr.s, tr.d, 1.0, 0.3, 0.3, yaw_rel=np.full(tr.s.shape, direction * math.pi / 2))
+        if not tr.parked:
+            return _Path(tr.s, tr.d, 1.0, hl, hw)
+        c = self.chk
+        es = self.s_e[c] + (EGO_LENGTH_FRONT - EGO_LENGTH_REAR) / 2
+        ehl = (EGO_LENGTH_FRONT + EGO_LENGTH_REAR) / 2
+        beside = np.abs(tr.s[c] - es) < ehl + hl + 1.5
+        d = float(tr.d[0])
+        if beside.any():
+            d = max(d, float(self.d_e[c][beside].max()) + EGO_HALF_WIDTH + hw + 0.65)
+        w = float(self.width(tr.s[:1])[0])
+        d = min(d, w / 2 - hw - 0.05)
+        return _Path(tr.s, np.full(tr.s.shape, d), 1.0, hl, hw, yaw_rel=np.zeros(tr.s.shape))
+
     def parked(self, half_l: float, half_w: float, angled: bool) -> _Path:
         rng, t = self.rng, self.t
         reach = float(self.s_e[-1] - self.s_e[0]) + 80.0
@@ -423,6 +450,23 @@ def _to_world(road: Road, p: _Path) -> tuple[np.ndarray, np.ndarray, np.ndarray,
     return x, y, np.unwrap(yaw), active
 
 
+def _make_agent(agent_id: int, kind: str, tpl: Template, road: Road, ego: EgoTrack, path: _Path,
+                rng: np.random.Generator, parked: bool, event: int = -1) -> Agent:
+    """An agent on a road-coordinate path: world track, walk phase and paint."""
+    x, y, yaw, active = _to_world(road, path)
+    speed = np.hypot(np.gradient(x), np.gradient(y)) / (ego.dt_ns * 1e-9)
+    phase = np.cumsum(speed) * (ego.dt_ns * 1e-9) * (2 * math.pi / 1.3) + rng.uniform(0, 6.3)
+    palette = _PAINT[kind]
+    second = _SECOND.get(kind, [(40, 40, 40)])
+    return Agent(
+        id=agent_id, kind=kind, template=tpl,
+        colour=srgb(palette[int(rng.integers(len(palette)))]) * rng.uniform(0.85, 1.1),
+        colour2=srgb(second[int(rng.integers(len(second)))]),
+        seed=int(rng.integers(1, 2**31 - 1)), parked=parked,
+        x=x, y=y, yaw=yaw, phase=phase, active=active, event=event,
+    )
+
+
 def build_traffic(cfg: WorldConfig, road: Road, ego: EgoTrack, rng: np.random.Generator) -> Traffic:
     """Draw every agent's path (rejection sampling, up to 30 tries each) and mesh."""
     plan = _Planner(cfg, road, ego, rng)
@@ -443,6 +487,12 @@ def build_traffic(cfg: WorldConfig, road: Road, ego: EgoTrack, rng: np.random.Ge
     jobs += [("parked", str(k)) for k in rng.choice(["car", "car", "auto", "two_wheeler"],
                                                      size=cfg.n_parked)]
     agents: list[Agent] = []
+    for e_i, tr in enumerate(ego.causes):
+        tpl = templates.get(tr.kind) or pedestrian_template(float(rng.uniform(0.9, 1.1)))
+        path = plan.cause_path(tr, tpl)
+        plan.taken.append(path)
+        agents.append(_make_agent(len(agents) + 1, tr.kind, tpl, road, ego, path, rng,
+                                  parked=tr.parked, event=e_i))
     dropped = 0
     for job, kind in jobs:
         tpl = templates.get(kind) or pedestrian_template(float(rng.uniform(0.85, 1.1)))
@@ -466,18 +516,8 @@ def build_traffic(cfg: WorldConfig, road: Road, ego: EgoTrack, rng: np.random.Ge
             dropped += 1
             continue
         plan.taken.append(path)
-        x, y, yaw, active = _to_world(road, path)
-        speed = np.hypot(np.gradient(x), np.gradient(y)) / (ego.dt_ns * 1e-9)
-        phase = np.cumsum(speed) * (ego.dt_ns * 1e-9) * (2 * math.pi / 1.3) + rng.uniform(0, 6.3)
-        palette = _PAINT[kind]
-        second = _SECOND.get(kind, [(40, 40, 40)])
-        agents.append(Agent(
-            id=len(agents) + 1, kind=kind, template=tpl,
-            colour=srgb(palette[int(rng.integers(len(palette)))]) * rng.uniform(0.85, 1.1),
-            colour2=srgb(second[int(rng.integers(len(second)))]),
-            seed=int(rng.integers(1, 2**31 - 1)), parked=job == "parked",
-            x=x, y=y, yaw=yaw, phase=phase, active=active,
-        ))
+        agents.append(_make_agent(len(agents) + 1, kind, tpl, road, ego, path, rng,
+                                  parked=job == "parked"))
     if dropped:
         log.debug("traffic: %d agents found no conflict-free path and were left out", dropped)
     return Traffic(agents, ego.t0_ns, ego.dt_ns)

@@ -19,7 +19,7 @@ from typing import Any
 from pipelines.contracts.errors import SpecError
 
 # Bump whenever the generated files change for the same parameters.
-GENERATOR_VERSION = "1.1.0"
+GENERATOR_VERSION = "1.2.0"
 
 
 @dataclass(frozen=True)
@@ -54,7 +54,9 @@ class WorldConfig:
     # --- ego vehicle --------------------------------------------------------------
     cruise_speed_mps: float = 9.0  # typical target speed; the drive varies it in 0-15 m/s
     max_speed_mps: float = 15.0
-    stops: int = 1  # full stops (1.5-4 s) during the drive, where the drive is long enough
+    stops: int = 1  # stops for a visible cause (a pedestrian crossing, a vehicle standing ahead)
+    swerves: int = 1  # vehicles parked on the ego's line that it pulls around
+    random_speed_changes: float = 0.5  # per minute: speed changes with no visible cause
     wheelbase_m: float = 2.7
     max_steer_rad: float = 0.6
     # --- agents ---------------------------------------------------------------------
@@ -186,6 +188,8 @@ class WorldConfig:
         need(0 < self.cruise_speed_mps <= self.max_speed_mps, "cruise_speed_mps",
              "must be in (0, max_speed_mps]")
         need(0 <= self.stops <= 50, "stops", "must be in [0, 50]")
+        need(0 <= self.swerves <= 50, "swerves", "must be in [0, 50]")
+        need(0 <= self.random_speed_changes <= 10, "random_speed_changes", "must be in [0, 10] per minute")
         need(1 <= self.wheelbase_m <= 8, "wheelbase_m", "must be in [1, 8] m")
         need(0.2 <= self.max_steer_rad <= 0.8, "max_steer_rad", "must be in [0.2, 0.8] rad")
         for key in ("n_vehicles", "n_two_wheelers", "n_pedestrians", "n_parked", "n_cut_ins"):

@@ -22,10 +22,21 @@ from __future__ import annotations
 
 import cmath
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
+from pipelines.sources.synthetic.causes import (
+    CAUSE_ID,
+    CAUSE_VEHICLES,
+    POTHOLE_SPEED_MPS,
+    SWERVE_CLEARANCE_M,
+    CauseTrack,
+    Crossing,
+    ParkedInPath,
+    StandingVehicle,
+    pothole_samples,
+)
 from pipelines.sources.synthetic.config import WorldConfig
 from pipelines.sources.synthetic.road import DS, EGO_START_S, Road
 
@@ -105,6 +116,9 @@ class EgoTrack:
     steer: np.ndarray
     camera_height: float
     camera_pitch: float
+    cause: np.ndarray | None = None  # (K,) uint8 ids into causes.CAUSES, per step
+    cause_event: np.ndarray | None = None  # (K,) int16 index into ``causes``, -1 = none
+    causes: list[CauseTrack] = field(default_factory=list)  # agents that cause events
 
     @property
     def n_steps(self) -> int:
@@ -163,33 +177,108 @@ def camera_pose(x: np.ndarray, y: np.ndarray, psi: np.ndarray, height: float,
     return out
 
 
-def _speed_plan(cfg: WorldConfig, road: Road, rng: np.random.Generator) -> np.ndarray:
-    """Target speed (m/s) per centreline sample: random stretches, capped in curves and
-    ramped down ahead of them with A_BRAKE."""
+def _smoothstep(x: np.ndarray) -> np.ndarray:
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * (3 - 2 * x)
+
+
+def _speed_plan(cfg: WorldConfig, road: Road, rng: np.random.Generator, off: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Target speed (m/s) and its cause id per centreline sample.
+
+    One cruise speed per recording; rare stretches at another speed with no visible
+    cause (``random_speed_changes`` per minute); capped in bends by lateral
+    acceleration and over potholes on the ego's line; braking (A_BRAKE) ahead of every
+    slower stretch, which inherits that stretch's cause.
+    """
     n = road.s.shape[0]
-    v = np.empty(n)
-    i = 0
-    while i < n:
-        span = int(rng.uniform(40.0, 120.0) / DS)
-        v[i:i + span] = np.clip(cfg.cruise_speed_mps * rng.uniform(0.5, 1.6), 1.5,
-                                cfg.max_speed_mps)
-        i += span
+    base = float(np.clip(cfg.cruise_speed_mps * rng.uniform(0.85, 1.15), 1.5, cfg.max_speed_mps))
+    v = np.full(n, base)
+    expected = cfg.duration_s * cfg.cruise_speed_mps * 0.6
+    for _ in range(int(rng.poisson(cfg.random_speed_changes * cfg.duration_s / 60.0))):
+        i = int((EGO_START_S + expected * rng.uniform(0.0, 1.0)) / DS)
+        span = int(rng.uniform(20.0, 60.0) / DS)
+        v[i:i + span] = np.clip(base * rng.uniform(0.55, 1.45), 1.5, cfg.max_speed_mps)
     win = int(20.0 / DS) | 1
     v = np.convolve(np.pad(v, win // 2, mode="edge"), np.ones(win) / win, mode="valid")
-    kappa = np.abs(road.curvature)
-    v = np.minimum(v, np.sqrt(A_LAT / np.maximum(kappa, 1e-6)))
+    cause = np.where(np.abs(v - base) > 0.05, CAUSE_ID["unexplained"], CAUSE_ID["free"])
+    for cap, name in ((np.sqrt(A_LAT / np.maximum(np.abs(road.curvature), 1e-6)), "bend"),
+                      (np.where(pothole_samples(road, off, cfg.pothole_density),
+                                POTHOLE_SPEED_MPS, np.inf), "pothole")):
+        binding = cap < v
+        v = np.where(binding, cap, v)
+        cause = np.where(binding, CAUSE_ID[name], cause)
     for j in range(n - 2, -1, -1):  # brake ahead of slow stretches
-        v[j] = min(v[j], math.sqrt(v[j + 1] ** 2 + 2 * A_BRAKE * DS))
-    return v
+        ramp = math.sqrt(v[j + 1] ** 2 + 2 * A_BRAKE * DS)
+        if ramp < v[j]:
+            v[j], cause[j] = ramp, cause[j + 1]
+    return v, cause
+
+
+def _plan_stops(road: Road, rng: np.random.Generator, n: int, expected: float) -> list[float]:
+    """Arc lengths (m) of the ``n`` stops, sorted: on the expected drive, 40 m or more
+    apart, where the road is nearly straight over the 35 m before them (so the camera
+    sees what stops the ego, not a facade around a bend)."""
+    out: list[float] = []
+    for _ in range(n):
+        for _try in range(30):
+            s_at = EGO_START_S + expected * rng.uniform(0.25, 0.9)
+            near = (road.s > s_at - 35.0) & (road.s < s_at + 5.0)
+            if (np.abs(road.curvature[near]) < 0.03).all() and all(abs(s_at - o) > 40.0 for o in out):
+                out.append(float(s_at))
+                break
+    return sorted(out)
+
+
+def _plan_swerves(cfg: WorldConfig, road: Road, rng: np.random.Generator, off: np.ndarray,
+                  avoid_s: list[float]) -> tuple[np.ndarray, np.ndarray, list[ParkedInPath]]:
+    """Vehicles parked on the ego's line and the line bent around them.
+
+    Returns the new offset (n,), per sample the index of the vehicle being passed (n,)
+    (-1 = none) and the vehicles. Each
+    stands where the road is nearly straight, 35 m or more from ``avoid_s`` (the stops),
+    covering the planned line; the line moves to pass it with SWERVE_CLEARANCE_M,
+    easing in over 14 m before it and out over 12 m after.
+    """
+    n_sw = min(cfg.swerves, int(cfg.duration_s // 8.0))
+    expected = cfg.duration_s * cfg.cruise_speed_mps * 0.6
+    w = road.width
+    which = np.full(off.shape, -1, np.int16)
+    parked: list[ParkedInPath] = []
+    for _ in range(n_sw):
+        kind = "car" if rng.uniform() < 0.6 else "auto"
+        hl, hw = CAUSE_VEHICLES[kind]
+        for _try in range(20):
+            sp = EGO_START_S + expected * rng.uniform(0.2, 0.9)
+            near = np.abs(road.s - sp) < 15.0
+            if (np.abs(road.curvature[near]) < 0.04).all() and all(abs(sp - a) > 35.0 for a in avoid_s):
+                break
+        else:
+            continue
+        avoid_s.append(sp)
+        i = int(round(sp / DS))
+        d_obs = float(min(off[i] + 0.4 + 0.3 * hw, w[i] / 2 - hw - 0.1))
+        target = d_obs - hw - EGO_HALF_WIDTH - SWERVE_CLEARANCE_M
+        ramp_in = _smoothstep((road.s - (sp - hl - 20.0)) / 14.0)
+        ramp_out = 1.0 - _smoothstep((road.s - (sp + hl + 3.0)) / 12.0)
+        wgt = np.minimum(ramp_in, ramp_out)
+        new = np.maximum(off + wgt * (np.minimum(off, target) - off), -w / 2 + 1.4)
+        which[(wgt > 0) & (off - new > 0.2)] = len(parked)
+        off = new
+        parked.append(ParkedInPath(kind, sp, d_obs))
+    return off, which, parked
 
 
 def simulate_ego(cfg: WorldConfig, road: Road, rng: np.random.Generator,
                  extra_s: float = 1.0) -> EgoTrack:
-    """Drive the road with pure-pursuit steering and a speed plan with stops.
+    """Drive the road with pure-pursuit steering and a speed plan that reacts to causes.
 
     Integrated at the IMU rate from the first frame time until ``extra_s`` seconds after
     the last one. The lateral offset from the centreline wanders (no lane discipline)
-    but keeps the car on the left half-ish of the road.
+    but keeps the car on the left half-ish of the road, and bends around vehicles parked
+    on it. Each stop has a visible cause (a pedestrian crossing ahead or a vehicle
+    standing ahead, see :mod:`~pipelines.sources.synthetic.causes`); the cause in force
+    at every step is recorded in :attr:`EgoTrack.cause`.
     """
     dt_ns = cfg.imu_dt_ns
     dt = dt_ns * 1e-9
@@ -203,14 +292,28 @@ def simulate_ego(cfg: WorldConfig, road: Road, rng: np.random.Generator,
     off = 0.2 * w + 0.5 * np.sin(2 * math.pi * road.s / rng.uniform(90, 160) + phase[0]) \
         + 0.35 * np.sin(2 * math.pi * road.s / rng.uniform(25, 45) + phase[1])
     off = np.clip(off, -w / 2 + 1.4, w / 2 - 1.4)
-    px, py = road.to_world(road.s, off)
-    v_plan = _speed_plan(cfg, road, rng)
 
-    # stops: arc lengths along the expected drive, only when there is time for them
+    # stops, each with a cause: where it will be (arc length), what it is
     n_stops = min(cfg.stops, int(cfg.duration_s // 9.0))
     expected = cfg.duration_s * cfg.cruise_speed_mps * 0.6
-    stops = sorted((EGO_START_S + expected * rng.uniform(0.15, 0.9, n_stops)).tolist())
-    holds = rng.uniform(1.5, 4.0, n_stops).tolist()
+    stop_s = _plan_stops(road, rng, n_stops, expected)
+    off, swerving, parked = _plan_swerves(cfg, road, rng, off, list(stop_s))
+    px, py = road.to_world(road.s, off)
+    v_plan, plan_cause = _speed_plan(cfg, road, rng, off)
+    v_cap_road = np.sqrt(A_LAT / np.maximum(np.abs(road.curvature), 1e-6))
+    events: list = []
+    for s_at in stop_s:
+        i = int(round(s_at / DS))
+        if rng.uniform() < 0.5:
+            # mostly from the far (right) kerb, so they are in the ego's way when it arrives
+            side = 1.0 if rng.uniform() < 0.3 else -1.0
+            d0 = side * (float(w[i]) / 2 + 0.6)
+            events.append(Crossing(s=s_at, d0=d0, d1=-d0, speed=float(rng.uniform(0.9, 1.3)),
+                                   ego_d=float(off[i]), ego_half_width=EGO_HALF_WIDTH))
+        else:
+            kind = "car" if rng.uniform() < 0.6 else "auto"
+            events.append(StandingVehicle(kind=kind, s_rear=s_at, hold_s=float(rng.uniform(1.0, 3.0)),
+                                          cruise=float(v_plan[i] * rng.uniform(0.8, 1.3))))
 
     x = np.empty(k_total + 1)
     y = np.empty(k_total + 1)
@@ -219,20 +322,22 @@ def simulate_ego(cfg: WorldConfig, road: Road, rng: np.random.Generator,
     a = np.empty(k_total)
     om = np.empty(k_total)
     st = np.empty(k_total)
+    cause = np.empty(k_total, np.uint8)
+    cause_event = np.full(k_total, -1, np.int16)
     i0 = int(EGO_START_S / DS)
     x[0], y[0] = px[i0], py[i0]
     psi[0] = math.atan2(py[i0 + 1] - py[i0 - 1], px[i0 + 1] - px[i0 - 1])
     v[0] = float(v_plan[i0]) * 0.8
     delta = 0.0
     idx = i0
-    stop_i, hold_left = 0, 0.0
     n_path = px.shape[0]
     for k in range(k_total):
+        t = k * dt
         # nearest path sample, searched forward from the last one
         lo, hi = idx, min(idx + 40, n_path - 1)
         seg = (px[lo:hi + 1] - x[k]) ** 2 + (py[lo:hi + 1] - y[k]) ** 2
         idx = lo + int(np.argmin(seg))
-        s_now = road.s[idx]
+        s_front = road.s[idx] + EGO_LENGTH_FRONT
         # steering: pure pursuit on the rear axle
         look = float(np.clip(2.5 + 0.6 * v[k], 4.0, 14.0))
         j = min(idx + int(look / DS), n_path - 1)
@@ -242,22 +347,26 @@ def simulate_ego(cfg: WorldConfig, road: Road, rng: np.random.Generator,
         target = math.atan2(2.0 * L * math.sin(alpha), max(math.hypot(dxp, dyp), 1e-3))
         target = float(np.clip(target, -cfg.max_steer_rad, cfg.max_steer_rad))
         delta += float(np.clip(target - delta, -0.8 * dt, 0.8 * dt))
-        # speed: plan, stop constraint, hold
+        # speed: the plan, then whatever stands or steps into the way
         v_t = float(v_plan[idx])
-        if stop_i < len(stops):
-            gap = stops[stop_i] - s_now
-            if hold_left > 0:
-                v_t = 0.0
-                hold_left -= dt
-                if hold_left <= 0:
-                    stop_i += 1
-            elif gap < 0.6 or v[k] < 0.05 and gap < 3.0:
-                v_t = 0.0
-                if v[k] == 0.0:
-                    hold_left = holds[stop_i]
-            else:
-                v_t = min(v_t, math.sqrt(2 * A_BRAKE * max(gap - 0.5, 0.0)))
-        acc = float(np.clip(1.2 * (v_t - v[k]), -4.0, A_ACCEL))
+        c = int(plan_cause[idx])
+        if swerving[idx] >= 0:
+            c, cause_event[k] = CAUSE_ID["swerve"], len(events) + swerving[idx]
+        swerve_event = int(cause_event[k])
+        for e_i, ev in enumerate(events):
+            lim = ev.limit(t, s_front, float(v[k]))
+            if lim < v_t:
+                v_t, cause_event[k] = lim, e_i
+                c = CAUSE_ID["stop_pedestrian"] if isinstance(ev, Crossing) else \
+                    CAUSE_ID["stop_vehicle" if ev.v == 0.0 else "follow"]
+            if isinstance(ev, StandingVehicle):
+                ev.step(t, dt, float(np.interp(ev.s_rear, road.s, v_cap_road)))
+        cause[k] = c
+        # a stop for something in the way tracks its braking curve closely (gain 3/s);
+        # the plan's changes are gentler (1.2/s)
+        stopping = cause_event[k] >= 0 and cause_event[k] != swerve_event
+        gain, floor = (3.0, -6.0) if stopping else (1.2, -4.0)
+        acc = float(np.clip(gain * (v_t - v[k]), floor, A_ACCEL))
         if v_t == 0.0 and v[k] < 0.3:
             acc = -v[k] / dt if v[k] <= 4.0 * dt else -4.0
         v_next = v[k] + acc * dt
@@ -272,5 +381,18 @@ def simulate_ego(cfg: WorldConfig, road: Road, rng: np.random.Generator,
         psi[k + 1] = psi[k] + omega * dt
         v[k + 1] = v_next
         a[k], om[k], st[k] = acc, omega, delta
+    t_grid = np.arange(k_total + 1) * dt
+    tracks = []
+    for ev in events:
+        if isinstance(ev, Crossing):
+            tracks.append(CauseTrack("pedestrian", "stop_pedestrian", *ev.track(t_grid)))
+        else:
+            s_rear = np.asarray(ev.s_track + [ev.s_rear])
+            s_c = s_rear + CAUSE_VEHICLES[ev.kind][0]
+            tracks.append(CauseTrack(ev.kind, "stop_vehicle", s_c, np.interp(s_c, road.s, off)))
+    for pv in parked:
+        tracks.append(CauseTrack(pv.kind, "swerve", np.full(k_total + 1, pv.s),
+                                 np.full(k_total + 1, pv.d), parked=True))
     return EgoTrack(t0_ns=t0_ns, dt_ns=dt_ns, x=x, y=y, psi=psi, v=v, a=a, omega=om, steer=st,
-                    camera_height=cfg.camera_height_m, camera_pitch=cfg.camera_pitch_rad)
+                    camera_height=cfg.camera_height_m, camera_pitch=cfg.camera_pitch_rad,
+                    cause=cause, cause_event=cause_event, causes=tracks)

@@ -89,6 +89,11 @@ class GroundTruth:
         """pyarrow Table, one row per agent per frame (3-D boxes; see the writer)."""
         return _parquet(self.root / "agents.parquet")
 
+    def ego(self):
+        """pyarrow Table, one row per frame: the ego's speed, acceleration, yaw rate and
+        the cause it is reacting to (see :mod:`pipelines.sources.synthetic.causes`)."""
+        return _parquet(self.root / "ego.parquet")
+
     def road(self):
         """pyarrow Table of the road centreline (s, x, y, heading, curvature, width)."""
         return _parquet(self.root / "road.parquet")
@@ -104,7 +109,7 @@ class GroundTruth:
         return _parquet(self.root / "gps.parquet")
 
     def files(self) -> list[Path]:
-        out = [self.root / n for n in ("world.json", "poses.txt", "agents.parquet", "road.parquet",
+        out = [self.root / n for n in ("world.json", "poses.txt", "agents.parquet", "ego.parquet", "road.parquet",
                                         "imu.parquet", "speed.parquet", "gps.parquet")]
         for sub in ("depth", "semantic", "instance"):
             out += [self.root / sub / n for n in self._names]

@@ -198,6 +198,28 @@ def _grey(v: np.ndarray) -> np.ndarray:
 # --- materials ---------------------------------------------------------------------
 
 
+def _pothole_field(s: np.ndarray, d: np.ndarray, density: float
+                   ) -> tuple[np.ndarray, np.ndarray, float]:
+    """Where potholes may be: candidate indices, their field value and the threshold
+    above which the asphalt is a hole (road coordinates s, d in metres)."""
+    ph = vnoise(s / 1.3, d / 1.3, 16)
+    thr = 1.08 - 0.06 * density + (0.5 if density == 0 else 0.0)
+    cand = np.flatnonzero(ph > thr - 0.17)
+    pc = ph[cand] + 0.12 * vnoise(s[cand] / 0.3, d[cand] / 0.3, 17) if cand.size else ph[cand]
+    return cand, pc, thr
+
+
+def pothole_mask(s: np.ndarray, d: np.ndarray, density: float) -> np.ndarray:
+    """True where the asphalt texture draws a pothole's hole at road coordinates
+    ``(s, d)`` (metres, arrays of one shape), for the world's ``pothole_density``."""
+    s = np.asarray(s, np.float64).ravel()
+    d = np.broadcast_to(np.asarray(d, np.float64), s.shape).ravel()
+    out = np.zeros(s.shape[0], bool)
+    cand, pc, thr = _pothole_field(s, d, float(density))
+    out[cand[pc > thr]] = True
+    return out
+
+
 def asphalt(h: Hits) -> np.ndarray:
     s, d, w = h.uv[:, 0], h.uv[:, 1], h.uv[:, 2]
     fp = h.fp
@@ -232,11 +254,8 @@ def asphalt(h: Hits) -> np.ndarray:
         k = cracked[np.abs(cr - 0.5) < 0.012]
         g[k] *= 1.0 - 0.65 * lod(0.1, fp[k])
     # potholes: dark irregular holes with a lighter broken rim
-    ph = vnoise(s / 1.3, d / 1.3, 16)
-    thr = 1.08 - 0.06 * dens + off
-    cand = np.flatnonzero(ph > thr - 0.17)
+    cand, pc, thr = _pothole_field(s, d, dens)
     if cand.size:
-        pc = ph[cand] + 0.12 * vnoise(s[cand] / 0.3, d[cand] / 0.3, 17)
         hole, rim = cand[pc > thr], cand[(pc > thr - 0.05) & (pc <= thr)]
         g[rim] = g[rim] * 1.4 + 0.03
         g[hole] = 0.05 + 0.1 * (pc[pc > thr] - thr)

@@ -22,7 +22,11 @@ Layout of ``<out>/<id>/`` (frames named by their integer timestamp in millisecon
     gt/instance/<ms>.png  uint16 agent ids, 0 = none (ids are stable across frames)
     gt/agents.parquet     one row per agent per frame: frame, timestamp_ns, agent_id,
                           class_id, kind, centre_x/y/z, size_l/w/h, yaw, active, parked,
-                          visible_px
+                          visible_px, cause (the ego cause this agent is at that frame,
+                          "" when none; see pipelines.sources.synthetic.causes)
+    gt/ego.parquet        one row per frame: frame, timestamp_ns, speed (m/s), accel
+                          (m/s^2), yaw_rate (rad/s), cause (why the ego drives as it
+                          does: causes.CAUSES), cause_agent_id (-1 = no agent)
     gt/gps.parquet        t_ns, lat, lon, alt, accuracy (fixes present) + *_clean columns
     gt/imu.parquet        t_ns, gyro_x..z, accel_x..z (noisy) + *_clean columns
     gt/speed.parquet      t_ns, speed (noisy), speed_clean
@@ -49,6 +53,7 @@ from pathlib import Path
 import numpy as np
 
 from pipelines.contracts.classes import CLASS_ID, CLASSES
+from pipelines.sources.synthetic.causes import CAUSES, frame_causes
 from pipelines.sources.synthetic.config import (
     GENERATOR_VERSION,
     WorldConfig,
@@ -171,7 +176,9 @@ def _write(cfg: WorldConfig, root: Path, rec_id: str, progress: bool, threads: i
         hi = np.stack([a.template.mesh.bounds()[1] for a in world.traffic.agents])
     rows: dict[str, list] = {k: [] for k in (
         "frame", "timestamp_ns", "agent_id", "class_id", "kind", "centre_x", "centre_y", "centre_z",
-        "size_l", "size_w", "size_h", "yaw", "active", "parked", "visible_px")}
+        "size_l", "size_w", "size_h", "yaw", "active", "parked", "visible_px", "cause")}
+    cause_ids, cause_events = frame_causes(world.ego.cause, world.ego.cause_event, world.ego.t0_ns,
+                                           world.ego.dt_ns, times_ns)
     frames = range(cfg.frames)
     if progress:
         from tqdm import tqdm
@@ -206,6 +213,8 @@ def _write(cfg: WorldConfig, root: Path, rec_id: str, progress: bool, threads: i
                 rows["active"].append(bool(box["active"][a_i]))
                 rows["parked"].append(ag.parked)
                 rows["visible_px"].append(int(fr.visible_px[ag.id]))
+                mine = ag.event >= 0 and cause_events[i] == ag.event
+                rows["cause"].append(CAUSES[cause_ids[i]] if mine else "")
 
     poses = world.ego.camera_poses(times_ns)
     streams = sample_streams(cfg, world.ego, int(times_ns[-1]), rng_for(cfg, SENSORS))
@@ -214,9 +223,19 @@ def _write(cfg: WorldConfig, root: Path, rec_id: str, progress: bool, threads: i
     agent_types = {
         "frame": pa.int32(), "timestamp_ns": pa.int64(), "agent_id": pa.int32(), "class_id": pa.uint8(),
         "kind": pa.string(), "active": pa.bool_(), "parked": pa.bool_(), "visible_px": pa.int32(),
+        "cause": pa.string(),
     }
     pq.write_table(pa.table({k: pa.array(v, type=agent_types.get(k, pa.float64()))
                              for k, v in rows.items()}), gt / "agents.parquet")
+    state = world.ego.state_at(times_ns)
+    agent_of_event = {a.event: a.id for a in world.traffic.agents if a.event >= 0}
+    pq.write_table(pa.table({
+        "frame": pa.array(np.arange(cfg.frames), pa.int32()),
+        "timestamp_ns": pa.array(times_ns, pa.int64()),
+        "speed": state["v"], "accel": state["a"], "yaw_rate": state["omega"],
+        "cause": pa.array([CAUSES[c] for c in cause_ids], pa.string()),
+        "cause_agent_id": pa.array([agent_of_event.get(int(e), -1) for e in cause_events], pa.int32()),
+    }), gt / "ego.parquet")
     s = streams
     ok = s.gps_valid
     pq.write_table(pa.table({
@@ -239,7 +258,7 @@ def _write(cfg: WorldConfig, root: Path, rec_id: str, progress: bool, threads: i
     rd = world.road
     pq.write_table(pa.table({"s": rd.s, "x": rd.x, "y": rd.y, "heading": rd.heading,
                              "curvature": rd.curvature, "width": rd.width}), gt / "road.parquet")
-    _write_world_json(cfg, world, rec_id, gt / "world.json", streams, times_ms)
+    _write_world_json(cfg, world, rec_id, gt / "world.json", streams, times_ms, cause_ids)
 
 
 def _write_text(cfg: WorldConfig, root: Path, rec_id: str, times_ms: list[int],
@@ -292,7 +311,7 @@ def _write_text(cfg: WorldConfig, root: Path, rec_id: str, times_ms: list[int],
 
 
 def _write_world_json(cfg: WorldConfig, world: World, rec_id: str, path: Path, s: Streams,
-                      times_ms: list[int]) -> None:
+                      times_ms: list[int], cause_ids: np.ndarray) -> None:
     kinds: dict[str, int] = {}
     for a in world.traffic.agents:
         key = ("parked_" if a.parked else "") + a.kind
@@ -331,6 +350,12 @@ def _write_world_json(cfg: WorldConfig, world: World, rec_id: str, path: Path, s
         },
         "counts": {**world.static.counts, "agents": len(world.traffic), "agent_kinds": kinds},
         "road": {"length_m": world.road.length, "sharp_turn_s": world.road.sharp_turn_s.tolist()},
+        "causes": {
+            "frames": {c: int((cause_ids == i).sum()) for i, c in enumerate(CAUSES)},
+            "agents": [{"agent_id": a.id, "kind": a.kind, "cause": world.ego.causes[a.event].cause,
+                        "s_m": float(world.ego.causes[a.event].s[0])}
+                       for a in world.traffic.agents if a.event >= 0],
+        },
         "conventions": {
             "world": "x east, y north, z up, metres",
             "camera": "OpenCV: x right, y down, z forward; poses camera-to-world",
