@@ -847,7 +847,8 @@ def test_projection_lands_on_the_ground_truth_road(gt):
         return on / max(total, 1), float(np.median(errs)) if errs else np.inf, total
 
     frac, err, total = measure(h0, p0)
-    assert total > 100 and frac >= 0.95 and err < 0.03, (frac, err, total)
+    # at least 60 waypoints in view (the drive stops for a while, so fewer lie over 3 m ahead)
+    assert total > 60 and frac >= 0.95 and err < 0.03, (frac, err, total)
     # wrong mountings put the path at the wrong depth; a lateral offset puts it off the road
     assert measure(h0, 0.0)[1] > 4 * err and measure(1.2, p0)[1] > 4 * err and measure(3 * h0, p0)[1] > 4 * err
     assert measure(h0, p0, dy=4.0)[0] < 0.5
