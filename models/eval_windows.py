@@ -31,8 +31,12 @@ class EvalWindows:
     (W, F) past-trajectory templates per frame; ``future_token`` (W,) the last input
     frame's future template; ``future_path`` / ``past_path`` (W, N, 2) that frame's
     ``traj_future`` / ``traj_past`` in metres (ego frame at t, x forward, y left; past
-    oldest first); ``recording`` (W,) ids and ``frame`` (W,) the last input frame's index.
-    Indexing gives ``(tokens, components)`` as the training sources do.
+    oldest first); ``recording`` (W,) ids and ``frame`` (W,) the last input frame's index;
+    ``future_cause`` (W,) object: the causes the source's ground truth gives over that
+    frame's future horizon (t, t + H], as a sorted ``"+"``-joined string (``"free"``,
+    ``"bend+stop_pedestrian"``), ``None`` where the dataset has no ``cause`` column or
+    the frames say nothing. Indexing gives ``(tokens, components)`` as the training
+    sources do.
     """
 
     vocab: Vocab
@@ -49,6 +53,7 @@ class EvalWindows:
     past_path: np.ndarray
     recording: np.ndarray
     frame: np.ndarray
+    future_cause: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.tokens.shape[0])
@@ -84,7 +89,9 @@ class EvalWindows:
         arrays = {k: getattr(self, k)[idx] for k in ("tokens", "components", "image_tokens", "past_tokens",
                                                       "future_token", "future_path", "past_path", "recording",
                                                       "frame")}
-        return EvalWindows(self.vocab, self.n_in, self.n_out, self.step, self.waypoint_dt, **arrays)
+        cause = None if self.future_cause is None else self.future_cause[idx]
+        return EvalWindows(self.vocab, self.n_in, self.n_out, self.step, self.waypoint_dt, **arrays,
+                           future_cause=cause)
 
 
 def _fixed_list(col, width: int, dtype) -> np.ndarray:
@@ -113,7 +120,9 @@ def load_windows(data_dir: str | Path, split: str = "test", n_in: int = 3, n_out
         if missing:
             raise ShardSchemaError(f"{f}: missing column(s) {missing}; the evaluation reads {list(EVAL_COLUMNS)} "
                                    f"(pipelines.contracts.schema.frame_schema())")
-    table = pa.concat_tables([pq.read_table(f, columns=list(EVAL_COLUMNS)) for f in sw.files])
+    has_cause = all("cause" in pq.read_schema(f).names for f in sw.files)  # optional (older datasets)
+    table = pa.concat_tables([pq.read_table(f, columns=list(EVAL_COLUMNS) + (["cause"] if has_cause else []))
+                              for f in sw.files])
     width = table.schema.field("traj_future").type.list_size
     if width <= 0 or width % 2:
         raise ShardSchemaError(f"{sw.files[0]}: traj_future is not a fixed-size list of 2N floats (x1, y1, ...)")
@@ -128,10 +137,13 @@ def load_windows(data_dir: str | Path, split: str = "test", n_in: int = 3, n_out
         "traj_future": _fixed_list(table.column("traj_future"), width, np.float64).reshape(-1, n_wp, 2),
         "traj_past": _fixed_list(table.column("traj_past"), width, np.float64).reshape(-1, n_wp, 2),
         "traj_future_valid": np.asarray(table.column("traj_future_valid").to_numpy(zero_copy_only=False), bool),
+        "cause": np.asarray(table.column("cause").to_pylist() if has_cause else [None] * table.num_rows,
+                            dtype=object),
     }
+    ahead = max(1, int(round(horizon * sw.info.fps)))  # frames in the future horizon
 
     out: dict[str, list] = {k: [] for k in ("tokens", "components", "image_tokens", "past_tokens", "future_token",
-                                            "future_path", "past_path", "recording", "frame")}
+                                            "future_path", "past_path", "recording", "frame", "future_cause")}
     order = list(dict.fromkeys(rid.tolist()))  # recordings in shard order, as ShardWindows streams them
     for r in order:
         rows = np.flatnonzero(rid == r)
@@ -153,17 +165,30 @@ def load_windows(data_dir: str | Path, split: str = "test", n_in: int = 3, n_out
             for k, v in (("tokens", seq), ("components", comp), ("image_tokens", img), ("past_tokens", past),
                          ("future_token", fut), ("future_path", cols["traj_future"][last]),
                          ("past_path", cols["traj_past"][last]), ("recording", r),
-                         ("frame", int(cols["frame_index"][last]))):
+                         ("frame", int(cols["frame_index"][last])),
+                         ("future_cause", _causes_ahead(cols, rows, loc[n_in - 1], ahead))):
                 out[k].append(v)
     if not out["tokens"]:
         raise DatasetError(f"{sw.info.root}: the {split} split has no window of {n_in}+{n_out} frames "
                            f"{stride_s} s apart with valid trajectories")
+    future_cause = np.asarray(out.pop("future_cause"), dtype=object)
     w = EvalWindows(vocab, n_in, n_out, sw.step, horizon / n_wp,
                     **{k: np.stack(v) if k in ("tokens", "components", "image_tokens", "past_tokens", "future_path",
-                                               "past_path") else np.asarray(v) for k, v in out.items()})
+                                               "past_path") else np.asarray(v) for k, v in out.items()},
+                    future_cause=future_cause if any(c is not None for c in future_cause) else None)
     if max_windows is not None and max_windows < len(w):
         w = w.subset(np.unique(np.linspace(0, len(w) - 1, max(1, max_windows)).round().astype(np.int64)))
     return w
+
+
+def _causes_ahead(cols: dict, rows: np.ndarray, at: int, ahead: int) -> str | None:
+    """The causes of the frames after row ``rows[at]`` within ``ahead`` frames of it
+    (rows: one recording's row indices in frame order), sorted and joined by "+"."""
+    fi = cols["frame_index"]
+    t = fi[rows[at]]
+    nxt = rows[at + 1:at + 1 + ahead]
+    names = {c for c in cols["cause"][nxt[(fi[nxt] > t) & (fi[nxt] <= t + ahead)]] if c}
+    return "+".join(sorted(names)) if names else None
 
 
 def batched(fn, x, batch_size: int):

@@ -26,7 +26,9 @@ baselines measured in the same call:
   the true future path's last segment differs from the current heading (x forward) by
   more than ``turn_deg`` (15 deg); *stopping* = the speed over the true path's last
   segment is below ``stop_mps`` (1 m/s; stopped vehicles are included); DTW of every
-  method on each and on their union;
+  method on each and on their union; and where the dataset has a ``cause`` column (the
+  synthetic world), by the cause ahead (:func:`models.traj_metrics.cause_subsets`):
+  *cause_stop* (a stop for a visible cause), *cause_turn*, *cause_free*;
 - **next frame** (Table 3 / Figure 4): the first output frame (``stride_s`` after the
   last input frame), generated after the input frames, ``BOS_TRAJ`` and the predicted
   trajectory token (its past-trajectory slot predicted too, as a deployed agent would:
@@ -71,7 +73,7 @@ from models.traj_baselines import (
     most_frequent_paths,
     past_token_table,
 )
-from models.traj_metrics import motion_subsets, path_metrics, template_paths, traj_prf
+from models.traj_metrics import cause_subsets, motion_subsets, path_metrics, template_paths, traj_prf
 
 log = logging.getLogger(__name__)
 
@@ -146,6 +148,11 @@ def trajectory_metrics(pred: np.ndarray, win: EvalWindows, train: EvalWindows, q
     subsets: dict = {"definition": (f"from the ground-truth future path: turning = its last segment heads more "
                                     f"than {turn_deg:g} deg from the current heading while moving; stopping = speed "
                                     f"over its last segment < {stop_mps:g} m/s (standing vehicles included)")}
+    if win.future_cause is not None:
+        masks.update(cause_subsets(win.future_cause))
+        subsets["definition"] += ("; from the dataset's cause column over the future horizon: cause_stop = a stop "
+                                  "for a visible cause ahead (stop_pedestrian, stop_vehicle), cause_turn = a bend "
+                                  "or a swerve and no such stop, cause_free = only free driving")
     for name, m in masks.items():
         subsets[name] = {"n": int(m.sum()), **{k_: path_metrics(p[m], win.future_path[m])["dtw_m"]
                                                for k_, p in paths.items()},

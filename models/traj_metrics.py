@@ -87,6 +87,25 @@ def motion_subsets(future: np.ndarray, waypoint_dt: float, turn_deg: float = 15.
     return {"turning": turning, "stopping": stopping, "turning_or_stopping": turning | stopping}
 
 
+STOP_CAUSES = ("stop_pedestrian", "stop_vehicle")
+TURN_CAUSES = ("bend", "swerve")
+
+
+def cause_subsets(future_cause: np.ndarray) -> dict[str, np.ndarray]:
+    """Boolean masks (B,) from the causes over each window's future horizon (``"+"``-joined
+    names per window, ``None`` where unknown; :class:`models.eval_windows.EvalWindows`).
+
+    ``cause_stop``: a stop for a visible cause lies ahead (a pedestrian crossing or a
+    vehicle standing in the way); ``cause_turn``: a bend or a swerve around a parked
+    vehicle and no such stop; ``cause_free``: nothing but free driving ahead.
+    """
+    sets = [set(c.split("+")) if c else set() for c in future_cause]
+    stop = np.array([bool(c & set(STOP_CAUSES)) for c in sets], bool)
+    turn = np.array([bool(c & set(TURN_CAUSES)) for c in sets], bool) & ~stop
+    free = np.array([c == {"free"} for c in sets], bool)
+    return {"cause_stop": stop, "cause_turn": turn, "cause_free": free}
+
+
 def path_metrics(pred: np.ndarray, true: np.ndarray) -> dict:
     """Mean DTW, ADE and FDE (metres) of paths (B, N, 2) against the true paths."""
     pred, true = np.asarray(pred, np.float64), np.asarray(true, np.float64)

@@ -209,6 +209,9 @@ def frame_schema(tokens_per_frame: int = DEFAULT_IMAGE_TOKENS, waypoints: int = 
         pa.field("yaw_rate", pa.float32(), nullable=False),
         pa.field("gps_lat", pa.float64(), nullable=True),
         pa.field("gps_lon", pa.float64(), nullable=True),
+        # why the ego drives as it does (source ground truth, e.g. the synthetic world's
+        # causes); null where the source does not say
+        pa.field("cause", pa.string(), nullable=True),
     ])
 
 

@@ -107,6 +107,9 @@ COLUMN_WORDS = {
     "yaw_rate": "yaw rate of the vehicle",
     "gps_lat": "raw GPS fix nearest in time (null where none)",
     "gps_lon": "raw GPS fix nearest in time (null where none)",
+    "cause": "why the ego drives as it does at this frame, from the source's ground truth (the synthetic "
+             "world: free, bend, pothole, stop_pedestrian, stop_vehicle, follow, swerve, unexplained); "
+             "null where the source does not say",
     "depth_png": "PNG, uint16 millimetres at 128x256, 0 = invalid",
     "semantic_png": "PNG, uint8 d3nav class ids at 128x256",
     "importance_png": "PNG, uint8 importance x 255 at 128x256",
@@ -414,7 +417,7 @@ FRAME_COLUMN_STAGE = {
     "traj_future_valid": "trajectories", "traj_past_valid": "trajectories",
     "traj_future_token": "trajectory_tokens", "traj_past_token": "trajectory_tokens", "pose": "pose_graph",
     "speed_mps": "pose_graph", "yaw_rate": "pose_graph", "gps_lat": "ingest (GPS stream)",
-    "gps_lon": "ingest (GPS stream)",
+    "gps_lon": "ingest (GPS stream)", "cause": "ingest (source ground truth)",
 }
 
 

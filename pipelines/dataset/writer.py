@@ -159,6 +159,7 @@ def frame_table(r: dict, schema):
         pa.array(r["yaw_rate"].astype(np.float32)),
         pa.array(lat, mask=~np.isfinite(lat), type=pa.float64()),
         pa.array(lon, mask=~np.isfinite(lon), type=pa.float64()),
+        pa.array(r.get("cause", [None] * n), type=pa.string()),
     ]
     return pa.Table.from_arrays(arrays, schema=schema)
 

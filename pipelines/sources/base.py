@@ -154,6 +154,11 @@ class Recording(abc.ABC):
         """Source-provided camera-to-world poses, float64 (N, 3, 4) metres; or None."""
         return None
 
+    def ego_causes(self) -> list[str] | None:
+        """Why the ego drives as it does at each frame (N,), from the source's ground
+        truth (names of :data:`pipelines.sources.synthetic.causes.CAUSES`); or None."""
+        return None
+
     # --- bookkeeping ----------------------------------------------------------
     @property
     def capabilities(self) -> frozenset[str]:

@@ -5,7 +5,9 @@ Input: the raw recording (``RAW``). Outputs:
 ``frames/``
     ``frames.npy``  uint8 (N, 128, 256, 3) RGB tokenizer frames (autolabel.frames rule)
     ``index.parquet``  frame_index int32, timestamp_ns int64, source_index int32,
-                        time_error_ns int64 (chosen source frame − grid time)
+                        time_error_ns int64 (chosen source frame − grid time),
+                        cause string (why the ego drives as it does, from the source's
+                        ground truth; null where the source has none)
     ``camera.json``  intrinsics of the source frames and of the 128x256 frames, the crop
                      plan, camera height (m) and pitch (rad) when known
 ``streams/``
@@ -112,11 +114,14 @@ class Ingest(Stage):
         arr.flush()
         del arr
         ts = rec.timestamps_ns
+        causes = rec.ego_causes()
         table = pa.table({
             "frame_index": pa.array(np.arange(len(src_idx), dtype=np.int32)),
             "timestamp_ns": pa.array(grid.astype(np.int64)),
             "source_index": pa.array(src_idx.astype(np.int32)),
             "time_error_ns": pa.array((ts[src_idx] - grid).astype(np.int64)),
+            "cause": pa.array([causes[int(i)] for i in src_idx] if causes is not None else
+                              [None] * len(src_idx), pa.string()),
         })
         pq.write_table(table, frames_dir / INDEX_FILE)
         (frames_dir / CAMERA_FILE).write_text(json.dumps({

@@ -132,10 +132,11 @@ class Shards(Stage):
         import pyarrow.parquet as pq
 
         fdir = ctx.inputs("frames")[rid]
-        idx = pq.read_table(fdir / INDEX_FILE, columns=["frame_index", "timestamp_ns"])
+        idx = pq.read_table(fdir / INDEX_FILE)
         fi = idx.column("frame_index").to_numpy().astype(np.int64)
         n = len(fi)
         ts = idx.column("timestamp_ns").to_numpy().astype(np.int64)
+        cause = idx.column("cause").to_pylist() if "cause" in idx.column_names else [None] * n
         cam = read_run_json(fdir / CAMERA_FILE, "the ingest stage's camera description")
 
         def same_frames(name: str, other: np.ndarray, path: Path):
@@ -213,7 +214,7 @@ class Shards(Stage):
             "recording_id": rid, "frame_index": fi, "timestamp_ns": ts, "image_tokens": img,
             "traj_future": fut, "traj_past": past, "traj_future_valid": fv, "traj_past_valid": pv,
             "traj_future_token": ft, "traj_past_token": pt, "pose": pose, "speed_mps": speed,
-            "yaw_rate": yaw, "gps_lat": lat, "gps_lon": lon, "camera": cam, "bad_pose": int(bad_pose.sum()),
+            "yaw_rate": yaw, "gps_lat": lat, "gps_lon": lon, "cause": cause, "camera": cam, "bad_pose": int(bad_pose.sum()),
         }
 
     def _read_labels(self, ctx, rid: str, n: int) -> dict[str, np.ndarray]:

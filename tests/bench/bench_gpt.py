@@ -219,7 +219,7 @@ def _reusable_checkpoint(ckpt: Path, data: Path) -> str | None:
 
 @register("gpt_synth", figures=["gpt.default_train_s", "gpt.traj_f1", "gpt.traj_accuracy", "gpt.traj_f1_mostfreq_baseline", "gpt.traj_dtw",
                                 "gpt.traj_dtw_mostfreq_baseline", "gpt.traj_dtw_cv_baseline", "gpt.next_frame_psnr",
-                                "gpt.copy_last_frame_psnr"],
+                                "gpt.copy_last_frame_psnr", "gpt.stop_cause_dtw_ratio_vs_cv"],
           # not tests/bench/quick_data.py: the quick (smoke) input never makes a stored figure
           sources=[*GPT_SOURCES, "models/gpt_eval.py", "models/eval_windows.py", "models/next_frame.py",
                    "models/traj_metrics.py", "models/traj_baselines.py", "models/trajectory_quantizer.py",
@@ -299,7 +299,8 @@ def bench_gpt_synth(quick: bool) -> list[Figure]:
                 if s["n"] else f"{name}: none")
 
     subsets_note = (f"DTW on subsets ({sub['definition']}): " + "; ".join(dtw_line(k) for k in
-                    ("turning", "stopping", "turning_or_stopping")))
+                    ("turning", "stopping", "turning_or_stopping", "cause_stop", "cause_turn", "cause_free")
+                    if k in sub))
     others = (f"ground-truth template (quantization floor) {tr['oracle_template']['dtw_m']:.1f} m; ADE / FDE model "
               f"{tr['model']['ade_m']:.2f} / {tr['model']['fde_m']:.2f} m, constant velocity {tr['cv']['ade_m']:.2f} / "
               f"{tr['cv']['fde_m']:.2f} m, constant turn rate {tr['ctrv']['ade_m']:.2f} / {tr['ctrv']['fde_m']:.2f} m")
@@ -340,6 +341,16 @@ def bench_gpt_synth(quick: bool) -> list[Figure]:
         Figure("gpt.traj_dtw_cv_baseline", tr["cv"]["dtw_m"], "m",
                note=f"last step of the row's traj_past (the causal odometry's past path) repeated; {subsets_note}"),
     ]
+    stop = sub.get("cause_stop")
+    if stop and stop["n"] and stop["cv"]:
+        figs.append(Figure(
+            "gpt.stop_cause_dtw_ratio_vs_cv", stop["model"] / stop["cv"], "x", target=0.8, target_op="<=",
+            better="lower", baselines={"constant turn rate / constant velocity": stop["ctrv"] / stop["cv"],
+                                       "past-token table / constant velocity": stop["past_table"] / stop["cv"]},
+            note=f"{head}; DTW of the model over constant velocity's on the {stop['n']} test windows with a stop "
+                 f"for a visible cause ahead (the dataset's cause column: a pedestrian crossing or a vehicle "
+                 f"standing in the way within the 4 s horizon): model {stop['model']:.1f} m, constant velocity "
+                 f"{stop['cv']:.1f} m. Target from #22: at least 20 % better than constant velocity"))
     if nf.get("skipped") is None:
         m, c = nf["model"], nf["copy_last"]
         figs.append(Figure("gpt.next_frame_psnr", m["psnr_db"], "dB",

@@ -125,6 +125,7 @@ def write_dataset(root: Path, recordings: dict[str, tuple[str, int]], k: int = K
                 "yaw_rate": pa.array(np.zeros(n), pa.float32()),
                 "gps_lat": pa.array([None] * n, pa.float64()),
                 "gps_lon": pa.array([None] * n, pa.float64()),
+                "cause": pa.array([None] * n, pa.string()),
             }
             table = pa.Table.from_pydict(cols, schema=schema)
             if drop_column:

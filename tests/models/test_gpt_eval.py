@@ -50,13 +50,14 @@ TEMPLATES = np.stack([straight(0.0), straight(2.0), straight(6.0), left_arc(4.0,
 
 def write_dataset(root: Path, recordings: dict[str, tuple[str, list[int]]], v_img: int = 16, t: int = 128,
                   grid=(8, 16), seed: int = 0, tokenizer_sha: str | None = None, drop: str | None = None,
-                  keep: float = 0.8) -> None:
+                  keep: float = 0.8, causes: dict[str, list[str | None]] | None = None) -> None:
     """A dataset folder whose frames move along ``TEMPLATES[kind]``.
 
     ``recordings``: id -> (split, template kind of every frame). A frame's future path is
     its kind's template (token = kind), its past path the same motion behind it (straight
     kinds: exact constant velocity), its past token the kind. Image tokens persist from
-    frame to frame with probability ``keep`` per cell.
+    frame to frame with probability ``keep`` per cell. ``causes``: id -> the ``cause``
+    column of that recording (null when absent).
     """
     import pyarrow as pa
     import pyarrow.parquet as pq
@@ -110,6 +111,7 @@ def write_dataset(root: Path, recordings: dict[str, tuple[str, list[int]]], v_im
                 "yaw_rate": pa.array(np.zeros(n), pa.float32()),
                 "gps_lat": pa.array([None] * n, pa.float64()),
                 "gps_lon": pa.array([None] * n, pa.float64()),
+                "cause": pa.array((causes or {}).get(rid, [None] * n), pa.string()),
             }
             tables.append(pa.Table.from_pydict(cols, schema=schema))
         table = pa.concat_tables(tables)
@@ -262,6 +264,32 @@ def test_stopping_and_turning_subsets_in_the_evaluation(tmp_path):
     assert sub["turning"]["n"] == int((w.future_token == 3).sum()) > 0
     assert sub["stopping"]["cv"] == pytest.approx(0, abs=1e-6)  # standing still: zero velocity is exact
     assert sub["turning"]["cv"] > 1.0 and sub["turning"]["oracle_template"] == pytest.approx(0, abs=1e-5)
+
+
+def test_cause_subsets_follow_the_cause_column(tmp_path):
+    """Windows are grouped by the causes over their future horizon (4 s = 40 frames at
+    10 Hz): a stop ahead wins over a bend; only-free is free; a dataset without causes
+    gets no cause subsets."""
+    ds = tmp_path / "ds"
+    causes = ["free"] * 50 + ["stop_pedestrian"] * 10 + ["bend"] * 40
+    write_dataset(ds, {"tr": ("train", [2] * 14), "te": ("test", [2] * 100)}, t=8, grid=(2, 4),
+                  causes={"te": causes})
+    w = load_windows(ds, "test", 3, 3, 0.1)
+    horizon = int(N_WP * DT * 10)
+    for last, got in zip(w.frame, w.future_cause, strict=True):
+        ahead = sorted({c for c in causes[last + 1:last + 1 + horizon]})
+        assert got == "+".join(ahead)
+    res = evaluate_dataset(save_gpt(tmp_path / "g.pt", gpt_cfg(t=8, grid=(2, 4))), ds, None, "test", 3, 3, 0.1,
+                           frames=False, speed_repeats=1)
+    sub = res["subsets"]
+    stop = np.array(["stop_pedestrian" in c for c in w.future_cause])
+    free = np.array([c == "free" for c in w.future_cause])
+    assert sub["cause_stop"]["n"] == int(stop.sum()) > 0 and sub["cause_free"]["n"] == int(free.sum()) > 0
+    assert sub["cause_turn"]["n"] == int(sum(c == "bend" or c == "bend+free" for c in w.future_cause)) > 0
+    assert "cause_stop" in sub["definition"]
+    plain = tmp_path / "plain"
+    write_dataset(plain, {"tr": ("train", [2] * 14), "te": ("test", [2] * 20)}, t=8, grid=(2, 4))
+    assert load_windows(plain, "test", 3, 3, 0.1).future_cause is None
 
 
 def test_trained_tiny_gpt_beats_the_most_frequent_template(tmp_path):

@@ -772,6 +772,16 @@ def test_real_stages_end_to_end(tmp_path):
     info = json.loads((ds / "meta/info.json").read_text())
     assert info["splits"]["train"]["rows"] == 100 and info["splits"]["validation"]["rows"] == 100
     assert info["splits"]["train"]["windows"] >= 1
+    # the cause column: the synthetic ground truth's per-frame cause, through ingest to the shards
+    import pyarrow.parquet as pq
+
+    from pipelines.sources.synthetic import open_synthetic
+
+    rows = pq.read_table(next((ds / "data").glob("train-*.parquet")), columns=["frame_index", "cause"])
+    rec = open_synthetic({"seed": 1, "frames": 100, "width": 256, "height": 128}, tmp_path / "w" / "cache")
+    truth = rec.ego_causes()
+    assert rows.column("cause").to_pylist() == [truth[i] for i in rows.column("frame_index").to_pylist()]
+    assert "stop_pedestrian" in truth
 
 
 

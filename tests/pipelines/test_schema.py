@@ -61,6 +61,7 @@ def test_frame_schema_columns():
     assert str(s.field("image_tokens").type.value_type) == "uint16"
     assert s.field("traj_future").type.list_size == 16 and s.field("pose").type.list_size == 12
     assert s.field("gps_lat").nullable and not s.field("speed_mps").nullable
+    assert s.field("cause").nullable and str(s.field("cause").type) == "string"
 
 
 @pytest.mark.parametrize("w,h", [(512, 256), (1226, 370), (640, 480), (2048, 1024), (100, 50)])

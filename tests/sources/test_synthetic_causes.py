@@ -132,3 +132,29 @@ def test_ground_truth_files_record_the_cause(tmp_path):
     assert (mine.visible_px > 0).mean() > 0.9
     assert (agents[agents.agent_id != aid].cause == "").all()
     assert math.isclose(float(ego.speed.min()), 0.0, abs_tol=1e-6)
+
+
+def test_ingest_carries_the_cause_into_the_frame_index(tmp_path):
+    """The ingest stage writes each dataset frame's cause (the source frame it took) into
+    frames/index.parquet, where the shards stage reads it; other sources leave it null."""
+    import json
+
+    from pipelines.config import load_config
+    from pipelines.engine import Pipeline
+    from pipelines.runner import build
+    from pipelines.sources.synthetic import SyntheticRecording
+    from pipelines.stages.ingest import INDEX_FILE, Ingest
+
+    p = Pipeline([Ingest()])
+    cfg = load_config(None, [f"build.workdir={tmp_path / 'w'}", "build.workers=1",
+                             'recordings=["synthetic:seed=1,frames=120,width=256,height=128"]',
+                             'splits.train=["synth-s0001"]', "splits.required=[train]", "ingest.fps=5.0"],
+                      p.config_classes())
+    report = build(p, cfg)
+    assert report.ok, [(o.task.label, o.error) for o in report.outcomes if o.status == "failed"]
+    index = pq.read_table(report.output_dir("ingest", "synth-s0001") / "frames" / INDEX_FILE)
+    src = next((tmp_path / "w").rglob("gt/world.json")).parent.parent
+    truth = SyntheticRecording(src).ego_causes()
+    got = index.column("cause").to_pylist()
+    assert got == [truth[i] for i in index.column("source_index").to_pylist()] and len(got) == 60
+    assert json.loads((src / "gt" / "world.json").read_text())["causes"]["frames"]["stop_pedestrian"] > 0

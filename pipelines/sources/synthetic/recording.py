@@ -160,6 +160,14 @@ class SyntheticRecording(BddRecording):
     def world(self) -> dict:
         return self.ground_truth.world()
 
+    def ego_causes(self) -> list[str] | None:
+        t = self.ground_truth.ego()
+        causes = t.column("cause").to_pylist()
+        if len(causes) != len(self):
+            raise MissingFileError(self.root / "gt" / "ego.parquet",
+                                   f"{len(causes)} rows, expected one per frame ({len(self)})")
+        return causes
+
 
 def cache_key(cfg: WorldConfig) -> str:
     """Short hash (16 hex digits) of :func:`spec_identity`, the cache folder name."""
