@@ -73,7 +73,13 @@ from models.traj_baselines import (
     most_frequent_paths,
     past_token_table,
 )
-from models.traj_metrics import cause_subsets, motion_subsets, path_metrics, template_paths, traj_prf
+from models.traj_metrics import (
+    cause_subsets,
+    motion_subsets,
+    path_metrics,
+    template_paths,
+    traj_prf,
+)
 
 log = logging.getLogger(__name__)
 
