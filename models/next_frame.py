@@ -92,13 +92,27 @@ def decode_tokens(tokenizer, tokens: np.ndarray, batch: int = 32) -> np.ndarray:
 
 def image_errors(pred: np.ndarray, target: np.ndarray) -> dict:
     """PSNR (dB, per frame then averaged over frames with a finite value) and RMSE of
-    intensities in [0, 1] between images (B, 3, H, W) in [-1, 1]."""
+    intensities in [0, 1] between images (B, 3, H, W) in [-1, 1]; ``table3``: the
+    paper's Table 3 columns (Abs Rel, Sq Rel, RMSE, a1-a3 of
+    :class:`models.vqvae.ReconMetrics`, on the images as 8-bit intensities)."""
+    from models.vqvae import ReconMetrics
+
     per = [psnr(a, b) for a, b in zip(pred, target, strict=True)]
     finite = [x for x in per if math.isfinite(x)]
     rmse = [float(np.sqrt(np.mean((np.asarray(a, np.float64) - b) ** 2))) / 2.0 for a, b in zip(pred, target,
                                                                                                     strict=True)]
-    return {"psnr_db": float(np.mean(finite)) if finite else None, "rmse": float(np.mean(rmse)) if rmse else None,
-            "identical_frames": int(len(per) - len(finite))}
+    out = {"psnr_db": float(np.mean(finite)) if finite else None, "rmse": float(np.mean(rmse)) if rmse else None,
+           "identical_frames": int(len(per) - len(finite))}
+    if len(pred):
+        def u8(x: np.ndarray) -> np.ndarray:  # (B, 3, H, W) in [-1, 1] -> (B, H, W, 3) uint8
+            return np.clip(np.rint((np.asarray(x, np.float32) + 1.0) * 127.5), 0, 255).astype(np.uint8).transpose(
+                0, 2, 3, 1)
+
+        acc = ReconMetrics()
+        acc.add(u8(target), u8(pred))
+        r = acc.result()
+        out["table3"] = {k: r[k] for k in ("abs_rel", "sq_rel", "rmse", "a1", "a2", "a3")}
+    return out
 
 
 def write_figure(path: str | Path, inputs: np.ndarray, pred: np.ndarray, truth: np.ndarray,

@@ -581,6 +581,8 @@ class ReconMetrics:
     - ``masked_rmse``: sqrt(Σ w e² / Σ w), w the importance map (DESIGN.md), when given;
     - ``a1``/``a2``/``a3``: fraction of (pixel, channel) values with
       max((g+ε)/(p+ε), (p+ε)/(g+ε)) < 1.25^i, ε = :data:`RATIO_EPS` (the paper's Table 2);
+    - ``abs_rel`` / ``sq_rel``: mean of |p−g| / (g+ε) and (p−g)² / (g+ε) over (pixel,
+      channel) values (the paper's Table 3 columns, on intensities);
     - ``psnr``: mean over frames of 10 log10(1 / mse_frame) dB (a perfect frame counts
       as 100 dB);
     - ``codebook_usage``: fraction of the codebook's codes that occur at least once;
@@ -595,6 +597,8 @@ class ReconMetrics:
         self.wsum = 0.0
         self.ratio_hits = np.zeros(3)
         self.ratio_n = 0
+        self.abs_rel = 0.0
+        self.sq_rel = 0.0
         self.psnr: list[float] = []
         self.counts = np.zeros(codebook_size or 1, np.int64)
 
@@ -616,6 +620,8 @@ class ReconMetrics:
         for i in range(3):
             self.ratio_hits[i] += float((r < 1.25 ** (i + 1)).sum())
         self.ratio_n += r.size
+        self.abs_rel += float((np.abs(p - g) / (g + RATIO_EPS)).sum(dtype=np.float64))
+        self.sq_rel += float((((p - g) ** 2) / (g + RATIO_EPS)).sum(dtype=np.float64))
         mse_f = e2.reshape(len(e2), -1).mean(1)
         self.psnr += [100.0 if m <= 1e-10 else float(10 * np.log10(1.0 / m)) for m in mse_f]
         if tokens is not None and self.k:
@@ -628,6 +634,8 @@ class ReconMetrics:
             out["masked_rmse"] = math.sqrt(self.wsq / self.wsum)
         for i in range(3):
             out[f"a{i + 1}"] = float(self.ratio_hits[i] / max(self.ratio_n, 1))
+        out["abs_rel"] = self.abs_rel / max(self.ratio_n, 1)
+        out["sq_rel"] = self.sq_rel / max(self.ratio_n, 1)
         if self.k and self.counts.sum():
             p = self.counts / self.counts.sum()
             nz = p[p > 0]

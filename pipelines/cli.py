@@ -480,6 +480,19 @@ def eval_gpt(ctx: typer.Context):
     raise typer.Exit(code=eval_main(_tool_args(ctx), find_tokenizer=dataset_tokenizer) or 0)
 
 
+@app.command("paper-tables", context_settings=PASSTHROUGH)
+def paper_tables(ctx: typer.Context):
+    """The paper's Tables 1-3 measured on a dataset's test split; options: d3nav paper-tables --help-tool.
+
+    Example: d3nav paper-tables --data work/world-model/dataset --gpt work/world-model/gpt --out work/paper-tables
+    """
+    _setup_logging(False)
+    from models.paper_tables import main as tables_main
+    from pipelines.manifest import dataset_tokenizer
+
+    raise typer.Exit(code=tables_main(_tool_args(ctx), find_tokenizer=dataset_tokenizer) or 0)
+
+
 @app.command()
 def sources():
     """List the recording sources and their spec syntax."""

@@ -8,10 +8,10 @@ from pathlib import Path
 
 import yaml
 
+from models.trajectory_quantizer import MIN_PATHS_PER_TEMPLATE, k_for_paths
 from pipelines.config import load_config
 from pipelines.sources.spec import parse_spec
 from pipelines.stages import default_pipeline
-from models.trajectory_quantizer import MIN_PATHS_PER_TEMPLATE, k_for_paths
 
 CONFIGS = Path(__file__).resolve().parents[2] / "pipelines" / "configs"
 
