@@ -219,7 +219,10 @@ def _reusable_checkpoint(ckpt: Path, data: Path) -> str | None:
 
 @register("gpt_synth", figures=["gpt.default_train_s", "gpt.traj_f1", "gpt.traj_accuracy", "gpt.traj_f1_mostfreq_baseline", "gpt.traj_dtw",
                                 "gpt.traj_dtw_mostfreq_baseline", "gpt.traj_dtw_cv_baseline", "gpt.next_frame_psnr",
-                                "gpt.copy_last_frame_psnr", "gpt.stop_cause_dtw_ratio_vs_cv"],
+                                "gpt.copy_last_frame_psnr"],
+          # only when the test split has windows with a stop for a visible cause ahead (the
+          # dataset's cause column; the quick smoke data has none)
+          optional=["gpt.stop_cause_dtw_ratio_vs_cv"],
           # not tests/bench/quick_data.py: the quick (smoke) input never makes a stored figure
           sources=[*GPT_SOURCES, "models/gpt_eval.py", "models/eval_windows.py", "models/next_frame.py",
                    "models/traj_metrics.py", "models/traj_baselines.py", "models/trajectory_quantizer.py",
