@@ -114,13 +114,14 @@ def load_windows(data_dir: str | Path, split: str = "test", n_in: int = 3, n_out
 
     sw = ShardWindows(data_dir, split, n_in, n_out, stride_s, "full", window_stride=window_stride)
     info, vocab, t = sw.info, sw.vocab, sw.info.tokens_per_frame
+    has_cause = True  # the optional cause column (older datasets lack it)
     for f in sw.files:
         names = set(pq.read_schema(f).names)
+        has_cause &= "cause" in names
         missing = [c for c in EVAL_COLUMNS if c not in names]
         if missing:
             raise ShardSchemaError(f"{f}: missing column(s) {missing}; the evaluation reads {list(EVAL_COLUMNS)} "
                                    f"(pipelines.contracts.schema.frame_schema())")
-    has_cause = all("cause" in pq.read_schema(f).names for f in sw.files)  # optional (older datasets)
     table = pa.concat_tables([pq.read_table(f, columns=list(EVAL_COLUMNS) + (["cause"] if has_cause else []))
                               for f in sw.files])
     width = table.schema.field("traj_future").type.list_size

@@ -175,11 +175,3 @@ def pothole_samples(road, off: np.ndarray, density: float, step: float = 0.1) ->
         if (b - a + 1) * step >= POTHOLE_MIN_M:
             slow |= (road.s >= s[a] - 1.0) & (road.s <= s[b] + 3.0)
     return slow
-
-
-def frame_causes(cause: np.ndarray, event: np.ndarray, t0_ns: int, dt_ns: int,
-                 times_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Cause ids and event indices (-1 = none) held at each frame time (ns): the values
-    of the IMU step the frame falls in (arrays (K,) per step -> (F,) per frame)."""
-    k = np.clip((np.asarray(times_ns, np.int64) - t0_ns) // dt_ns, 0, cause.shape[0] - 1)
-    return cause[k], event[k]

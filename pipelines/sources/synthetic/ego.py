@@ -134,6 +134,12 @@ class EgoTrack:
         tau = (t - (self.t0_ns + k * self.dt_ns)).astype(np.float64) * 1e-9
         return k, tau
 
+    def causes_at(self, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Cause ids and event indices (-1 = none) of the IMU steps that times ``t_ns``
+        (ns) fall in."""
+        k, _ = self._step(t_ns)
+        return self.cause[k], self.cause_event[k]
+
     def state_at(self, t_ns: np.ndarray) -> dict[str, np.ndarray]:
         """Body state at arbitrary times (ns): x, y, psi, v, a, omega (arrays like t_ns)."""
         k, tau = self._step(t_ns)
@@ -177,6 +183,17 @@ def camera_pose(x: np.ndarray, y: np.ndarray, psi: np.ndarray, height: float,
     return out
 
 
+def _curve_speed_cap(road: Road) -> np.ndarray:
+    """Speed (m/s) per centreline sample at which the lateral acceleration is A_LAT."""
+    return np.sqrt(A_LAT / np.maximum(np.abs(road.curvature), 1e-6))
+
+
+def _nearly_straight(road: Road, lo: float, hi: float, max_curvature: float) -> bool:
+    """|curvature| < ``max_curvature`` (1/m) over arc lengths (lo, hi) metres."""
+    near = (road.s > lo) & (road.s < hi)
+    return bool((np.abs(road.curvature[near]) < max_curvature).all())
+
+
 def _smoothstep(x: np.ndarray) -> np.ndarray:
     x = np.clip(x, 0.0, 1.0)
     return x * x * (3 - 2 * x)
@@ -202,7 +219,7 @@ def _speed_plan(cfg: WorldConfig, road: Road, rng: np.random.Generator, off: np.
     win = int(20.0 / DS) | 1
     v = np.convolve(np.pad(v, win // 2, mode="edge"), np.ones(win) / win, mode="valid")
     cause = np.where(np.abs(v - base) > 0.05, CAUSE_ID["unexplained"], CAUSE_ID["free"])
-    for cap, name in ((np.sqrt(A_LAT / np.maximum(np.abs(road.curvature), 1e-6)), "bend"),
+    for cap, name in ((_curve_speed_cap(road), "bend"),
                       (np.where(pothole_samples(road, off, cfg.pothole_density),
                                 POTHOLE_SPEED_MPS, np.inf), "pothole")):
         binding = cap < v
@@ -223,8 +240,7 @@ def _plan_stops(road: Road, rng: np.random.Generator, n: int, expected: float) -
     for _ in range(n):
         for _try in range(30):
             s_at = EGO_START_S + expected * rng.uniform(0.25, 0.9)
-            near = (road.s > s_at - 35.0) & (road.s < s_at + 5.0)
-            if (np.abs(road.curvature[near]) < 0.03).all() and all(abs(s_at - o) > 40.0 for o in out):
+            if _nearly_straight(road, s_at - 35.0, s_at + 5.0, 0.03) and all(abs(s_at - o) > 40.0 for o in out):
                 out.append(float(s_at))
                 break
     return sorted(out)
@@ -250,8 +266,7 @@ def _plan_swerves(cfg: WorldConfig, road: Road, rng: np.random.Generator, off: n
         hl, hw = CAUSE_VEHICLES[kind]
         for _try in range(20):
             sp = EGO_START_S + expected * rng.uniform(0.2, 0.9)
-            near = np.abs(road.s - sp) < 15.0
-            if (np.abs(road.curvature[near]) < 0.04).all() and all(abs(sp - a) > 35.0 for a in avoid_s):
+            if _nearly_straight(road, sp - 15.0, sp + 15.0, 0.04) and all(abs(sp - a) > 35.0 for a in avoid_s):
                 break
         else:
             continue
@@ -300,7 +315,7 @@ def simulate_ego(cfg: WorldConfig, road: Road, rng: np.random.Generator,
     off, swerving, parked = _plan_swerves(cfg, road, rng, off, list(stop_s))
     px, py = road.to_world(road.s, off)
     v_plan, plan_cause = _speed_plan(cfg, road, rng, off)
-    v_cap_road = np.sqrt(A_LAT / np.maximum(np.abs(road.curvature), 1e-6))
+    v_cap_road = _curve_speed_cap(road)
     events: list = []
     for s_at in stop_s:
         i = int(round(s_at / DS))

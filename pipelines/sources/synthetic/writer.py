@@ -53,7 +53,7 @@ from pathlib import Path
 import numpy as np
 
 from pipelines.contracts.classes import CLASS_ID, CLASSES
-from pipelines.sources.synthetic.causes import CAUSES, frame_causes
+from pipelines.sources.synthetic.causes import CAUSES
 from pipelines.sources.synthetic.config import (
     GENERATOR_VERSION,
     WorldConfig,
@@ -177,8 +177,7 @@ def _write(cfg: WorldConfig, root: Path, rec_id: str, progress: bool, threads: i
     rows: dict[str, list] = {k: [] for k in (
         "frame", "timestamp_ns", "agent_id", "class_id", "kind", "centre_x", "centre_y", "centre_z",
         "size_l", "size_w", "size_h", "yaw", "active", "parked", "visible_px", "cause")}
-    cause_ids, cause_events = frame_causes(world.ego.cause, world.ego.cause_event, world.ego.t0_ns,
-                                           world.ego.dt_ns, times_ns)
+    cause_ids, cause_events = world.ego.causes_at(times_ns)
     frames = range(cfg.frames)
     if progress:
         from tqdm import tqdm
