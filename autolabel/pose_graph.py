@@ -627,6 +627,7 @@ def solve(inp: PoseGraphInputs, cfg: PoseGraphConfig = PoseGraphConfig()) -> Pos
     # the soft anchor of a frame the graph cannot determine yet: 0.5 rad, 50 m (a prediction, not a measurement)
     loose_prior = gtsam.noiseModel.Diagonal.Sigmas(np.array([0.5, 0.5, 0.5, 50.0, 50.0, 50.0]))
     windows: list[np.ndarray] = []
+    held = gtsam.NonlinearFactorGraph()  # every factor inside the ISAM2, to rebuild it after a failed update
     for k in range(n):
         g2 = gtsam.NonlinearFactorGraph()
         v2 = gtsam.Values()
@@ -640,19 +641,29 @@ def solve(inp: PoseGraphInputs, cfg: PoseGraphConfig = PoseGraphConfig()) -> Pos
             try:
                 isam.update(g2, v2)
             except RuntimeError:
-                # underdetermined (e.g. no VO factor for this frame yet): anchor the new pose softly
-                # at its prediction and retry, so it enters the graph and later factors can use it
+                # underdetermined (e.g. no VO factor for this frame yet). A failed update leaves
+                # the new factors and values half inside the ISAM2 (a retry on it fails with
+                # 'key already exists' and so does every later frame), so the graph is rebuilt
+                # from every factor so far, with the new pose anchored softly at its prediction
+                # so that it enters the graph and later factors can use it
                 g2.add(gtsam.PriorFactorPose3(bc.X(k), gtsam.Pose3(guess), loose_prior))
-                isam.update(g2, v2)
+                isam = _rebuilt_isam2(gtsam, held, g2, est, v2, bc.X)
                 counts["causal_soft_anchored"] = counts.get("causal_soft_anchored", 0) + 1
             cur = isam.calculateEstimate()
             pose_k = cur.atPose3(bc.X(k)).matrix()
             seen = np.stack([cur.atPose3(bc.X(j)).translation() if cur.exists(bc.X(j)) else est[j][:3, 3]
                              for j in range(int(win_start[k]), k + 1)])
-        except RuntimeError as e:  # still indeterminate: keep the prediction
+            held.push_back(g2)
+        except RuntimeError as e:  # still indeterminate: keep the prediction, held by a firm prior alone
             log.warning("causal pose graph: update at frame %d failed (%s); keeping the prediction", k, e)
+            counts["causal_failed_updates"] = counts.get("causal_failed_updates", 0) + 1
             pose_k = guess
             seen = np.stack([est[j][:3, 3] for j in range(int(win_start[k]), k)] + [guess[:3, 3]])
+            g2 = gtsam.NonlinearFactorGraph()
+            g2.add(gtsam.PriorFactorPose3(bc.X(k), gtsam.Pose3(guess), gtsam.noiseModel.Diagonal.Sigmas(prior_sig)))
+            isam = _rebuilt_isam2(gtsam, held, g2, est, v2, bc.X)
+            held.push_back(g2)
+            cur = isam.calculateEstimate()
         est[k] = pose_k
         causal[k] = pose_k
         windows.append(np.asarray(seen, np.float64).reshape(-1, 3))
@@ -679,6 +690,21 @@ def solve(inp: PoseGraphInputs, cfg: PoseGraphConfig = PoseGraphConfig()) -> Pos
                            speed_mps=speed, yaw_rate=yaw_rate, flags=flags, scale=scale,
                            origin_latlon=b.origin, counts=counts, causal_window_start=win_start,
                            causal_window=windows)
+
+
+def _rebuilt_isam2(gtsam, held, new_factors, est: dict[int, np.ndarray], new_values, key):
+    """A fresh ISAM2 holding ``held`` and ``new_factors``, linearised at the causal estimates
+    ``est`` (frame -> 4x4 pose) and ``new_values``; a RuntimeError when still indeterminate."""
+    isam = gtsam.ISAM2()
+    values = gtsam.Values()
+    for j, pose in est.items():
+        values.insert(key(j), gtsam.Pose3(pose))
+    values.insert(new_values)
+    graph = gtsam.NonlinearFactorGraph()
+    graph.push_back(held)
+    graph.push_back(new_factors)
+    isam.update(graph, values)
+    return isam
 
 
 def kinematics(body: np.ndarray, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

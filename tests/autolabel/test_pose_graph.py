@@ -233,6 +233,11 @@ def test_causal_graph_survives_frames_it_cannot_determine_yet():
     valid[:3] = False
     res = solve(dataclasses.replace(inp, vo_valid=valid, imu=None))
     assert np.isfinite(res.camera_causal).all() and pct(res, cam) < 1.0
+    # the frame that could not be determined entered the graph softly anchored, and every later
+    # update was fused (a failed update used to leave the ISAM2 half-updated: each later frame
+    # then failed with 'key already exists' and the causal path was the prediction alone)
+    assert res.counts["causal_soft_anchored"] >= 1 and "causal_failed_updates" not in res.counts
+    assert 100 * ate(res.camera_causal, cam, "se3") / path_length(cam) < 3.0
     assert len(res.causal_window) == 120 and all(len(w) == k - s + 1 for k, (s, w) in
                                                  enumerate(zip(res.causal_window_start, res.causal_window,
                                                                strict=True)))
