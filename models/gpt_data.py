@@ -353,6 +353,22 @@ class ShardWindows(torch.utils.data.IterableDataset):
                     continue
                 yield np.asarray(idx)
 
+    def count(self) -> int:
+        """How many windows a pass yields, from the shards' frame indices alone (no tokens are
+        decoded). Exact with ``meta/windows.parquet``; without it, an upper bound (a window
+        whose trajectory token is -1 is counted but skipped by iteration)."""
+        import pyarrow.parquet as pq
+
+        frames: dict[str, list[np.ndarray]] = {}
+        for f in self.files:
+            t = pq.read_table(f, columns=["recording_id", "frame_index"])
+            rid = np.asarray(t.column("recording_id").to_pylist(), dtype=object)
+            fi = np.asarray(t.column("frame_index").to_numpy(), np.int64)
+            for r in np.unique(rid):
+                frames.setdefault(str(r), []).append(fi[rid == r])
+        return sum(sum(1 for _ in self.window_rows(r, np.sort(np.concatenate(parts))))
+                   for r, parts in frames.items())
+
     def __iter__(self) -> Iterator[tuple[np.ndarray, np.ndarray]]:
         skipped = 0
         for rid, cols in self._recordings():

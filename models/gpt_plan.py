@@ -78,6 +78,24 @@ class PhaseTiming:
 
 
 @dataclass
+class FittedPhase:
+    """Steps of one phase fitted to the data and the budget, and why that many."""
+
+    name: str
+    steps: int
+    eval_interval: int
+    data_steps: int | None  # the epochs asked for, in steps (None: no cap from the data)
+    budget_steps: int | None  # what the phase's share of the budget holds (None: no budget)
+    windows: int
+
+    @property
+    def limited_by(self) -> str:
+        if self.budget_steps is not None and (self.data_steps is None or self.budget_steps < self.data_steps):
+            return "budget"
+        return "data" if self.data_steps is not None else "config"
+
+
+@dataclass
 class TrainPlan:
     """What a run will do, said before it starts (:meth:`describe`)."""
 
@@ -90,6 +108,7 @@ class TrainPlan:
     out_dir: str
     reason: str
     budget_s: float | None = None
+    fitted: list[FittedPhase] | None = None  # steps fitted to the data and the budget (GPTTrainConfig.epochs)
 
     @property
     def estimate_s(self) -> float:
@@ -111,9 +130,15 @@ class TrainPlan:
     def describe(self) -> str:
         lines = [f"plan: GPT size {self.size} ({self.params / 1e6:.1f} M parameters) on {self.device} ({self.dtype}), "
                  f"batch {self.batch_size}; {self.reason}"]
+        fitted = {f.name: f for f in self.fitted or []}
         for p in self.phases:
             lines.append(f"  {p.name}: {p.steps} steps x {p.step_s:.2f} s + {p.evaluations} held-out evaluations x "
                          f"{p.eval_s:.1f} s = about {fmt_s(p.estimate_s)}")
+            f = fitted.get(p.name)
+            if f is not None:
+                lines[-1] += (f" (steps fitted: {f.windows} training windows, the epochs asked for are "
+                              f"{f.data_steps} steps, the budget's share holds {f.budget_steps}; "
+                              f"limited by the {f.limited_by})")
         tail = f"  estimated {fmt_s(self.estimate_s)} in all (timed on {self.device} just now)"
         if self.budget_s is not None:
             b = split_budget(self.budget_s, self.phases)
@@ -146,6 +171,42 @@ def split_budget(total_s: float, phases: list[PhaseTiming]) -> list[float]:
         share = max(p.minimum_s, min(share, left - later_min))
         out.append(share)
         left -= share
+    return out
+
+
+def fit_phase_steps(timings: list[PhaseTiming], windows: list[int], epochs: tuple[float, ...] | None,
+                    windows_per_step: list[int], budget_s: float | None, shares: tuple[float, ...],
+                    evals_per_phase: int = 6, min_interval: int = 10,
+                    safety: float = 0.92) -> list[FittedPhase]:
+    """Steps of each phase from its data and its share of the budget, so that a phase's
+    learning-rate schedule (warm-up, cosine to the floor) ends when its time does instead of
+    being cut off at a high rate.
+
+    ``timings``: the probed phases (seconds per step and per held-out evaluation);
+    ``windows``: training windows per phase; ``epochs``: passes over them per phase (None =
+    each probed phase's ``steps``); ``windows_per_step``: batch x accumulation x ranks;
+    ``budget_s``: the whole run's seconds (None = no budget), shared by ``shares`` (summing
+    to 1); each phase evaluates about ``evals_per_phase`` times, every ``min_interval``
+    steps at the most often. ``safety``: the fraction of a share planned for steps and
+    evaluations (the rest absorbs checkpoint writes and the slower first steps). Returns
+    one :class:`FittedPhase` per phase, at least one step each."""
+    if epochs is not None and len(epochs) != len(timings):
+        raise WorldModelError(f"epochs {epochs} name {len(epochs)} phases, the run has {len(timings)}")
+    if budget_s is not None and (len(shares) != len(timings) or abs(sum(shares) - 1.0) > 1e-6):
+        raise WorldModelError(f"budget shares {shares} must be one per phase and sum to 1")
+    out = []
+    for i, t in enumerate(timings):
+        data = (max(1, math.ceil(epochs[i] * windows[i] / max(1, windows_per_step[i]))) if epochs is not None
+                else None)
+        budget = None
+        if budget_s is not None:
+            # one evaluation every `interval` steps plus the closing one, with the loop's margin
+            room = safety * budget_s * shares[i] - t.eval_s * (evals_per_phase + EVAL_MARGIN)
+            budget = max(1, int(room / max(t.step_s, 1e-9)))
+        # the configured steps stand in for the data's cap when no epochs are asked for
+        steps = min(x for x in (data if epochs is not None else t.steps, budget) if x is not None)
+        interval = max(min(min_interval, steps), math.ceil(steps / evals_per_phase))
+        out.append(FittedPhase(t.name, int(steps), int(interval), data, budget, int(windows[i])))
     return out
 
 

@@ -39,6 +39,7 @@ from models.gpt_plan import (
     GPU_TIME_S,
     TrainPlan,
     choose_gpu_size,
+    fit_phase_steps,
     probe_phase,
     split_budget,
     trials_reason,
@@ -61,7 +62,10 @@ class GPTTrainConfig:
     n_out: int = 3  # output frames (3 to 6)
     stride_s: float = 0.5  # seconds between the frames of a window (a whole number of frames at the dataset's fps)
     block_size: int = 4096  # model context (the window must fit)
-    dropout: float = 0.1  # embedding, residual and attention dropout
+    dropout: float = 0.1  # embedding, residual and attention dropout, unless set one by one below
+    dropout_emb: float | None = None  # the paper's D_E (None = dropout)
+    dropout_resid: float | None = None  # the paper's D_R (None = dropout)
+    dropout_attn: float | None = None  # the paper's D_A (None = dropout)
     history_frames: int = 3  # GPTConfig.history_frames
     train_split: str = "train"
     val_split: str = "validation"
@@ -70,6 +74,18 @@ class GPTTrainConfig:
     # The whole run's wall-clock budget, seconds (both phases, shared by models.gpt_plan.split_budget;
     # None = each phase's own pretrain / finetune max_time_s, if any). Per invocation: a re-run resumes.
     max_time_s: float | None = None
+    # Steps from the data and the budget (models.gpt_plan.fit_phase_steps): (pre-training, fine-tuning)
+    # passes over each phase's training windows, fewer where the budget cannot hold them, so that each
+    # learning-rate schedule ends with its phase. None = the phases' max_steps as given.
+    epochs: tuple[float, float] | None = None
+    # Of the budget, the fine-tuning phase's share when steps are fitted (the trajectory is learnt there).
+    finetune_share: float = 0.5
+
+    def dropouts(self) -> dict[str, float]:
+        """The model's three dropout rates (GPTConfig fields)."""
+        return {"dropout_emb": self.dropout if self.dropout_emb is None else self.dropout_emb,
+                "dropout_resid": self.dropout if self.dropout_resid is None else self.dropout_resid,
+                "dropout_attn": self.dropout if self.dropout_attn is None else self.dropout_attn}
 
     @classmethod
     def from_dict(cls, d: dict) -> GPTTrainConfig:
@@ -77,6 +93,8 @@ class GPTTrainConfig:
         for k in ("pretrain", "finetune"):
             if k in d and isinstance(d[k], dict):
                 d[k] = TrainConfig.from_dict(d[k])
+        if d.get("epochs") is not None:
+            d["epochs"] = tuple(d["epochs"])
         return cls(**d)
 
 
@@ -119,8 +137,7 @@ class PhaseInputs:
                                         traj_vocab=self.info.vocab.traj_vocab,
                                         tokens_per_frame=self.info.tokens_per_frame, grid_h=grid_h, grid_w=grid_w,
                                         block_size=cfg.block_size, max_frames=max(16, cfg.n_in + cfg.n_out),
-                                        dropout_emb=cfg.dropout, dropout_resid=cfg.dropout, dropout_attn=cfg.dropout,
-                                        history_frames=cfg.history_frames)
+                                        history_frames=cfg.history_frames, **cfg.dropouts())
         self._windows: dict = {}
 
     def model_config(self, phase: str) -> GPTConfig:
@@ -164,6 +181,53 @@ def plan_training(data_dir: str | Path, out_dir: str | Path, cfg: GPTTrainConfig
                      str(out_dir), reason or f"size {cfg.size} as configured", cfg.max_time_s)
 
 
+RECIPE_FILE = "recipe.json"  # in a run's --out: the config it trains with, steps as fitted
+
+
+def prepare_run(data_dir: str | Path, out_dir: str | Path, cfg: GPTTrainConfig, reason: str = "",
+                inputs: PhaseInputs | None = None) -> tuple[GPTTrainConfig, TrainPlan]:
+    """The config a run trains with and its plan, both phases timed on the device.
+
+    With ``cfg.epochs`` the phases' steps are fitted to the data and the budget
+    (:func:`models.gpt_plan.fit_phase_steps`: each phase's epochs over its training windows,
+    fewer where its share of ``max_time_s`` cannot hold them; warm-up at most a tenth of
+    them; evaluations and checkpoints spread over the phase). A run that has started
+    keeps the steps fitted when it started (its ``recipe.json``), so a resumed run
+    follows the same learning-rate schedule as an uninterrupted one."""
+    out_dir = Path(out_dir)
+    inputs = inputs or PhaseInputs(data_dir, out_dir, cfg)
+    started = any((out_dir / ph / "last.pt").is_file() for ph in PhaseInputs.PHASES)
+    saved = out_dir / RECIPE_FILE
+    if cfg.epochs is not None and started and saved.is_file():
+        first = read_train_config(saved)
+        cfg = dataclasses.replace(cfg, pretrain=_steps_of(cfg.pretrain, first.pretrain),
+                                  finetune=_steps_of(cfg.finetune, first.finetune))
+        log.info("%s: resuming with the steps fitted when the run started (%d + %d)", saved,
+                 cfg.pretrain.max_steps, cfg.finetune.max_steps)
+        return cfg, plan_training(data_dir, out_dir, cfg, reason, inputs)
+    plan = plan_training(data_dir, out_dir, cfg, reason, inputs)
+    if cfg.epochs is None:
+        return cfg, plan
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    tcs = [inputs.train_config(ph) for ph in PhaseInputs.PHASES]
+    windows = [inputs.windows(cfg.train_split, ph).count() for ph in PhaseInputs.PHASES]
+    fitted = fit_phase_steps(plan.phases, windows, cfg.epochs, [tc.batch_size * tc.grad_accum * world for tc in tcs],
+                             cfg.max_time_s, (1.0 - cfg.finetune_share, cfg.finetune_share))
+    new = [dataclasses.replace(tc, max_steps=f.steps, eval_interval=f.eval_interval, checkpoint_interval=f.eval_interval,
+                               warmup_steps=min(tc.warmup_steps, max(1, f.steps // 10)))
+           for tc, f in zip(tcs, fitted, strict=True)]
+    cfg = dataclasses.replace(cfg, pretrain=new[0], finetune=new[1])
+    plan.phases = [dataclasses.replace(p, steps=f.steps, eval_interval=f.eval_interval)
+                   for p, f in zip(plan.phases, fitted, strict=True)]
+    plan.fitted = fitted
+    return cfg, plan
+
+
+def _steps_of(tc: TrainConfig, first: TrainConfig) -> TrainConfig:
+    return dataclasses.replace(tc, max_steps=first.max_steps, eval_interval=first.eval_interval,
+                               checkpoint_interval=first.checkpoint_interval, warmup_steps=first.warmup_steps)
+
+
 def train_gpt(data_dir: str | Path, out_dir: str | Path, cfg: GPTTrainConfig | None = None,
               plan: TrainPlan | None = None) -> dict:
     """Pre-train on image tokens, then fine-tune with trajectory tokens (the paper's two phases).
@@ -186,11 +250,15 @@ def train_gpt(data_dir: str | Path, out_dir: str | Path, cfg: GPTTrainConfig | N
             ck_cfg = GPTConfig.from_dict(load_checkpoint(p)["model_config"])
             check_vocab(info.vocab, info.tokens_per_frame, ck_cfg, f"dataset {info.root}/meta/info.json",
                         f"checkpoint {p}")
-    if plan is None and cfg.max_time_s is not None:
-        plan = plan_training(data_dir, out_dir, cfg, inputs=inputs)
+    if plan is None and (cfg.max_time_s is not None or cfg.epochs is not None):
+        cfg, plan = prepare_run(data_dir, out_dir, cfg, inputs=inputs)
+        inputs.cfg = cfg  # the fitted steps (the model configs do not depend on them)
         log.info("%s", plan.describe())
     if plan is not None:
         plan.check_budget()
+    if int(os.environ.get("RANK", "0")) == 0:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        (out_dir / RECIPE_FILE).write_text(json.dumps(dataclasses.asdict(cfg), indent=1) + "\n")
     t0 = time.perf_counter()
     summary: dict = {"data_dir": str(data_dir), "config": dataclasses.asdict(cfg), "cut_short": [],
                      "plan": plan.to_dict() if plan else None}
@@ -255,20 +323,38 @@ def _heldout(result, val, tc: TrainConfig) -> dict:
 # ---------------------------------------------------------------- recipes and the device's default
 
 
+# Peak learning rate of phase 1 per size (phase 2 fine-tunes at half of it): for XS-XL the rates GPT-3
+# used at about the same depth and width (Brown et al. 2020, Table 2.1: 6e-4 at 12 x 768, 3e-4 at
+# 24 x 1024, 2.5e-4 at 24 x 1536, 2e-4 at 24 x 2048), higher for the narrow sizes; the CPU sizes' rates
+# were tuned on the default synthetic build.
+SIZE_LR = {"tiny": 2e-3, "cpu": 2e-3, "XS": 1e-3, "S": 6e-4, "M": 3e-4, "L": 2.5e-4, "XL": 2e-4}
+# Dropouts (embedding D_E, residual D_R, attention D_A) of the GPU recipe per size; none on a CPU
+# (see cpu_recipe).
+SIZE_DROPOUT = {"XS": (0.1, 0.1, 0.1), "S": (0.1, 0.1, 0.1), "M": (0.1, 0.1, 0.1), "L": (0.1, 0.1, 0.1),
+                "XL": (0.1, 0.1, 0.1)}
+
+
 def cpu_recipe(quick: bool = False) -> GPTTrainConfig:
-    """The CPU recipe, tuned on the default synthetic build (6 train recordings of 200
-    frames at 10 Hz, 570 windows of 3 + 3 frames 0.5 s apart, 783 tokens each), the default
-    of ``d3nav train-gpt`` on a CPU: size ``cpu`` (4 layers x 128, ~1.0 M parameters), 150
-    pre-training steps then 150 fine-tuning steps of 16 windows, a whole-run budget of
-    30 min (``max_time_s``; this 2-core machine needs about 10, see ``tests/bench/RESULTS.md``
-    group ``gpt_synth``). No dropout: attention dropout makes PyTorch's CPU attention fall
-    back to the math kernel (8x slower per step, measured) and the data are too few for
-    the steps it would cost; held-out selection of ``best.pt`` on the validation split
-    guards against over-fitting (with 350 fine-tuning steps the held-out loss was best at
-    step 100 and rose after it). Fine-tuning weights the trajectory loss 0.6 (its tokens
-    are 0.9 % of a window). ``quick``: size ``tiny``, a few steps (benchmark smoke runs).
-    The same recipe as a file: ``d3nav train-gpt --data work/dataset --out work/gpt-synth
-    --config recipe.json`` with these fields.
+    """The CPU recipe, the default of ``d3nav train-gpt`` on a CPU: size ``cpu`` (4 layers x
+    128, ~1.0 M parameters), windows of 3 + 3 frames 0.5 s apart (783 tokens), batches of 16.
+
+    **Steps scale with the data and the budget** (``epochs``, :func:`prepare_run`): 2.5
+    passes over the pre-training windows, then 4 over the fine-tuning windows, each phase
+    fewer where its share of the budget (``max_time_s``, default 30 min; fine-tuning, where
+    the trajectory is learnt, gets 75 %) cannot hold them, so every learning-rate schedule
+    ends with its phase. On the default synthetic build (6 train recordings, 1050 + 570
+    windows) that is about 164 + 143 steps, ~10 min on this 2-core machine (see
+    ``tests/bench/RESULTS.md`` group ``gpt_synth``); on the world-model build (40 train
+    recordings) under ``make world-model``'s hour the budget decides.
+
+    No dropout: attention dropout makes PyTorch's CPU attention fall back to the math kernel
+    (8x slower per step, measured) and the steps are too few to need it; held-out selection
+    of ``best.pt`` on the validation split guards against over-fitting (on the default build
+    with 350 fine-tuning steps the held-out loss was best at step 100 and rose after it).
+    Fine-tuning weights the trajectory loss 0.6 (its tokens are 0.9 % of a window).
+    ``quick``: size ``tiny``, a few fixed steps (benchmark smoke runs). The same recipe as a
+    file: ``d3nav train-gpt --data work/dataset --out work/gpt-synth --config recipe.json``
+    with these fields (every run writes its own ``<out>/recipe.json``).
     """
     common = dict(batch_size=16, weight_decay=0.1, eval_batch_size=32, seed=0, progress=False)
     if quick:
@@ -278,17 +364,26 @@ def cpu_recipe(quick: bool = False) -> GPTTrainConfig:
                                                    eval_interval=3, checkpoint_interval=3, eval_batches=1, **common),
                               finetune=TrainConfig(max_steps=8, lr=2e-3, warmup_steps=2, loss_weights=(0.1, 0.3, 0.6),
                                                    eval_interval=4, checkpoint_interval=4, eval_batches=1, **common))
+    lr = SIZE_LR["cpu"]
     return GPTTrainConfig(size="cpu", n_in=3, n_out=3, stride_s=0.5, dropout=0.0, history_frames=3, max_time_s=1800,
-                          pretrain=TrainConfig(max_steps=150, lr=2e-3, warmup_steps=10, loss_weights=(0.3, 0.7, 0.0),
+                          epochs=(2.5, 4.0), finetune_share=0.75,
+                          pretrain=TrainConfig(max_steps=150, lr=lr, warmup_steps=10, loss_weights=(0.3, 0.7, 0.0),
                                                eval_interval=50, checkpoint_interval=50, **common),
-                          finetune=TrainConfig(max_steps=150, lr=1e-3, warmup_steps=10, loss_weights=(0.1, 0.3, 0.6),
+                          finetune=TrainConfig(max_steps=150, lr=lr / 2, warmup_steps=10, loss_weights=(0.1, 0.3, 0.6),
                                                eval_interval=25, checkpoint_interval=25, **common))
 
 
 def gpu_recipe(size: str = "XS") -> GPTTrainConfig:
-    """The GPU recipe: 2000 pre-training + 1000 fine-tuning steps of 16 windows, dropout
-    0.1, bf16 where supported, within :data:`models.gpt_plan.GPU_TIME_S`."""
-    return GPTTrainConfig(size=size, max_time_s=GPU_TIME_S)
+    """The GPU recipe: 2000 pre-training + 1000 fine-tuning steps of 16 windows at the size's
+    learning rate (:data:`SIZE_LR`, fine-tuning at half) and dropouts (:data:`SIZE_DROPOUT`),
+    bf16 where supported, within :data:`models.gpt_plan.GPU_TIME_S`."""
+    if size not in SIZE_LR:
+        raise WorldModelError(f"unknown model size {size!r}; known: {list(SIZE_LR)}")
+    d_e, d_r, d_a = SIZE_DROPOUT.get(size, (0.1, 0.1, 0.1))
+    lr = SIZE_LR[size]
+    return GPTTrainConfig(size=size, max_time_s=GPU_TIME_S, dropout_emb=d_e, dropout_resid=d_r, dropout_attn=d_a,
+                          pretrain=TrainConfig(max_steps=2000, lr=lr, loss_weights=(0.3, 0.7, 0.0)),
+                          finetune=TrainConfig(max_steps=1000, lr=lr / 2, warmup_steps=50))
 
 
 def default_config(data_dir: str | Path, out_dir: str | Path, device: str = "auto") -> tuple[GPTTrainConfig, str]:
@@ -343,8 +438,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--n-in", type=int, default=None, help="input frames (default 3)")
     ap.add_argument("--n-out", type=int, default=None, help="output frames (default 3)")
     ap.add_argument("--stride", type=float, default=None, help="seconds between window frames (default 0.5)")
-    ap.add_argument("--pretrain-steps", type=int, default=None)
-    ap.add_argument("--finetune-steps", type=int, default=None)
+    ap.add_argument("--pretrain-steps", type=int, default=None,
+                    help="phase 1 steps (with --finetune-steps: steps as given instead of fitted to the data and "
+                         "the budget)")
+    ap.add_argument("--finetune-steps", type=int, default=None, help="phase 2 steps (see --pretrain-steps)")
     ap.add_argument("--steps", type=int, default=None, help="commaVQ: max steps")
     ap.add_argument("--batch-size", type=int, default=None)
     ap.add_argument("--lr", type=float, default=None)
@@ -381,9 +478,11 @@ def main(argv: list[str] | None = None) -> int:
                 cfg, reason = dataclasses.replace(cfg, size=args.size), f"{reason}, size {args.size} (--size)"
             shape = {k: v for k, v in (("n_in", args.n_in), ("n_out", args.n_out), ("stride_s", args.stride),
                                        ("max_time_s", args.max_time)) if v is not None}
+            if args.pretrain_steps is not None or args.finetune_steps is not None:
+                shape["epochs"] = None  # steps as given, not fitted to the data and the budget
             cfg = dataclasses.replace(cfg, pretrain=tune(cfg.pretrain, args.pretrain_steps),
                                       finetune=tune(cfg.finetune, args.finetune_steps), **shape)
-            plan = plan_training(args.data, args.out, cfg, reason)
+            cfg, plan = prepare_run(args.data, args.out, cfg, reason)
             if is_main:
                 print(plan.describe(), file=sys.stderr, flush=True)
             summary = train_gpt(args.data, args.out, cfg, plan=plan)

@@ -119,3 +119,56 @@ def test_a_gpu_asked_for_without_one_is_refused(tmp_path, capsys):
                  "--no-progress"]) == 2
     assert "torch sees no CUDA GPU" in capsys.readouterr().err
     assert not (tmp_path / "run").exists()
+
+
+def test_steps_are_fitted_to_the_data_and_to_each_phases_share_of_the_budget():
+    from models.gpt_plan import fit_phase_steps
+
+    a, b = _phase("pretrain", step_s=1.0, eval_s=5.0), _phase("finetune", step_s=2.0, eval_s=4.0)
+    # small data, ample budget: the epochs decide
+    f = fit_phase_steps([a, b], [100, 40], (2.0, 4.0), [16, 16], 10_000.0, (0.25, 0.75))
+    assert [x.steps for x in f] == [13, 10] and [x.limited_by for x in f] == ["data", "data"]
+    # more data in the same budget: each phase gets what its share holds, evaluations included
+    f = fit_phase_steps([a, b], [100_000, 40_000], (2.0, 4.0), [16, 16], 1000.0, (0.25, 0.75))
+    assert [x.limited_by for x in f] == ["budget", "budget"]
+    for x, t, share in zip(f, (a, b), (0.25, 0.75), strict=True):
+        evals = -(-x.steps // x.eval_interval)
+        assert x.steps * t.step_s + (evals + 1.25) * t.eval_s <= share * 1000.0
+        assert x.steps * t.step_s >= 0.8 * share * 1000.0 - 8 * t.eval_s  # the share is used, not wasted
+        assert 5 <= evals <= 7
+    # twice the budget: about twice the steps
+    g = fit_phase_steps([a, b], [100_000, 40_000], (2.0, 4.0), [16, 16], 2000.0, (0.25, 0.75))
+    assert 1.9 < g[1].steps / f[1].steps < 2.2
+    # no epochs: the configured steps, still cut to the budget
+    assert [x.steps for x in fit_phase_steps([a, b], [1, 1], None, [1, 1], None, (0.5, 0.5))] == [100, 100]
+    with pytest.raises(ValueError, match="sum to 1"):
+        fit_phase_steps([a, b], [1, 1], (1.0, 1.0), [1, 1], 100.0, (0.5, 0.6))
+
+
+def test_a_fitted_run_resumes_with_the_steps_it_started_with(tmp_path):
+    import dataclasses
+
+    from models.gpt_train import read_train_config
+
+    write_dataset(tmp_path / "ds", {"a": ("train", 30), "b": ("validation", 12)})
+    cfg = dataclasses.replace(_long_cfg(None), epochs=(1.0, 2.0))
+    out = train_gpt(tmp_path / "ds", tmp_path / "run", cfg)
+    saved = read_train_config(tmp_path / "run" / "recipe.json")
+    n_pre, n_fine = saved.pretrain.max_steps, saved.finetune.max_steps
+    assert out["finetune"]["step"] == n_fine and out["pretrain"]["step"] == n_pre
+    fitted = {f["name"]: f for f in out["plan"]["fitted"]}
+    # 1 and 2 passes over each phase's windows in batches of 2
+    assert n_pre == fitted["pretrain"]["data_steps"] and n_fine == fitted["finetune"]["data_steps"]
+    assert n_fine == -(-2 * fitted["finetune"]["windows"] // 2) and fitted["finetune"]["windows"] > 0
+    # a re-run asked for more epochs keeps the started run's schedule
+    again = train_gpt(tmp_path / "ds", tmp_path / "run", dataclasses.replace(cfg, epochs=(5.0, 5.0)))
+    assert again["finetune"]["message"] == "already finished" and again["finetune"]["step"] == n_fine
+
+
+def test_the_window_count_matches_iteration(tmp_path):
+    from models.gpt_data import ShardWindows
+
+    write_dataset(tmp_path / "ds", {"a": ("train", 30), "c": ("train", 17)})
+    for layout in ("frames", "full"):
+        w = ShardWindows(tmp_path / "ds", "train", 3, 3, 0.1, layout)
+        assert w.count() == sum(1 for _ in w) > 0
