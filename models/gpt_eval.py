@@ -118,7 +118,8 @@ def predict_trajectories(model, win: EvalWindows, batch_size: int = 32) -> tuple
 def trajectory_metrics(pred: np.ndarray, win: EvalWindows, train: EvalWindows, quant, turn_deg: float = 15.0,
                        stop_mps: float = 1.0) -> tuple[dict, dict]:
     """(per method: macro P/R/F1 of the tokens and DTW / ADE / FDE in metres of the paths,
-    per subset: DTW of every method) for predicted templates ``pred`` (W,) on ``win``,
+    per subset: DTW of every method, their ADE / FDE under ``ade_m`` / ``fde_m``, the model's macro F1
+    and top-1 accuracy and the past-token table's accuracy) for predicted templates ``pred`` (W,) on ``win``,
     the baselines fitted on the ``train`` windows; ``quant``: the dataset's
     :class:`models.trajectory_quantizer.TrajectoryQuantizer`."""
     n, k, true, n_in = len(win), quant.K, win.future_token, win.n_in
@@ -160,9 +161,13 @@ def trajectory_metrics(pred: np.ndarray, win: EvalWindows, train: EvalWindows, q
                                   "for a visible cause ahead (stop_pedestrian, stop_vehicle), cause_turn = a bend "
                                   "or a swerve and no such stop, cause_free = only free driving")
     for name, m in masks.items():
-        subsets[name] = {"n": int(m.sum()), **{k_: path_metrics(p[m], win.future_path[m])["dtw_m"]
-                                               for k_, p in paths.items()},
-                         "model_f1": traj_prf(pred[m], true[m], k)["f1"] if m.any() else None}
+        per = {k_: path_metrics(p[m], win.future_path[m]) for k_, p in paths.items()}
+        subsets[name] = {"n": int(m.sum()), **{k_: v["dtw_m"] for k_, v in per.items()},
+                         "ade_m": {k_: v["ade_m"] for k_, v in per.items()},
+                         "fde_m": {k_: v["fde_m"] for k_, v in per.items()},
+                         "model_f1": traj_prf(pred[m], true[m], k)["f1"] if m.any() else None,
+                         "model_accuracy": traj_prf(pred[m], true[m], k)["accuracy"] if m.any() else None,
+                         "past_table_accuracy": traj_prf(table_pred[m], true[m], k)["accuracy"] if m.any() else None}
     return traj, subsets
 
 

@@ -287,6 +287,16 @@ def test_cause_subsets_follow_the_cause_column(tmp_path):
     assert sub["cause_stop"]["n"] == int(stop.sum()) > 0 and sub["cause_free"]["n"] == int(free.sum()) > 0
     assert sub["cause_turn"]["n"] == int(sum(c == "bend" or c == "bend+free" for c in w.future_cause)) > 0
     assert "cause_stop" in sub["definition"]
+    # ADE / FDE of every method per cause, on exactly the subset's windows
+    from models.traj_baselines import constant_velocity_paths
+    from models.traj_metrics import path_metrics
+
+    cv = path_metrics(constant_velocity_paths(w.past_path[stop]), w.future_path[stop])
+    assert sub["cause_stop"]["ade_m"]["cv"] == pytest.approx(cv["ade_m"])
+    assert sub["cause_stop"]["fde_m"]["cv"] == pytest.approx(cv["fde_m"])
+    assert set(sub["cause_free"]["fde_m"]) == {"model", "mostfreq", "past_table", "mean_path", "cv", "ctrv",
+                                               "oracle_template"}
+    assert 0.0 <= sub["cause_stop"]["model_accuracy"] <= 1.0
     plain = tmp_path / "plain"
     write_dataset(plain, {"tr": ("train", [2] * 14), "te": ("test", [2] * 20)}, t=8, grid=(2, 4))
     assert load_windows(plain, "test", 3, 3, 0.1).future_cause is None
