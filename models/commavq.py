@@ -57,6 +57,15 @@ class CountTable:
         self.uni = unigram(t, self.vocab)
         return self
 
+    def fit_pairs(self, prev: np.ndarray, cur: np.ndarray) -> CountTable:
+        """Fit on (previous-frame token, token) pairs at the same position: ``prev`` and ``cur``
+        of one shape (e.g. (W, F - 1, T) of windows' frames 0..F-2 and 1..F-1)."""
+        prev, cur = np.asarray(prev).ravel(), np.asarray(cur).ravel()
+        self.counts[:] = 0
+        np.add.at(self.counts, (prev, cur), 1.0)
+        self.uni = unigram(np.concatenate([prev, cur]), self.vocab)
+        return self
+
     def prob(self, prev: np.ndarray, cur: np.ndarray) -> np.ndarray:
         n = self.counts.sum(1)
         return (self.counts[prev, cur] + self.alpha * self.uni[cur]) / (n[prev] + self.alpha)
@@ -79,6 +88,31 @@ def choose_alpha(tokens: np.ndarray, fit_stop: int, val_stop: int, vocab: int,
         table.alpha = a
         scores[a] = table.ce(tokens, fit_stop, val_stop)
     return min(scores, key=scores.get), scores
+
+
+def windows_count_table_ce(train_frames: np.ndarray, val_frames: np.ndarray, test_frames: np.ndarray,
+                           n_in: int, vocab: int, grid: tuple[float, ...] = (1, 3, 10, 30, 100, 300)) -> dict:
+    """The count table of a dataset's windows: fitted on every consecutive frame pair of the
+    training windows ``train_frames`` (W, F, T), the back-off weight chosen on the
+    validation windows' output frames, and scored (mean nats per token) on the test
+    windows' output frames ``[n_in, F)``, each given the window frame before it: the tokens
+    a GPT's teacher-forced ``video`` CE scores on the same windows."""
+
+    def out_pairs(fr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        fr = np.asarray(fr, np.int64)
+        return fr[:, n_in - 1:-1], fr[:, n_in:]
+
+    tr = np.asarray(train_frames, np.int64)
+    table = CountTable(vocab).fit_pairs(tr[:, :-1], tr[:, 1:])
+    scores = {}
+    for a in grid:
+        table.alpha = a
+        p, c = out_pairs(val_frames)
+        scores[a] = float(-np.log(table.prob(p.ravel(), c.ravel())).mean())
+    table.alpha = min(scores, key=scores.get)
+    p, c = out_pairs(test_frames)
+    return {"ce": float(-np.log(table.prob(p.ravel(), c.ravel())).mean()), "alpha": table.alpha,
+            "val_ce_by_alpha": scores, "n_tokens": int(c.size)}
 
 
 # ---------------------------------------------------------------- commaVQ: real tokens

@@ -190,7 +190,7 @@ CODE_TAG = "bench-code.txt"  # beside the run: the code fingerprint of the group
 TRAIN_RECORD = "bench-train.json"  # beside the run: the command that trained it and its wall time
 
 
-def _reusable_checkpoint(ckpt: Path, data: Path) -> str | None:
+def _reusable_checkpoint(ckpt: Path, data: Path, run: Path = SYNTH_RUN, group: str = "gpt_synth") -> str | None:
     """Why ``ckpt`` cannot be reused for ``data`` (None = it can): it must exist, have been
     trained by this benchmark on the current code (its group's code fingerprint), be a
     fine-tuned model with the dataset's vocabulary and be newer than the dataset."""
@@ -201,8 +201,8 @@ def _reusable_checkpoint(ckpt: Path, data: Path) -> str | None:
 
     if not ckpt.is_file():
         return f"{ckpt} does not exist"
-    tag = SYNTH_RUN / CODE_TAG
-    if not tag.is_file() or tag.read_text().strip() != code_fingerprint("gpt_synth"):
+    tag = run / CODE_TAG
+    if not tag.is_file() or tag.read_text().strip() != code_fingerprint(group):
         return f"{ckpt} was trained by other code than this commit's (no or another {CODE_TAG})"
     info = read_info(data)
     try:

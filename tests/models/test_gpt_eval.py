@@ -385,3 +385,20 @@ def test_past_token_table_by_hand():
     fut = np.array([3, 3, 1, 2, 2, 2])
     # 0 -> 3 (twice vs once), 1 -> 2, 2 -> 2, 3 never seen -> overall most frequent (2)
     assert past_token_table(past, fut, 4).tolist() == [3, 2, 2, 2]
+
+
+def test_the_windows_count_table_learns_a_copy_and_is_scored_on_output_frames_only():
+    from models.commavq import windows_count_table_ce
+
+    rng = np.random.default_rng(0)
+    v = 16
+
+    def windows(n):  # each frame copies the one before it; the first frame is random
+        first = rng.integers(0, v, (n, 1, 8))
+        return np.repeat(first, 6, axis=1)
+
+    r = windows_count_table_ce(windows(50), windows(10), windows(10), n_in=3, vocab=v)
+    assert r["ce"] < 0.1 < np.log(v) and r["alpha"] == 1 and r["n_tokens"] == 10 * 3 * 8
+    # a random test set is far worse: the table scored what it was given
+    noise = rng.integers(0, v, (10, 6, 8))
+    assert windows_count_table_ce(windows(50), windows(10), noise, n_in=3, vocab=v)["ce"] > 2.0
