@@ -516,6 +516,18 @@ def sample_trajectory(model: GPT, context: torch.Tensor, temperature: float = 0.
 
 
 @torch.no_grad()
+def trajectory_probabilities(model: GPT, context: torch.Tensor, use_cache: bool = True) -> torch.Tensor:
+    """(B, K) probabilities of the future-trajectory templates of the last input frame,
+    after the input frame blocks ``context`` (B, P) (as :func:`sample_trajectory`; its
+    greedy template is the argmax of these)."""
+    v = model.cfg.vocab
+    s = Sampler(model, use_cache)
+    s.prime(context)
+    logits = s.step(torch.full((context.shape[0],), v.bos_traj, dtype=context.dtype, device=context.device))
+    return F.softmax(logits[:, v.traj_offset:v.traj_offset + v.traj_vocab].float(), dim=-1)
+
+
+@torch.no_grad()
 def sample_frames(model: GPT, prefix: torch.Tensor, n_frames: int = 1, temperature: float = 1.0,
                   top_k: int | None = None, past_templates: torch.Tensor | None = None,
                   use_cache: bool = True, generator: torch.Generator | None = None) -> torch.Tensor:

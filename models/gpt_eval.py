@@ -115,8 +115,29 @@ def predict_trajectories(model, win: EvalWindows, batch_size: int = 32) -> tuple
     return pred, time.perf_counter() - t0
 
 
+def predict_template_probabilities(model, win: EvalWindows, batch_size: int = 32) -> np.ndarray:
+    """(W, K) template probabilities of every window (:func:`models.gpt.trajectory_probabilities`)."""
+    from models.gpt import trajectory_probabilities
+
+    return batched(lambda x: trajectory_probabilities(model, x), win.context(), batch_size).cpu().numpy()
+
+
+def past_table_mean_paths(train_past: np.ndarray, train_future_paths: np.ndarray, past: np.ndarray) -> np.ndarray:
+    """Baseline: the training windows' mean future path after each past template (``train_past``
+    (M,) ids, ``train_future_paths`` (M, N, 2) metres), looked up for ``past`` (W,) ids; a past
+    template never seen gets the overall mean path. (W, N, 2) metres."""
+    train_past, past = np.asarray(train_past, np.int64), np.asarray(past, np.int64)
+    fut = np.asarray(train_future_paths, np.float64)
+    out = np.repeat(fut.mean(0, keepdims=True), len(past), axis=0)
+    for t in np.unique(past):
+        m = train_past == t
+        if m.any():
+            out[past == t] = fut[m].mean(0)
+    return out
+
+
 def trajectory_metrics(pred: np.ndarray, win: EvalWindows, train: EvalWindows, quant, turn_deg: float = 15.0,
-                       stop_mps: float = 1.0) -> tuple[dict, dict]:
+                       stop_mps: float = 1.0, probs: np.ndarray | None = None) -> tuple[dict, dict]:
     """(per method: macro P/R/F1 of the tokens and DTW / ADE / FDE in metres of the paths,
     per subset: DTW of every method, their ADE / FDE under ``ade_m`` / ``fde_m``, the model's macro F1
     and top-1 accuracy and the past-token table's accuracy) for predicted templates ``pred`` (W,) on ``win``,
@@ -137,14 +158,20 @@ def trajectory_metrics(pred: np.ndarray, win: EvalWindows, train: EvalWindows, q
         "cv": constant_velocity_paths(win.past_path),
         "ctrv": constant_turn_rate_paths(win.past_path),
         "oracle_template": template_paths_of(templates, true),
+        # the decodings that minimise the expected squared error rather than pick one template
+        "past_table_mean": past_table_mean_paths(train.past_tokens[:, n_in - 1], train.future_path,
+                                                 win.past_tokens[:, n_in - 1]),
     }
+    if probs is not None:  # the model's probability-weighted mix of the templates
+        paths["model_expected"] = np.einsum("wk,knd->wnd", np.asarray(probs, np.float64), templates)
     tokens = {"model": pred, "mostfreq": np.full(n, mf_id), "past_table": table_pred}
     traj: dict = {}
     for name, p in paths.items():
         traj[name] = path_metrics(p, win.future_path)
         if name in tokens:
             traj[name] = {**traj_prf(tokens[name], true, k), **traj[name]}
-        elif name in ("cv", "ctrv", "mean_path"):  # the path's nearest template, scored as a token
+        elif name in ("cv", "ctrv", "mean_path", "past_table_mean", "model_expected"):
+            # the path's nearest template, scored as a token
             near = quant.encode(p.reshape(n, -1).astype(np.float32)).astype(np.int64)
             prf = traj_prf(near, true, k)
             traj[name]["f1_nearest_template"] = prf["f1"]
@@ -220,8 +247,9 @@ def evaluate_dataset(ckpt: str | Path, data_dir: str | Path, tokenizer_ckpt: str
 
     ce = evaluate(model, win, weights, batch_size, device=device)  # teacher-forced
     pred, traj_s = predict_trajectories(model, win, batch_size)
+    probs = predict_template_probabilities(model, win, batch_size)
     train = load_windows(data_dir, "train", n_in, n_out, stride_s)
-    traj, subsets = trajectory_metrics(pred, win, train, quant, turn_deg, stop_mps)
+    traj, subsets = trajectory_metrics(pred, win, train, quant, turn_deg, stop_mps, probs)
 
     next_frame: dict = {"skipped": "frames=False"}
     gen_s = None

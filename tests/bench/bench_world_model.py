@@ -188,7 +188,9 @@ def bench_world_model(quick: bool) -> list[Figure]:
              f"{tr['ctrv']['fde_m']:.2f}, past-token table {tr['past_table']['ade_m']:.2f} / "
              f"{tr['past_table']['fde_m']:.2f}; ground-truth template (quantization floor) DTW "
              f"{tr['oracle_template']['dtw_m']:.1f} m; macro F1 model {tr['model']['f1']:.3f}, past-token table "
-             f"{tr['past_table']['f1']:.3f}")
+             f"{tr['past_table']['f1']:.3f}; the decodings of least expected squared error, not the figure: the "
+             f"model's probability-weighted template mix DTW {tr['model_expected']['dtw_m']:.1f} m, the past-token "
+             f"table's mean path per past template {tr['past_table_mean']['dtw_m']:.1f} m")
     physics = {"constant velocity": tr["cv"]["dtw_m"], "constant turn rate": tr["ctrv"]["dtw_m"]}
     best_physics = min(physics, key=physics.get)
     figs = [
@@ -196,7 +198,8 @@ def bench_world_model(quick: bool) -> list[Figure]:
                note=f"{head}; greedy template decoded vs the row's traj_future (4 s); {paths}; by subset: {subsets}"),
         Figure("world_model.traj_dtw_best_physics_m", physics[best_physics], "m",
                baselines={"training mean path": tr["mean_path"]["dtw_m"],
-                          "past-token table": tr["past_table"]["dtw_m"]}, better="lower",
+                          "past-token table": tr["past_table"]["dtw_m"],
+                          "past-token table's mean path": tr["past_table_mean"]["dtw_m"]}, better="lower",
                note=f"{best_physics} (the better of constant velocity and constant turn rate) on the same windows"),
         Figure("world_model.traj_accuracy", tr["model"]["accuracy"], "top-1 accuracy",
                baselines={"past-token table": tr["past_table"]["accuracy"],

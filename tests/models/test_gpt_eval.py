@@ -295,7 +295,7 @@ def test_cause_subsets_follow_the_cause_column(tmp_path):
     assert sub["cause_stop"]["ade_m"]["cv"] == pytest.approx(cv["ade_m"])
     assert sub["cause_stop"]["fde_m"]["cv"] == pytest.approx(cv["fde_m"])
     assert set(sub["cause_free"]["fde_m"]) == {"model", "mostfreq", "past_table", "mean_path", "cv", "ctrv",
-                                               "oracle_template"}
+                                               "oracle_template", "past_table_mean", "model_expected"}
     assert 0.0 <= sub["cause_stop"]["model_accuracy"] <= 1.0
     plain = tmp_path / "plain"
     write_dataset(plain, {"tr": ("train", [2] * 14), "te": ("test", [2] * 20)}, t=8, grid=(2, 4))
@@ -402,3 +402,29 @@ def test_the_windows_count_table_learns_a_copy_and_is_scored_on_output_frames_on
     # a random test set is far worse: the table scored what it was given
     noise = rng.integers(0, v, (10, 6, 8))
     assert windows_count_table_ce(windows(50), windows(10), noise, n_in=3, vocab=v)["ce"] > 2.0
+
+
+def test_expected_path_decodings():
+    """The past-token table's mean path per past template is exact on its own training pairs;
+    the model's probabilities have its greedy template as their argmax."""
+    from models.gpt_eval import past_table_mean_paths
+
+    fut = np.arange(5 * 8 * 2, dtype=np.float64).reshape(5, 8, 2)
+    past = np.array([0, 0, 1, 2, 2])
+    got = past_table_mean_paths(past, fut, np.array([0, 1, 2, 7]))
+    assert np.allclose(got[0], fut[:2].mean(0)) and np.allclose(got[1], fut[2]) and np.allclose(got[2], fut[3:].mean(0))
+    assert np.allclose(got[3], fut.mean(0))  # an unseen past template: the overall mean
+
+
+def test_template_probabilities_agree_with_the_greedy_template(tmp_path):
+    from models.gpt_checkpoint import load_model
+    from models.gpt_eval import predict_template_probabilities, predict_trajectories
+
+    ds = tmp_path / "ds"
+    write_dataset(ds, {"te": ("test", [1, 2, 3] * 10)}, t=8, grid=(2, 4))
+    w = load_windows(ds, "test", 3, 3, 0.1)
+    model = load_model(save_gpt(tmp_path / "g.pt", gpt_cfg(t=8, grid=(2, 4))))
+    pred, _ = predict_trajectories(model, w)
+    probs = predict_template_probabilities(model, w)
+    assert probs.shape == (len(w), model.cfg.traj_vocab) and np.allclose(probs.sum(1), 1.0, atol=1e-5)
+    assert (probs.argmax(1) == pred).all()
