@@ -8,7 +8,7 @@ ARGS ?=
 BENCH ?=
 TORCH_PINS := torch==2.14.1 torchvision==0.29.1
 
-.PHONY: help install system-deps test test-slow dataset publish report train-gpt eval-gpt drive segmenter world-model paper-tables bench bench-quick bench-status lint format clean distclean
+.PHONY: help install system-deps test test-slow dataset publish report train-gpt eval-gpt drive segmenter world-model scaling-curve paper-tables bench bench-quick bench-status lint format clean distclean
 
 help:
 	@echo "make install      create $(VENV) from scratch (quick when nothing changed)"
@@ -19,6 +19,7 @@ help:
 	@echo "make train-gpt    train the world model, sized to the device (plan printed first) -> work/gpt"
 	@echo "make drive        the driving agent on RECORDING=spec with GPT_CKPT -> work/drive"
 	@echo "make world-model  the 10,000-frame world-model dataset + the GPT trained on it -> work/world-model"
+	@echo "make scaling-curve the world model trained on 1/8 .. all of its drives, scored on test -> work/world-model/scaling"
 	@echo "make paper-tables the paper's Tables 1-3 measured on it -> work/paper-tables/paper_tables.md"
 	@echo "make test-slow    run the slower tests too"
 	@echo "make bench        run the benchmarks (BENCH=name for a subset) -> tests/bench/RESULTS.md"
@@ -78,6 +79,11 @@ WM_DATA ?= work/world-model/dataset
 world-model: install
 	$(VENV)/bin/d3nav build --config pipelines/configs/world-model.yaml $(ARGS)
 	$(VENV)/bin/d3nav train-gpt --data $(WM_DATA) --out work/world-model/gpt --max-time 3600
+
+# the data-scaling curve on it: the CPU recipe on 1/8, 1/4, 1/2 and all 40 training drives, the same
+# budget per frame (1/8 + 1/4 + 1/2 + 1 of an hour: about 2 h on a 2-core CPU) -> work/world-model/scaling
+scaling-curve: install
+	$(VENV)/bin/d3nav scaling-curve --data $(WM_DATA) --out work/world-model/scaling --full-budget 3600 $(ARGS)
 
 # the paper's Tables 1-3 for the world-model dataset and GPT (add ARGS="--tokenizer CKPT --frames DIR..." for Table 2)
 paper-tables: install

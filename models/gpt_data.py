@@ -249,7 +249,7 @@ class ShardWindows(torch.utils.data.IterableDataset):
 
     def __init__(self, data_dir: str | Path, split: str, n_in: int, n_out: int, stride_s: float,
                  layout: str = "full", block_size: int | None = None, window_stride: int = 1,
-                 cache_dir: str | Path | None = None):
+                 cache_dir: str | Path | None = None, recordings: list[str] | None = None):
         self.info = read_info(data_dir)
         self.cache_dir = cache_dir  # the reader's decoded-token cache (None: decode the shards on every pass)
         check_window_shape(n_in, n_out)
@@ -267,6 +267,14 @@ class ShardWindows(torch.utils.data.IterableDataset):
         for f in self.files:
             self._check_columns(f)
         self.runs = self._read_runs()
+        # only these recordings of the split (None = all): a data-scaling run's share of the drives
+        self.recordings = None if recordings is None else set(recordings)
+        if self.recordings is not None:
+            have = set(self.frames_by_recording())
+            unknown = sorted(self.recordings - have)
+            if unknown or not self.recordings:
+                raise DatasetError(f"{self.info.root / 'data'}: the {split} shards hold no recording(s) "
+                                   f"{unknown or '(an empty list was given)'}; they hold {sorted(have)}")
 
     @property
     def vocab(self) -> Vocab:
@@ -318,6 +326,8 @@ class ShardWindows(torch.utils.data.IterableDataset):
         reader = DatasetReader(self.info.root, self.split, n_in=1, n_out=0, prefetch=0, cache_dir=self.cache_dir)
         try:
             for rid, cols in reader.recordings():
+                if self.recordings is not None and rid not in self.recordings:
+                    continue
                 if cols["image_tokens"].shape[1] != self.info.tokens_per_frame:
                     raise ShardSchemaError(f"{self.info.root / 'data'}: recording {rid!r} has "
                                            f"{cols['image_tokens'].shape[1]} tokens per frame, meta/info.json says "
@@ -357,6 +367,11 @@ class ShardWindows(torch.utils.data.IterableDataset):
         """How many windows a pass yields, from the shards' frame indices alone (no tokens are
         decoded). Exact with ``meta/windows.parquet``; without it, an upper bound (a window
         whose trajectory token is -1 is counted but skipped by iteration)."""
+        return sum(sum(1 for _ in self.window_rows(r, fi)) for r, fi in self.frames_by_recording().items()
+                   if self.recordings is None or r in self.recordings)
+
+    def frames_by_recording(self) -> dict[str, np.ndarray]:
+        """{recording id: its sorted frame indices} from the shards' two index columns."""
         import pyarrow.parquet as pq
 
         frames: dict[str, list[np.ndarray]] = {}
@@ -366,8 +381,7 @@ class ShardWindows(torch.utils.data.IterableDataset):
             fi = np.asarray(t.column("frame_index").to_numpy(), np.int64)
             for r in np.unique(rid):
                 frames.setdefault(str(r), []).append(fi[rid == r])
-        return sum(sum(1 for _ in self.window_rows(r, np.sort(np.concatenate(parts))))
-                   for r, parts in frames.items())
+        return {r: np.sort(np.concatenate(parts)) for r, parts in frames.items()}
 
     def __iter__(self) -> Iterator[tuple[np.ndarray, np.ndarray]]:
         skipped = 0

@@ -69,6 +69,8 @@ class GPTTrainConfig:
     history_frames: int = 3  # GPTConfig.history_frames
     train_split: str = "train"
     val_split: str = "validation"
+    # train on only these recordings of the train split (None = all of them; a data-scaling run's share)
+    train_recordings: list[str] | None = None
     pretrain: TrainConfig = field(default_factory=lambda: TrainConfig(loss_weights=(0.3, 0.7, 0.0)))
     finetune: TrainConfig = field(default_factory=lambda: TrainConfig(max_steps=1000, lr=3e-4, warmup_steps=50))
     # The whole run's wall-clock budget, seconds (both phases, shared by models.gpt_plan.split_budget;
@@ -156,7 +158,9 @@ class PhaseInputs:
                 self._windows[key] = ShardWindows(self.data_dir, split, self.cfg.n_in, self.cfg.n_out,
                                                   self.cfg.stride_s, layout,
                                                   block_size=self.need if layout == "full" else None,
-                                                  cache_dir=self.out_dir / "token_cache")
+                                                  cache_dir=self.out_dir / "token_cache",
+                                                  recordings=(self.cfg.train_recordings
+                                                              if split == self.cfg.train_split else None))
             except WorldModelError as e:
                 if split != self.cfg.val_split or "no shards named" not in str(e):
                     raise

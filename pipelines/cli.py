@@ -284,6 +284,8 @@ def report(
     out: Path | None = typer.Option(None, "--out", help="HTML file (default <workdir>/report.html)."),
     samples: int = typer.Option(3, "--samples", help="Sample frames shown."),
     screenshot_png: Path | None = typer.Option(None, "--screenshot", help="Also render the page to this PNG (headless Chromium)."),
+    scaling: Path | None = typer.Option(None, "--scaling", help="A world-model scaling.json to show (default: "
+                                        "<dataset>/../scaling/scaling.json when it is this dataset's)."),
 ):
     """One self-contained HTML page: frames, labels, reconstructions, paths, histograms, timings.
 
@@ -295,7 +297,7 @@ def report(
     from pipelines.report import screenshot
 
     try:
-        html = make_report(path, out, samples=samples)
+        html = make_report(path, out, samples=samples, scaling=scaling)
         typer.echo(f"report: {html}")
         if screenshot_png:
             typer.echo(f"screenshot: {screenshot(html, screenshot_png)}")
@@ -491,6 +493,19 @@ def paper_tables(ctx: typer.Context):
     from pipelines.manifest import dataset_tokenizer
 
     raise typer.Exit(code=tables_main(_tool_args(ctx), find_tokenizer=dataset_tokenizer) or 0)
+
+
+@app.command("scaling-curve", context_settings=PASSTHROUGH)
+def scaling_curve(ctx: typer.Context):
+    """The world model's data-scaling curve: the same recipe on 1/8, 1/4, 1/2 and all training recordings
+    (same budget per frame), each scored on the test split; options: d3nav scaling-curve --help-tool.
+
+    Example: d3nav scaling-curve --data work/world-model/dataset --out work/world-model/scaling --full-budget 3600
+    """
+    _setup_logging(False)
+    from models.scaling import main as scaling_main
+
+    raise typer.Exit(code=scaling_main(_tool_args(ctx)) or 0)
 
 
 @app.command()

@@ -355,13 +355,15 @@ def _resolve_input(dir: Path, manifest) -> tuple[Path, Path | None]:
 
 
 def report(dir: str | Path, out_html: str | Path | None = None, *, manifest: str | Path | None = None,
-           samples: int = 3, max_token_rows: int = 200_000) -> Path:
+           samples: int = 3, max_token_rows: int = 200_000, scaling: str | Path | None = None) -> Path:
     """Write the report page of a dataset (or of a workdir's latest build); returns its path.
 
     ``out_html`` default: ``<workdir>/report.html`` when the build's workdir is known,
     else ``<dataset>-report.html`` beside the dataset folder (never inside it, so it is
     not published with it). ``samples``: how many frames to show; ``max_token_rows``:
-    rows read for the image-token histogram.
+    rows read for the image-token histogram. ``scaling``: a world-model data-scaling
+    result (:mod:`models.scaling`'s ``scaling.json``) to show; by default the one of
+    ``<dataset>/../scaling/`` when it exists and was measured on this dataset.
     """
     import pyarrow.parquet as pq
 
@@ -467,6 +469,9 @@ def report(dir: str | Path, out_html: str | Path | None = None, *, manifest: str
                                           "time per stage"), "stage timings"))
     else:
         parts.append("<p class='note'>no manifest: per-stage timings and metrics are not available</p>")
+    scaling_html = _scaling_section(root, scaling)
+    if scaling_html:
+        parts.append(scaling_html)
     parts.append("<h2>Warnings</h2>" + ("<ul>" + "".join(f"<li>{_esc(w)}</li>" for w in warnings) + "</ul>"
                                         if warnings else "<p>none</p>"))
     parts.append("</body></html>")
@@ -485,6 +490,29 @@ def report(dir: str | Path, out_html: str | Path | None = None, *, manifest: str
     os.replace(tmp, out)
     log.info("report: %s (%d bytes)", out, len(page))
     return out
+
+
+def _scaling_section(root: Path, scaling: str | Path | None) -> str | None:
+    """The world model's data-scaling curve on this dataset (figure and table), or None."""
+    path = Path(scaling) if scaling else root.parent / "scaling" / "scaling.json"
+    if not path.is_file():
+        if scaling:
+            raise DatasetError(f"{path}: no such scaling result (d3nav scaling-curve writes scaling.json)")
+        return None
+    res = json.loads(path.read_text())
+    if scaling is None and Path(res.get("data_dir", "")).resolve() != root.resolve():
+        return None  # another dataset's curve
+    from models.scaling import plot_curve
+
+    rows = [[r["recordings"], r["frames"], f"{r['budget_s']:.0f}", _fmt(r["dtw_m"]), _fmt(r["accuracy"]),
+             _fmt(r["traj_ce"]), _fmt(r["image_ce"]), _fmt(r["past_table_dtw_m"]),
+             _fmt(min(r["cv_dtw_m"], r["ctrv_dtw_m"]))] for r in sorted(res["rows"], key=lambda r: r["recordings"])]
+    return ("<h2>World model: data scaling</h2>"
+            f"<p class='small'>{_esc(path)}: the same recipe trained on nested shares of the "
+            f"{res['train_recordings']} training recordings, the same budget per frame, each scored on the test "
+            f"split.</p>" + _img(_png(plot_curve(res)), "data-scaling curve")
+            + _html_table(["training recordings", "frames", "budget s", "test DTW m", "top-1 accuracy",
+                           "trajectory CE", "image CE", "past-token table DTW m", "best physics DTW m"], rows))
 
 
 def _sample_block(root: Path, smp: dict, recs: dict, outputs: BuildOutputs, decoder: TokenDecoder,
