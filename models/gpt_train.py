@@ -33,7 +33,7 @@ import torch.distributed as dist
 from models.commavq import CommaVQRecipe, run_commavq
 from models.gpt import GPT, GPTConfig, WorldModelError, grid_of
 from models.gpt_checkpoint import load_checkpoint, load_model
-from models.gpt_data import ShardWindows, check_vocab, layout_len, read_info
+from models.gpt_data import DatasetError, ShardWindows, check_vocab, layout_len, read_info
 from models.gpt_loop import TrainConfig, device_dtype, evaluate, train
 from models.gpt_plan import (
     GPU_TIME_S,
@@ -165,6 +165,20 @@ class PhaseInputs:
                 if split != self.cfg.val_split or "no shards named" not in str(e):
                     raise
                 log.warning("%s: no %s split, training without held-out evaluation", self.data_dir, split)
+                self._windows[key] = None
+            w = self._windows[key]
+            if w is not None and w.count() == 0:
+                frames = w.frames_by_recording()
+                longest = max((len(v) for v in frames.values()), default=0)
+                what = (f"{self.cfg.n_in}+{self.cfg.n_out} frames {self.cfg.stride_s:g} s apart "
+                        f"({(self.cfg.n_in + self.cfg.n_out - 1) * w.step + 1} consecutive frames"
+                        + (", with valid trajectory tokens" if layout == "full" else "") + ")")
+                msg = (f"{self.data_dir}: the {split} split has no full window of {what}; its "
+                       f"{len(frames)} recording(s) have at most {longest} frames. Use fewer or closer frames "
+                       f"(--n-in, --n-out, --stride) or longer recordings")
+                if split != self.cfg.val_split:
+                    raise DatasetError(msg)
+                log.warning("%s: training without held-out evaluation", msg)
                 self._windows[key] = None
         return self._windows[key]
 

@@ -467,6 +467,13 @@ def test_main_reports_bad_input(tmp_path, capsys):
     write_dataset(tmp_path, {"r": ("train", 8)}, drop_column="image_tokens")
     assert main(["--data", str(tmp_path), "--out", str(tmp_path / "o"), "--size", "tiny", "--no-progress"]) == 2
     assert "missing column(s) ['image_tokens']" in capsys.readouterr().err
+    # recordings too short for one window of 3 + 3 frames 0.5 s apart (26 frames at 10 Hz)
+    short = tmp_path / "short"
+    write_dataset(short, {"r": ("train", 20), "v": ("validation", 20)})
+    assert main(["--data", str(short), "--out", str(tmp_path / "o2"), "--size", "tiny", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "the train split has no full window of 3+3 frames 0.5 s apart (26 consecutive frames" in err
+    assert "1 recording(s) have at most 20 frames" in err and not (tmp_path / "o2" / "pretrain").exists()
 
 
 # ---------------------------------------------------------------- baselines and metrics
