@@ -370,6 +370,8 @@ def cpu_recipe(quick: bool = False) -> GPTTrainConfig:
     of ``best.pt`` on the validation split guards against over-fitting (on the default build
     with 350 fine-tuning steps the held-out loss was best at step 100 and rose after it).
     Fine-tuning weights the trajectory loss 0.6 (its tokens are 0.9 % of a window).
+    Pre-training's held-out evaluations read 8 batches (256 windows) of the validation split,
+    fine-tuning's the whole split (it chooses the model that is evaluated).
     ``quick``: size ``tiny``, a few fixed steps (benchmark smoke runs). The same recipe as a
     file: ``d3nav train-gpt --data work/dataset --out work/gpt-synth --config recipe.json``
     with these fields (every run writes its own ``<out>/recipe.json``).
@@ -386,7 +388,7 @@ def cpu_recipe(quick: bool = False) -> GPTTrainConfig:
     return GPTTrainConfig(size="cpu", n_in=3, n_out=3, stride_s=0.5, dropout=0.0, history_frames=3, max_time_s=1800,
                           epochs=(2.5, 4.0), finetune_share=0.75,
                           pretrain=TrainConfig(max_steps=150, lr=lr, warmup_steps=10, loss_weights=(0.3, 0.7, 0.0),
-                                               eval_interval=50, checkpoint_interval=50, **common),
+                                               eval_interval=50, checkpoint_interval=50, eval_batches=8, **common),
                           finetune=TrainConfig(max_steps=150, lr=lr / 2, warmup_steps=10, loss_weights=(0.1, 0.3, 0.6),
                                                eval_interval=25, checkpoint_interval=25, **common))
 
