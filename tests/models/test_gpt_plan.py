@@ -172,3 +172,21 @@ def test_the_window_count_matches_iteration(tmp_path):
     for layout in ("frames", "full"):
         w = ShardWindows(tmp_path / "ds", "train", 3, 3, 0.1, layout)
         assert w.count() == sum(1 for _ in w) > 0
+
+
+def test_sizes_carry_their_learning_rates_and_three_dropouts(tmp_path):
+    import dataclasses
+
+    from models.gpt_train import SIZE_LR, PhaseInputs, gpu_recipe
+
+    for size in ("XS", "S", "M", "L", "XL"):
+        r = gpu_recipe(size)
+        assert r.pretrain.lr == SIZE_LR[size] and r.finetune.lr == pytest.approx(SIZE_LR[size] / 2)
+    assert SIZE_LR["XS"] > SIZE_LR["S"] > SIZE_LR["M"] > SIZE_LR["L"] > SIZE_LR["XL"]
+    with pytest.raises(ValueError, match="unknown model size"):
+        gpu_recipe("XXL")
+    # D_E, D_R, D_A reach the model one by one; unset ones fall back to `dropout`
+    write_dataset(tmp_path / "ds", {"a": ("train", 12)})
+    cfg = dataclasses.replace(_long_cfg(None), dropout=0.05, dropout_emb=0.1, dropout_attn=0.2)
+    mc = PhaseInputs(tmp_path / "ds", tmp_path / "run", cfg).model_config("finetune")
+    assert (mc.dropout_emb, mc.dropout_resid, mc.dropout_attn) == (0.1, 0.05, 0.2)
