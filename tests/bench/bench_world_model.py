@@ -12,9 +12,9 @@ the templates or the baselines, or to choose a checkpoint), every competitor on 
 windows in the same run (:func:`models.gpt_eval.evaluate_dataset`):
 
 - ``world_model.traj_dtw_m``: mean DTW (m) of the decoded greedy template against the true
-  future path, judged against the best of constant velocity and constant turn rate
-  (``world_model.traj_dtw_best_physics_m``, that best, judged against the training mean
-  path and the past-token table);
+  future path, judged against the strongest of constant velocity, constant turn rate, the
+  past-token table and the training mean path (the note says whether #22's target, the
+  better of the two physics baselines, ``world_model.traj_dtw_best_physics_m``, is met);
 - ``world_model.traj_accuracy``: top-1 template accuracy (the paper's F1 = Prec), judged
   against the past-token table (``world_model.traj_accuracy_past_table``) and the nearest
   templates of the path baselines;
@@ -194,8 +194,13 @@ def bench_world_model(quick: bool) -> list[Figure]:
     physics = {"constant velocity": tr["cv"]["dtw_m"], "constant turn rate": tr["ctrv"]["dtw_m"]}
     best_physics = min(physics, key=physics.get)
     figs = [
-        Figure("world_model.traj_dtw_m", tr["model"]["dtw_m"], "m", baselines=physics, better="lower",
-               note=f"{head}; greedy template decoded vs the row's traj_future (4 s); {paths}; by subset: {subsets}"),
+        Figure("world_model.traj_dtw_m", tr["model"]["dtw_m"], "m",
+               baselines={**physics, "past-token table": tr["past_table"]["dtw_m"],
+                          "training mean path": tr["mean_path"]["dtw_m"]}, better="lower",
+               note=f"{head}; greedy template decoded vs the row's traj_future (4 s). #22's target is the better "
+                    f"of constant velocity and constant turn rate ({best_physics}, {physics[best_physics]:.1f} m): "
+                    f"{'met' if tr['model']['dtw_m'] < physics[best_physics] else 'not met'}; the verdict is "
+                    f"against every competitor. {paths}; by subset: {subsets}"),
         Figure("world_model.traj_dtw_best_physics_m", physics[best_physics], "m",
                baselines={"training mean path": tr["mean_path"]["dtw_m"],
                           "past-token table": tr["past_table"]["dtw_m"],
