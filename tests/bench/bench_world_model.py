@@ -13,7 +13,8 @@ windows in the same run (:func:`models.gpt_eval.evaluate_dataset`):
 
 - ``world_model.traj_dtw_m``: mean DTW (m) of the decoded greedy template against the true
   future path, judged against the strongest of constant velocity, constant turn rate, the
-  past-token table and the training mean path (the note says whether #22's target, the
+  past-token table (its most frequent template, and its mean future path, per past template)
+  and the training mean path (the note says whether #22's target, the
   better of the two physics baselines, ``world_model.traj_dtw_best_physics_m``, is met);
 - ``world_model.traj_accuracy``: top-1 template accuracy (the paper's F1 = Prec), judged
   against the past-token table (``world_model.traj_accuracy_past_table``) and the nearest
@@ -188,7 +189,7 @@ def bench_world_model(quick: bool) -> list[Figure]:
              f"{tr['ctrv']['fde_m']:.2f}, past-token table {tr['past_table']['ade_m']:.2f} / "
              f"{tr['past_table']['fde_m']:.2f}; ground-truth template (quantization floor) DTW "
              f"{tr['oracle_template']['dtw_m']:.1f} m; macro F1 model {tr['model']['f1']:.3f}, past-token table "
-             f"{tr['past_table']['f1']:.3f}; the decodings of least expected squared error, not the figure: the "
+             f"{tr['past_table']['f1']:.3f}; the decodings of least expected squared error: the "
              f"model's probability-weighted template mix DTW {tr['model_expected']['dtw_m']:.1f} m, the past-token "
              f"table's mean path per past template {tr['past_table_mean']['dtw_m']:.1f} m")
     physics = {"constant velocity": tr["cv"]["dtw_m"], "constant turn rate": tr["ctrv"]["dtw_m"]}
@@ -196,6 +197,7 @@ def bench_world_model(quick: bool) -> list[Figure]:
     figs = [
         Figure("world_model.traj_dtw_m", tr["model"]["dtw_m"], "m",
                baselines={**physics, "past-token table": tr["past_table"]["dtw_m"],
+                          "past-token table's mean path": tr["past_table_mean"]["dtw_m"],
                           "training mean path": tr["mean_path"]["dtw_m"]}, better="lower",
                note=f"{head}; greedy template decoded vs the row's traj_future (4 s). #22's target is the better "
                     f"of constant velocity and constant turn rate ({best_physics}, {physics[best_physics]:.1f} m): "
