@@ -1,5 +1,5 @@
 # The world-model dataset (#22): 50 synthetic drives of 20 s at 10 Hz = 10,000 frames,
-# 40 train / 5 validation / 5 test (whole drives), seeds 101-150 so no drive repeats the
+# 40 train / 5 validation / 5 test (whole drives, stratified by stops), seeds 101-150 so no drive repeats the
 # default build's. The ego stops for pedestrians and standing vehicles, swerves around
 # parked ones and slows for bends and potholes; the frame rows' `cause` column says why,
 # and the world model's evaluation splits its test windows by it.
@@ -64,10 +64,14 @@ recordings:
   - synthetic:seed=149,frames=200
   - synthetic:seed=150,frames=200
 
+# Splits of whole drives, stratified by the stops ahead (18 of the 50 drives stop for a visible
+# cause; test_world_model_config checks this): test holds 3 of them (s0134 for a vehicle, s0136 and
+# s0143 for a pedestrian), validation 2, train 13. The first split (test s0146-s0150) happened to have
+# no stop, so the world model's stop-for-a-visible-cause figure could not be measured on it.
 splits:
-  train: [synth-s0101, synth-s0102, synth-s0103, synth-s0104, synth-s0105, synth-s0106, synth-s0107, synth-s0108, synth-s0109, synth-s0110, synth-s0111, synth-s0112, synth-s0113, synth-s0114, synth-s0115, synth-s0116, synth-s0117, synth-s0118, synth-s0119, synth-s0120, synth-s0121, synth-s0122, synth-s0123, synth-s0124, synth-s0125, synth-s0126, synth-s0127, synth-s0128, synth-s0129, synth-s0130, synth-s0131, synth-s0132, synth-s0133, synth-s0134, synth-s0135, synth-s0136, synth-s0137, synth-s0138, synth-s0139, synth-s0140]
-  validation: [synth-s0141, synth-s0142, synth-s0143, synth-s0144, synth-s0145]
-  test: [synth-s0146, synth-s0147, synth-s0148, synth-s0149, synth-s0150]
+  train: [synth-s0101, synth-s0102, synth-s0103, synth-s0104, synth-s0105, synth-s0106, synth-s0107, synth-s0108, synth-s0109, synth-s0110, synth-s0111, synth-s0112, synth-s0113, synth-s0114, synth-s0115, synth-s0116, synth-s0117, synth-s0118, synth-s0119, synth-s0120, synth-s0121, synth-s0122, synth-s0123, synth-s0124, synth-s0125, synth-s0126, synth-s0127, synth-s0128, synth-s0130, synth-s0131, synth-s0132, synth-s0133, synth-s0137, synth-s0138, synth-s0139, synth-s0140, synth-s0145, synth-s0148, synth-s0149, synth-s0150]
+  validation: [synth-s0129, synth-s0135, synth-s0141, synth-s0142, synth-s0144]
+  test: [synth-s0134, synth-s0136, synth-s0143, synth-s0146, synth-s0147]
 
 ingest:
   fps: 10.0

@@ -36,3 +36,25 @@ def test_world_model_config_plans_10k_frames_in_whole_drives(tmp_path):
     default = yaml.safe_load((CONFIGS / "default.yaml").read_text())["recordings"]
     seeds = {_params(s)["seed"] for s in specs}
     assert len(seeds) == len(specs) and not seeds & {_params(s)["seed"] for s in default}
+
+
+def test_held_out_drives_stop_for_visible_causes(tmp_path):
+    """The test split holds stops for a pedestrian and for a vehicle, validation at least two
+    stopping drives (the ego's plan is generated without rendering: half a second a drive)."""
+    from pipelines.sources.synthetic.causes import CAUSES
+    from pipelines.sources.synthetic.config import WorldConfig
+    from pipelines.sources.synthetic.world import build_world
+
+    cfg = load_config(CONFIGS / "world-model.yaml", [f"build.workdir={tmp_path}"],
+                      default_pipeline().config_classes())
+    by_id = {f"synth-s{int(_params(s)['seed']):04d}": _params(s) for s in cfg.recordings}
+
+    def stops(rid: str) -> set[str]:
+        w = build_world(WorldConfig.from_params(by_id[rid]))
+        ids, _ = w.ego.causes_at(w.frame_times_ns)
+        return {CAUSES[i] for i in ids} & {"stop_pedestrian", "stop_vehicle"}
+
+    test = [stops(r) for r in cfg.splits.test]
+    assert sum(bool(s) for s in test) >= 2 and set().union(*test) == {"stop_pedestrian", "stop_vehicle"}
+    assert sum(bool(stops(r)) for r in cfg.splits.validation) >= 2
+
