@@ -92,6 +92,22 @@ def fresh_build_s(data: Path) -> tuple[float | None, str]:
     return None, f"none of the {seen} recorded builds of {data} in {workdir} ran without the cache"
 
 
+def splits_differ(data: Path) -> str | None:
+    """Which split of ``data`` (its ``meta/build.json``) holds other recordings than
+    ``pipelines/configs/world-model.yaml`` says; None when they agree."""
+    import yaml
+
+    build = json.loads((data / "meta" / "build.json").read_text()) if (data / "meta" / "build.json").is_file() else {}
+    built = (build.get("config") or {}).get("splits") or {}
+    want = yaml.safe_load((REPO / "pipelines" / "configs" / "world-model.yaml").read_text())["splits"]
+    out = []
+    for sp in ("train", "validation", "test"):
+        b, w = set(built.get(sp) or []), set(want.get(sp) or [])
+        if b != w:
+            out.append(f"{sp}: only built {sorted(b - w)}, only in the config {sorted(w - b)}")
+    return "; ".join(out) or None
+
+
 @register(GROUP, figures=["world_model.traj_dtw_m", "world_model.traj_dtw_best_physics_m",
                           "world_model.traj_accuracy", "world_model.traj_accuracy_past_table",
                           "world_model.image_ce", "world_model.image_ce_count_table", "world_model.train_s"],
@@ -118,6 +134,10 @@ def bench_world_model(quick: bool) -> list[Figure]:
         if not (data / "meta" / "info.json").is_file():
             log.warning("world_model benchmark skipped: %s is absent (make world-model)", data)
             return []
+        stale = splits_differ(data)
+        if stale:
+            raise RuntimeError(f"{data} was built with other splits than pipelines/configs/world-model.yaml "
+                               f"({stale}): rebuild it (make world-model) before measuring")
     torch.set_num_threads(2)
     recipe = cpu_recipe(quick)
     ckpt = WM_RUN / "finetune" / "best.pt"
