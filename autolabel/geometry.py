@@ -224,3 +224,24 @@ def evaluate(est: np.ndarray, ref: np.ndarray, fps: float | None = None, rpe_gap
         rpe_trans_pct_per_s=t_s, rpe_rot_deg_per_s=r_s,
         scale_drift=scale_drift(est, ref, gap=max(2, int(round(fps or 10)))), frames=len(est),
     )
+
+
+# ---------------------------------------------------------------- rotations
+
+
+def rot_z(yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+
+
+def yaw_of(R: np.ndarray) -> float:
+    return float(np.arctan2(R[1, 0], R[0, 0]))
+
+
+def exp_so3(w: np.ndarray) -> np.ndarray:
+    th = np.linalg.norm(w)
+    if th < 1e-12:
+        return np.eye(3)
+    k = w / th
+    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(th) * Kx + (1 - np.cos(th)) * Kx @ Kx

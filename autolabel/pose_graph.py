@@ -43,12 +43,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from autolabel.geometry import inv
+from autolabel.geodesy import latlon_to_enu
+from autolabel.geometry import exp_so3, inv, rot_z, yaw_of
 from autolabel.scale import body_from_camera, robust_smooth
 
 log = logging.getLogger(__name__)
 
-EARTH_RADIUS_M = 6378137.0
 GRAVITY = 9.80665
 
 # per-frame flags of the fused estimate
@@ -151,39 +151,6 @@ class PoseGraphResult:
 
 
 # ------------------------------------------------------------------ helpers
-
-
-def latlon_to_enu(lat: np.ndarray, lon: np.ndarray, lat0: float, lon0: float) -> np.ndarray:
-    """Equirectangular ENU (east, north) metres around (lat0, lon0); accurate to < 0.1 % within 10 km."""
-    e = np.radians(np.asarray(lon) - lon0) * EARTH_RADIUS_M * np.cos(np.radians(lat0))
-    n = np.radians(np.asarray(lat) - lat0) * EARTH_RADIUS_M
-    return np.stack([e, n], -1)
-
-
-def enu_to_latlon(en: np.ndarray, lat0: float, lon0: float) -> tuple[np.ndarray, np.ndarray]:
-    """East/north offsets ``en`` (..., 2) in metres from (``lat0``, ``lon0``) degrees → latitude,
-    longitude (...,) in degrees (local tangent plane, spherical Earth)."""
-    lat = lat0 + np.degrees(en[..., 1] / EARTH_RADIUS_M)
-    lon = lon0 + np.degrees(en[..., 0] / (EARTH_RADIUS_M * np.cos(np.radians(lat0))))
-    return lat, lon
-
-
-def rot_z(yaw: float) -> np.ndarray:
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
-
-
-def yaw_of(R: np.ndarray) -> float:
-    return float(np.arctan2(R[1, 0], R[0, 0]))
-
-
-def exp_so3(w: np.ndarray) -> np.ndarray:
-    th = np.linalg.norm(w)
-    if th < 1e-12:
-        return np.eye(3)
-    k = w / th
-    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(th) * Kx + (1 - np.cos(th)) * Kx @ Kx
 
 
 def integrate_gyro(imu, t0: int, t1: int) -> tuple[np.ndarray | None, int]:

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from autolabel.pose_graph import yaw_of
+from autolabel.geometry import yaw_of
 
 
 def _interp_positions(t: np.ndarray, P: np.ndarray, tq: np.ndarray) -> np.ndarray:

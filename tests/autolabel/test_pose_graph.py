@@ -7,12 +7,12 @@ import dataclasses
 import numpy as np
 import pytest
 
+from autolabel.geodesy import enu_to_latlon
 from autolabel.geometry import ate, path_length
 from autolabel.pose_graph import (
     PG_DEAD_RECKONING,
     PoseGraphConfig,
     PoseGraphInputs,
-    enu_to_latlon,
     solve,
 )
 from autolabel.scale import body_from_camera

@@ -5,7 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from autolabel.pose_graph import gps_jumps, integrate_gyro, kinematics, latlon_to_enu, rot_z
+from autolabel.geodesy import latlon_to_enu
+from autolabel.geometry import rot_z
+from autolabel.pose_graph import gps_jumps, integrate_gyro, kinematics
 from autolabel.scale import body_from_camera, road_height
 from autolabel.trajectory import mirror_past, trajectories
 

@@ -89,7 +89,7 @@ class GroundTruthDrive(Stage):
         import pyarrow.parquet as pq
 
         from autolabel.frames import apply_crop, crop_plan
-        from autolabel.pose_graph import yaw_of
+        from autolabel.geometry import yaw_of
         from autolabel.scale import body_from_camera
         from autolabel.trajectory import trajectories
 
