@@ -217,6 +217,33 @@ def _reusable_checkpoint(ckpt: Path, data: Path, run: Path = SYNTH_RUN, group: s
     return None
 
 
+def run_training(data: Path, run: Path, group: str, command: str, extra: list[str], why: str) -> tuple[dict, float]:
+    """Run ``d3nav train-gpt --data data --out run [extra]`` as a user would (a fresh ``run``:
+    a non-reusable one is never resumed), timed from the outside; tag ``run`` with ``group``'s
+    code fingerprint and record ``command`` and the wall time beside it. (summary, seconds)."""
+    from tests.bench.provenance import code_fingerprint
+
+    if run.exists():
+        shutil.rmtree(run)
+    cmd = [sys.executable, "-m", "pipelines.cli", "train-gpt", "--data", str(data), "--out", str(run), *extra,
+           "--no-progress"]
+    log.info("%s: %s (%s)", group, " ".join(cmd), why)
+    t0 = time.perf_counter()
+    r = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True,
+                       env={**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "2"})
+    train_s = time.perf_counter() - t0
+    if r.returncode != 0:
+        raise RuntimeError(f"d3nav train-gpt failed ({r.returncode}): {r.stderr[-2000:]}")
+    summary = json.loads(r.stdout)
+    if not (run / "finetune" / "best.pt").is_file():
+        raise RuntimeError(f"d3nav train-gpt wrote no fine-tuned checkpoint: status {summary.get('status')}")
+    steps = f"{summary['pretrain']['step']} + {summary['finetune']['step']}"
+    (run / CODE_TAG).write_text(code_fingerprint(group) + "\n")
+    (run / TRAIN_RECORD).write_text(json.dumps({"command": command, "wall_s": train_s, "steps": steps,
+                                                "plan": summary.get("plan")}, indent=1) + "\n")
+    return summary, train_s
+
+
 @register("gpt_synth", figures=["gpt.default_train_s", "gpt.traj_f1", "gpt.traj_accuracy", "gpt.traj_f1_mostfreq_baseline", "gpt.traj_dtw",
                                 "gpt.traj_dtw_mostfreq_baseline", "gpt.traj_dtw_cv_baseline", "gpt.next_frame_psnr",
                                 "gpt.copy_last_frame_psnr"],
@@ -260,26 +287,8 @@ def bench_gpt_synth(quick: bool) -> list[Figure]:
         else:
             # the default `make train-gpt` (d3nav train-gpt with no size: the device's recipe), into
             # work/gpt-synth (the agent benchmark drives with it), timed from the outside
-            if SYNTH_RUN.exists():
-                shutil.rmtree(SYNTH_RUN)  # not reusable (see why): never resume from it
-            cmd = [sys.executable, "-m", "pipelines.cli", "train-gpt", "--data", str(data), "--out", str(SYNTH_RUN),
-                   "--no-progress"]
-            log.info("gpt_synth: %s (%s)", " ".join(cmd), why)
-            t0 = time.perf_counter()
-            r = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True,
-                               env={**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "2"})
-            train_s = time.perf_counter() - t0
-            if r.returncode != 0:
-                raise RuntimeError(f"d3nav train-gpt failed ({r.returncode}): {r.stderr[-2000:]}")
-            summary = json.loads(r.stdout)
-            if not ckpt.is_file():
-                raise RuntimeError(f"d3nav train-gpt wrote no fine-tuned checkpoint: status {summary.get('status')}")
-            from tests.bench.provenance import code_fingerprint
-
-            (SYNTH_RUN / CODE_TAG).write_text(code_fingerprint("gpt_synth") + "\n")
             command = "d3nav train-gpt --data work/dataset --out work/gpt-synth"
-            (SYNTH_RUN / TRAIN_RECORD).write_text(json.dumps({"command": command, "wall_s": train_s,
-                                                              "plan": summary.get("plan")}, indent=1) + "\n")
+            summary, train_s = run_training(data, SYNTH_RUN, "gpt_synth", command, [], why)
             cut = "; cut short: " + " / ".join(summary["cut_short"]) if summary.get("cut_short") else ""
             plan = summary.get("plan") or {}
             source = (f"trained in this run ({why}) by `{command}` (the default of make train-gpt): "

@@ -41,17 +41,13 @@ from __future__ import annotations
 
 import json
 import logging
-import os
-import shutil
-import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import torch
 
-from tests.bench.bench_gpt import CODE_TAG, GPT_SOURCES, TRAIN_RECORD, _reusable_checkpoint
+from tests.bench.bench_gpt import GPT_SOURCES, TRAIN_RECORD, _reusable_checkpoint, run_training
 from tests.bench.harness import Figure, register
 
 REPO = Path(__file__).resolve().parents[2]
@@ -123,7 +119,6 @@ def bench_world_model(quick: bool) -> list[Figure]:
     from models.gpt_eval import evaluate_dataset
     from models.gpt_train import cpu_recipe, train_gpt
     from pipelines.manifest import dataset_tokenizer
-    from tests.bench.provenance import code_fingerprint
 
     if quick:
         from tests.bench.quick_data import quick_dataset
@@ -156,24 +151,8 @@ def bench_world_model(quick: bool) -> list[Figure]:
             ckpt = Path(tmp) / "finetune" / "best.pt"
             source = f"QUICK recipe (train_gpt in-process), {train_s:.0f} s"
         else:
-            if WM_RUN.exists():
-                shutil.rmtree(WM_RUN)  # not reusable (see why): never resume from it
-            cmd = [sys.executable, "-m", "pipelines.cli", "train-gpt", "--data", str(data), "--out", str(WM_RUN),
-                   "--max-time", str(TRAIN_BUDGET_S), "--no-progress"]
-            log.info("world_model: %s (%s)", " ".join(cmd), why)
-            t0 = time.perf_counter()
-            r = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True,
-                               env={**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "2"})
-            train_s = time.perf_counter() - t0
-            if r.returncode != 0:
-                raise RuntimeError(f"d3nav train-gpt failed ({r.returncode}): {r.stderr[-2000:]}")
-            summary = json.loads(r.stdout)
-            if not ckpt.is_file():
-                raise RuntimeError(f"d3nav train-gpt wrote no fine-tuned checkpoint: status {summary.get('status')}")
+            summary, train_s = run_training(data, WM_RUN, GROUP, command, ["--max-time", str(TRAIN_BUDGET_S)], why)
             steps = f"{summary['pretrain']['step']} + {summary['finetune']['step']}"
-            (WM_RUN / CODE_TAG).write_text(code_fingerprint(GROUP) + "\n")
-            (WM_RUN / TRAIN_RECORD).write_text(json.dumps({"command": command, "wall_s": train_s, "steps": steps,
-                                                           "plan": summary.get("plan")}, indent=1) + "\n")
             cut = "; cut short: " + " / ".join(summary["cut_short"]) if summary.get("cut_short") else ""
             source = f"trained in this run ({why}) by `{command}`: {steps} steps, {train_s:.0f} s wall{cut}"
         res = evaluate_dataset(ckpt, data, dataset_tokenizer(data), "test", recipe.n_in, recipe.n_out,
