@@ -189,11 +189,11 @@ def trajectory_metrics(pred: np.ndarray, win: EvalWindows, train: EvalWindows, q
                                   "or a swerve and no such stop, cause_free = only free driving")
     for name, m in masks.items():
         per = {k_: path_metrics(p[m], win.future_path[m]) for k_, p in paths.items()}
+        prf = traj_prf(pred[m], true[m], k) if m.any() else {"f1": None, "accuracy": None}
         subsets[name] = {"n": int(m.sum()), **{k_: v["dtw_m"] for k_, v in per.items()},
                          "ade_m": {k_: v["ade_m"] for k_, v in per.items()},
                          "fde_m": {k_: v["fde_m"] for k_, v in per.items()},
-                         "model_f1": traj_prf(pred[m], true[m], k)["f1"] if m.any() else None,
-                         "model_accuracy": traj_prf(pred[m], true[m], k)["accuracy"] if m.any() else None,
+                         "model_f1": prf["f1"], "model_accuracy": prf["accuracy"],
                          "past_table_accuracy": traj_prf(table_pred[m], true[m], k)["accuracy"] if m.any() else None}
     return traj, subsets
 
