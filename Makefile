@@ -8,7 +8,7 @@ ARGS ?=
 BENCH ?=
 TORCH_PINS := torch==2.14.1 torchvision==0.29.1
 
-.PHONY: help install system-deps test test-slow dataset publish report train-gpt eval-gpt drive segmenter world-model scaling-curve paper-tables bench bench-quick bench-status lint format clean distclean
+.PHONY: help install system-deps test test-slow dataset publish report train-gpt eval-gpt drive segmenter segmenter-synthetic world-model scaling-curve paper-tables bench bench-quick bench-status lint format clean distclean
 
 help:
 	@echo "make install      create $(VENV) from scratch (quick when nothing changed)"
@@ -18,6 +18,8 @@ help:
 	@echo "make report       HTML report of the build + screenshot"
 	@echo "make train-gpt    train the world model, sized to the device (plan printed first) -> work/gpt"
 	@echo "make drive        the driving agent on RECORDING=spec with GPT_CKPT -> work/drive"
+	@echo "make segmenter   the segmenter the build uses, trained on CamVid (CAMVID=$(CAMVID)) + the synthetic world -> work/models/segmenter.pt"
+	@echo "make segmenter-synthetic  the synthetic-only segmenter (no CamVid needed) -> work/models/segmenter-synthetic.pt"
 	@echo "make world-model  the 10,000-frame world-model dataset + the GPT trained on it -> work/world-model"
 	@echo "make scaling-curve the world model trained on 1/8 .. all of its drives, scored on test -> work/world-model/scaling"
 	@echo "make paper-tables the paper's Tables 1-3 measured on it -> work/paper-tables/paper_tables.md"
@@ -65,8 +67,18 @@ DATASET ?= work/dataset
 publish: install
 	$(VENV)/bin/d3nav publish $(DATASET) --to $(TO) $(ARGS)
 
-# the synthetic-world segmenter the build uses when present (CPU budget: see autolabel/segmentation/train.py)
+# the segmenter the build uses when present: CamVid's real train frames + the synthetic world,
+# held out on CamVid val (CPU budget: see autolabel/segmentation/train.py). CamVid (SegNet layout)
+# is not redistributable, so it is not fetched: point CAMVID at your copy.
+CAMVID ?= ../shared/data/camvid
+# torch threads of the training (the measured recipe used 2, this machine's cores, and nothing else running)
+SEG_THREADS ?= 2
 segmenter: install
+	@test -d "$(CAMVID)/train" || { echo "make segmenter: no CamVid at '$(CAMVID)' (expected train/, trainannot/, val/, valannot/ in SegNet's layout); set CAMVID=DIR, or run 'make segmenter-synthetic' for the synthetic-only model" >&2; exit 2; }
+	nice -n 10 $(VENV)/bin/d3nav train-segmenter --camvid $(CAMVID) --threads $(SEG_THREADS) --out work/models/segmenter.pt $(ARGS)
+
+# the synthetic-only segmenter (the build's fall-back when work/models/segmenter.pt is absent)
+segmenter-synthetic: install
 	nice -n 10 $(VENV)/bin/d3nav train-segmenter --out work/models/segmenter-synthetic.pt $(ARGS)
 
 # the world model on the built dataset (GPU used when present)

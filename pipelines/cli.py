@@ -412,13 +412,15 @@ def eval_tokenizer(ctx: typer.Context):
 def train_segmenter(ctx: typer.Context):
     """Train the Mask R-CNN + PointRend segmenter; all options of autolabel.segmentation.train.
 
-    Example: d3nav train-segmenter --out work/models/segmenter-synthetic.pt
+    Examples: d3nav train-segmenter --camvid ../shared/data/camvid (real frames + the synthetic world);
+    d3nav train-segmenter --out work/models/segmenter-synthetic.pt (synthetic only)
     """
     _setup_logging(False)
     from autolabel.segmentation.train import main as seg_main
+    from pipelines.sources.camvid import camvid_specs
     from pipelines.sources.spec import open_recording
 
-    raise typer.Exit(code=seg_main(_tool_args(ctx), open_recording) or 0)
+    raise typer.Exit(code=seg_main(_tool_args(ctx), open_recording, camvid_specs) or 0)
 
 
 @app.command("eval-segmentation")

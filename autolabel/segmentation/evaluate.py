@@ -14,22 +14,23 @@ from autolabel.segmentation.truth import read_truth
 
 def eval_segmentation(recordings: Sequence, checkpoint: str | None = None, sha256: str | None = None,
                       out: str | None = None, refine: bool = True, max_frames: int | None = None,
-                      min_size: int = 256, max_size: int = 512, score_threshold: float = 0.5,
+                      min_size: int = 384, max_size: int = 512, score_threshold: float = 0.5,
                       coco: bool = False) -> dict:
     """``d3nav eval-segmentation``: a checkpoint against the ground truth of recordings.
 
     ``recordings``: opened recordings with instance ground truth (the CLI opens specs
     such as ``synthetic:seed=2001,frames=20``); ``checkpoint``: ours
-    (default ``work/models/segmenter-synthetic.pt``, verified by ``sha256`` or its
+    (default ``work/models/segmenter.pt`` when present, else ``work/models/segmenter-synthetic.pt``,
+    verified by ``sha256`` or its
     sidecar) or torchvision's COCO file with ``coco=True``. Writes ``metrics.json`` and
     ``overlay.png`` into ``out`` when given. Returns ``{"recordings": {id: metrics},
     "all": metrics, "checkpoint": ..., "sha256": ...}``.
     """
     from autolabel.segmentation.maskrcnn import InferenceConfig, load_coco_maskrcnn, load_segmenter
     from autolabel.segmentation.overlay import overlay_sheet
-    from autolabel.segmentation.train import DEFAULT_OUT
+    from autolabel.segmentation.train import DEFAULT_OUT, REAL_OUT
 
-    ckpt = checkpoint or DEFAULT_OUT
+    ckpt = checkpoint or (REAL_OUT if Path(REAL_OUT).is_file() else DEFAULT_OUT)
     model, info = (load_coco_maskrcnn if coco else load_segmenter)(ckpt, sha256)
     inf = InferenceConfig(min_size=min_size, max_size=max_size, refine=refine,
                           score_threshold=score_threshold)

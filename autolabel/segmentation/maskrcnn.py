@@ -135,8 +135,10 @@ def _plain(x):
 class InferenceConfig:
     """Run-time settings (not stored in the checkpoint)."""
 
-    # Processing resolution: shorter side -> min_size unless the longer exceeds max_size.
-    min_size: int = 256
+    # Processing resolution: shorter side -> min_size unless the longer exceeds max_size. 384
+    # processes 4:3 frames (CamVid's 480x360) 512 wide, as the real-frame segmenter trains;
+    # frames of 2:1 or wider (the synthetic 512x256, KITTI) are bound by max_size alone.
+    min_size: int = 384
     max_size: int = 512
     # Detections below this score are dropped; class-wise NMS IoU threshold.
     score_threshold: float = 0.5

@@ -16,7 +16,13 @@ timings). Every ``checkpoint_every`` steps ``out.partial`` (weights, optimizer, 
 states, history) is written; a re-run with the same config resumes from it, and a
 re-run after completion returns the finished report without training again.
 
-Default data (``make segmenter``): synthetic seeds 1001-1012 (50 frames at 2 Hz, so
+The real-frame recipe (``make segmenter``, ``--camvid DIR``, :func:`real_recipe`): CamVid's
+train drives (367 frames, 480x360, processed at 512x384) together with the synthetic training
+seeds below, :data:`REAL_SHARE` of each batch drawn from the real frames, :data:`REAL_STEPS`
+steps, held out: CamVid's val drive. Its checkpoint ``work/models/segmenter.pt`` is the one the
+build uses by default. Figures: ``tests/bench/RESULTS.md`` (group ``real``, ``real.camvid_iou.*``).
+
+Synthetic-only data (``make segmenter-synthetic``, the default here): synthetic seeds 1001-1012 (50 frames at 2 Hz, so
 consecutive frames differ; 600 frames, 4242 instances), held out: seeds 2001-2003
 (20 frames at 1 Hz). None of them is a recording of the default build (seeds 1-10).
 
@@ -35,7 +41,7 @@ import logging
 import math
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -62,6 +68,15 @@ log = logging.getLogger(__name__)
 DEFAULT_OUT = "work/models/segmenter-synthetic.pt"
 DEFAULT_TRAIN = tuple(f"synthetic:seed={s},frames=50,fps=2" for s in range(1001, 1013))
 DEFAULT_HELDOUT = tuple(f"synthetic:seed={s},frames=20,fps=1" for s in range(2001, 2004))
+# The real-frame recipe (``--camvid DIR``, ``make segmenter``): CamVid's train drives with the
+# synthetic training seeds, held out: CamVid's val drive. CamVid's 480x360 frames are processed
+# 512 wide (512x384, so the shorter side is 384); the synthetic 512x256 frames stay as they are.
+REAL_OUT = "work/models/segmenter.pt"
+REAL_MIN_SIZE = 384
+REAL_SHARE = 0.75
+# 1000 steps of batch 2 (~5 passes over CamVid's 367 train frames at REAL_SHARE): what fits
+# this 2-core machine's hour with two torch threads at 512x384 (see the bench note).
+REAL_STEPS = 1000
 
 
 @dataclass(frozen=True)
@@ -87,6 +102,10 @@ class TrainConfig:
     flip: bool = True
     jitter: float = 0.2
     freeze_detector: bool = False
+    # Share of each batch drawn from real (non-synthetic) recordings when training on both;
+    # None draws uniformly over all frames. Real frames are the scarce domain the model is
+    # for, so drawing them by their count alone would spend most steps on the synthetic world.
+    real_share: float | None = None
     # Start from this checkpoint (ours, or torchvision's COCO file) instead of scratch.
     init: str | None = None
     init_sha256: str | None = None
@@ -122,6 +141,7 @@ class Sample:
     image: np.ndarray
     ids: np.ndarray
     labels: np.ndarray
+    real: bool = False  # from a recorded (not synthetic) source
 
 
 def label_lookup(arch: ArchConfig, class_map: dict[str, str] | None = None) -> dict[int, int]:
@@ -190,15 +210,50 @@ def load_samples(open_recording: OpenRecording, specs: Sequence[str], arch: Arch
         if ids is not None:
             ids.append(rec.id)
         idx = range(0, len(rec), max(1, cfg.frame_stride))
+        real = rec.source != "synthetic"
         for i in bar(idx, desc=f"read {rec.id}"):
             t = read_truth(rec, [i])[0]
-            samples.append(to_sample(t, lookup, cfg.min_size, cfg.max_size, cfg.min_instance_px))
+            s = to_sample(t, lookup, cfg.min_size, cfg.max_size, cfg.min_instance_px)
+            s.real = real
+            samples.append(s)
     if not samples:
         raise D3navError("no training frames: give recordings with instance ground truth")
     return samples
 
 
 # ----------------------------------------------------------------------------- training
+
+
+def batch_pools(samples: Sequence[Sample], cfg: TrainConfig) -> list[np.ndarray]:
+    """Indices of ``samples`` to draw batches from: one pool, or (real, synthetic) when
+    ``cfg.real_share`` is set and both domains are present."""
+    every = np.arange(len(samples))
+    if cfg.real_share is None:
+        return [every]
+    if not 0.0 <= cfg.real_share <= 1.0:
+        raise ConfigError("real_share", f"must be in [0, 1], got {cfg.real_share}")
+    real = np.array([s.real for s in samples], bool)
+    if real.all() or not real.any():
+        log.warning("real_share=%g asked for, but the training frames are all %s: drawing uniformly",
+                    cfg.real_share, "real" if real.any() else "synthetic")
+        return [every]
+    log.info("batches draw %.0f %% real frames (%d real, %d synthetic)", 100 * cfg.real_share,
+             int(real.sum()), int((~real).sum()))
+    return [every[real], every[~real]]
+
+
+def draw_batch(rng: np.random.Generator, pools: Sequence[np.ndarray], cfg: TrainConfig) -> list[int]:
+    """``batch_size`` distinct frame indices (deterministic from ``rng``)."""
+    if len(pools) == 1:
+        n = len(pools[0])
+        return [int(pools[0][k]) for k in rng.choice(n, size=min(cfg.batch_size, n), replace=False)]
+    picked: list[int] = []
+    while len(picked) < min(cfg.batch_size, sum(len(p) for p in pools)):
+        pool = pools[0] if rng.uniform() < cfg.real_share else pools[1]
+        k = int(pool[rng.integers(len(pool))])
+        if k not in picked:
+            picked.append(k)
+    return picked
 
 
 def lr_at(step: int, cfg: TrainConfig) -> float:
@@ -296,6 +351,7 @@ def train_segmenter(open_recording: OpenRecording, cfg: TrainConfig = TrainConfi
     samples = load_samples(open_recording, cfg.train, arch, cfg, run.cache_dir, bar, train_ids)
     heldout = _heldout(open_recording, cfg, run, set(train_ids))
     n_inst = int(sum(len(s.labels) for s in samples))
+    pools = batch_pools(samples, cfg)
     log.info("training on %d frames (%d instances), %d held-out frames", len(samples), n_inst,
              sum(len(v) for v in heldout.values()))
 
@@ -316,7 +372,7 @@ def train_segmenter(open_recording: OpenRecording, cfg: TrainConfig = TrainConfi
             model.detector.eval()
         for g in opt.param_groups:
             g["lr"] = lr_at(s, cfg)
-        pick = rng.choice(len(samples), size=min(cfg.batch_size, len(samples)), replace=False)
+        pick = draw_batch(rng, pools, cfg)
         batch = [to_target(*augment(samples[int(k)], rng, cfg.flip, cfg.jitter), samples[int(k)].labels)
                  for k in pick]
         losses = model.forward_train([b[0] for b in batch], [b[1] for b in batch],
@@ -387,34 +443,58 @@ def evaluate_heldout(model: Segmenter, heldout: dict[str, list[FrameTruth]], cfg
 # ----------------------------------------------------------------------------- CLI
 
 
-def parse_args(argv: Sequence[str] | None) -> tuple[TrainConfig, RunConfig]:
+def real_recipe(train_specs: Sequence[str], heldout_specs: Sequence[str], synthetic: Sequence[str] = DEFAULT_TRAIN,
+                base: TrainConfig = TrainConfig()) -> TrainConfig:
+    """The real-frame recipe: ``train_specs`` (real recordings) + ``synthetic``, held out on
+    ``heldout_specs``, at :data:`REAL_MIN_SIZE` with :data:`REAL_SHARE` of each batch real."""
+    if not train_specs:
+        raise ConfigError("train", "the real-frame recipe needs real training recordings")
+    return dataclasses.replace(base, train=(*train_specs, *synthetic), heldout=tuple(heldout_specs),
+                               min_size=REAL_MIN_SIZE, real_share=REAL_SHARE, steps=REAL_STEPS)
+
+
+def parse_args(argv: Sequence[str] | None,
+               camvid_specs: Callable[[str, str], list[str]] | None = None) -> tuple[TrainConfig, RunConfig]:
+    """The configs of a command line; ``camvid_specs(dir, split)`` lists a CamVid folder's
+    recordings (``pipelines.sources.camvid.camvid_specs``) for ``--camvid``."""
     p = argparse.ArgumentParser(
         prog="d3nav train-segmenter",
         description="Train the Mask R-CNN + PointRend segmenter on recordings with instance "
                     "ground truth (default: the synthetic world, the `make segmenter` model).",
-        epilog="Examples:\n  d3nav train-segmenter --out work/models/segmenter-synthetic.pt\n"
+        epilog="Examples:\n  d3nav train-segmenter --camvid ../shared/data/camvid --out work/models/segmenter.pt\n"
+               "  d3nav train-segmenter --out work/models/segmenter-synthetic.pt\n"
                "  d3nav train-segmenter --train cityscapes:data/cs?split=train "
                "--heldout cityscapes:data/cs?split=val --out work/models/seg-cs.pt\n"
                "  d3nav train-segmenter --init maskrcnn_resnet50_fpn_coco-bf2d0c1e.pth "
                "--freeze-detector --steps 300 --out work/models/seg-coco-pointrend.pt",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     d, r = TrainConfig(), RunConfig()
-    p.add_argument("--out", default=r.out, help=f"checkpoint to write (default {r.out})")
+    p.add_argument("--out", default=None,
+                   help=f"checkpoint to write (default {r.out}; with --camvid {REAL_OUT})")
+    p.add_argument("--camvid", metavar="DIR", default=None,
+                   help="the real-frame recipe (make segmenter): CamVid's train drives (SegNet layout) with the "
+                        "synthetic world, held out on its val drive, CamVid processed 512 wide, "
+                        f"{100 * REAL_SHARE:.0f} %% of each batch real; --train adds synthetic/other recordings "
+                        "in place of the default seeds, --heldout replaces the val drive")
     p.add_argument("--train", action="append", help="training recording spec (repeatable)")
     p.add_argument("--heldout", action="append", help="held-out recording spec (repeatable)")
     p.add_argument("--no-heldout", action="store_true", help="skip held-out evaluation")
-    p.add_argument("--steps", type=int, default=d.steps)
+    p.add_argument("--steps", type=int, default=None, help=f"default {d.steps}; with --camvid {REAL_STEPS}")
     p.add_argument("--batch-size", type=int, default=d.batch_size)
     p.add_argument("--lr", type=float, default=d.lr)
     p.add_argument("--backbone", default=d.arch.backbone, choices=["resnet18_fpn", "mobilenet_v3_fpn"])
     p.add_argument("--fpn-channels", type=int, default=d.arch.fpn_channels)
-    p.add_argument("--min-size", type=int, default=d.min_size, help="processing resolution: short side")
+    p.add_argument("--min-size", type=int, default=None,
+                   help=f"processing resolution: short side (default {d.min_size}; with --camvid {REAL_MIN_SIZE})")
     p.add_argument("--max-size", type=int, default=d.max_size, help="processing resolution: long side cap")
     p.add_argument("--frame-stride", type=int, default=d.frame_stride)
     p.add_argument("--init", default=None, help="start from this checkpoint (ours or torchvision's COCO file), "
                                                 "or 'coco': torchvision's COCO weights from torch hub's cache")
     p.add_argument("--init-sha256", default=None)
     p.add_argument("--freeze-detector", action="store_true", help="train the point head only")
+    p.add_argument("--real-share", type=float, default=d.real_share,
+                   help="share of each batch drawn from real recordings when training on real and "
+                        "synthetic ones (default: uniform over frames)")
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--threads", type=int, default=r.threads)
     p.add_argument("--eval-every", type=int, default=r.eval_every)
@@ -424,22 +504,36 @@ def parse_args(argv: Sequence[str] | None) -> tuple[TrainConfig, RunConfig]:
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(list(argv) if argv is not None else None)
     arch = dataclasses.replace(d.arch, backbone=a.backbone, fpn_channels=a.fpn_channels)
-    cfg = TrainConfig(train=tuple(a.train) if a.train else d.train,
-                      heldout=() if a.no_heldout else (tuple(a.heldout) if a.heldout else d.heldout),
-                      arch=arch, min_size=a.min_size, max_size=a.max_size, steps=a.steps,
+    train, heldout, min_size, steps, real_share = (tuple(a.train) if a.train else d.train, d.heldout,
+                                                   d.min_size, d.steps, a.real_share)
+    if a.camvid is not None:
+        if camvid_specs is None:
+            raise ConfigError("camvid", "this entry point cannot list CamVid folders; run `d3nav train-segmenter`")
+        root = str(Path(a.camvid).resolve())  # the same folder reads as the same config from anywhere
+        real = real_recipe(camvid_specs(root, "train"), camvid_specs(root, "val"), synthetic=train)
+        train, heldout, min_size, steps = real.train, real.heldout, real.min_size, real.steps
+        real_share = real.real_share if a.real_share is None else a.real_share
+    if a.heldout:
+        heldout = tuple(a.heldout)
+    cfg = TrainConfig(train=train, heldout=() if a.no_heldout else heldout,
+                      arch=arch, min_size=min_size if a.min_size is None else a.min_size, max_size=a.max_size,
+                      steps=steps if a.steps is None else a.steps,
                       batch_size=a.batch_size, lr=a.lr, frame_stride=a.frame_stride, init=a.init,
-                      init_sha256=a.init_sha256, freeze_detector=a.freeze_detector, seed=a.seed)
-    run = RunConfig(out=a.out, cache_dir=a.cache_dir, threads=a.threads, eval_every=a.eval_every,
+                      init_sha256=a.init_sha256, freeze_detector=a.freeze_detector, seed=a.seed,
+                      real_share=real_share)
+    out = a.out or (REAL_OUT if a.camvid is not None else r.out)
+    run = RunConfig(out=out, cache_dir=a.cache_dir, threads=a.threads, eval_every=a.eval_every,
                     checkpoint_every=a.checkpoint_every, progress=not a.no_progress,
                     eval_frames=a.eval_frames)
     return cfg, run
 
 
-def main(argv: Sequence[str] | None, open_recording: OpenRecording) -> int:
+def main(argv: Sequence[str] | None, open_recording: OpenRecording,
+         camvid_specs: Callable[[str, str], list[str]] | None = None) -> int:
     """``d3nav train-segmenter``: returns the exit code (1 with a one-line message on bad input)."""
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    cfg, run = parse_args(argv)
     try:
+        cfg, run = parse_args(argv, camvid_specs)
         rep = train_segmenter(open_recording, cfg, run)
     except D3navError as e:
         print(f"error: {e}", file=sys.stderr)

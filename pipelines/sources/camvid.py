@@ -252,6 +252,22 @@ class CamVidRecording(Recording):
         return sorted(self._images + self._labels)
 
 
+def camvid_drives(root: Path | str, split: str) -> list[str]:
+    """The drive prefixes of ``root/<split>/`` (sorted), e.g. ``['0001TP', '0006R0', '0016E5']``."""
+    img_dir = Path(root) / split
+    if not img_dir.is_dir():
+        raise MissingFileError(img_dir, f"CamVid split folder not found (expected {split}/ and {split}annot/)")
+    drives = sorted({_parse(p)[0] for p in list_inside(img_dir, Path(root), _IMAGE_SUFFIXES, what="frame")})
+    if not drives:
+        raise MissingFileError(img_dir, "no frames (*.png, *.jpg): the split is empty")
+    return drives
+
+
+def camvid_specs(root: Path | str, split: str) -> list[str]:
+    """One recording spec per drive of ``root/<split>/`` (``camvid:ROOT?split=S&seq=P``)."""
+    return [f"camvid:{Path(root)}?split={split}&seq={d}" for d in camvid_drives(root, split)]
+
+
 # --- the declaration -----------------------------------------------------------------------
 
 

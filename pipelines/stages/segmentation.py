@@ -18,8 +18,10 @@ frame is, and the crop plan to 128x256). Output ``segmentation/``:
 ``overlay.png``            a few frames with instances and semantic maps drawn over them
 
 Labeller (``mode``): ``auto`` uses ``checkpoint`` when set, else torchvision's COCO file
-``coco_checkpoint`` when set, else the default checkpoint ``work/models/segmenter-synthetic.pt``
-(written by ``make segmenter``, verified by its ``.sha256`` sidecar) when present, else the
+``coco_checkpoint`` when set, else the default checkpoint ``work/models/segmenter.pt`` (the
+real-frame model of ``make segmenter``: CamVid + the synthetic world), or failing that the
+synthetic-only ``work/models/segmenter-synthetic.pt`` (``make segmenter-synthetic``), each
+verified by its ``.sha256`` sidecar, when present, else the
 recording's own labels (``rec.semantic(i)``; instances from ``rec.instances(i)`` when the
 source has them, else connected components of each class); ``model`` requires a
 checkpoint; ``source`` always uses the recording's labels; ``none`` labels nothing (every
@@ -55,7 +57,9 @@ RUN_INFO = "info.json"  # labeller, checkpoint and counts of the run
 SEMANTIC_FILE = "semantic_128x256.npy"  # uint8 (N, 128, 256) class ids
 INSTANCES_FILE = "instances.parquet"  # one row per instance
 
-DEFAULT_CHECKPOINT = "work/models/segmenter-synthetic.pt"
+DEFAULT_CHECKPOINT = "work/models/segmenter.pt"  # make segmenter: CamVid + synthetic
+# make segmenter-synthetic; used when DEFAULT_CHECKPOINT is absent and the config keeps that default
+SYNTHETIC_CHECKPOINT = "work/models/segmenter-synthetic.pt"
 THING_NAMES = ("vehicle", "two_wheeler", "pedestrian")
 
 
@@ -75,12 +79,14 @@ class SegmentationConfig:
     weights: Literal["none", "coco"] = "none"
     # Extra detector label -> d3nav class entries (e.g. {autorickshaw: vehicle}).
     class_map: dict[str, str] = field(default_factory=dict)
-    # Used in auto mode when present (relative paths: from the build's base folder).
+    # Used in auto mode when present (relative paths: from the build's base folder); left at
+    # its default, SYNTHETIC_CHECKPOINT is the fall-back.
     default_checkpoint: str = DEFAULT_CHECKPOINT
     # PointRend refinement of the masks (False: bilinear upsampling of the 28x28 masks).
     refine: bool = True
-    # Processing resolution (shorter side, longer-side cap), pixels.
-    min_size: int = 256
+    # Processing resolution (shorter side, longer-side cap), pixels: 4:3 frames 512 wide as the
+    # default segmenter trains (InferenceConfig); 2:1 and wider frames are bound by max_size.
+    min_size: int = 384
     max_size: int = 512
     score_threshold: float = 0.5
     nms_threshold: float = 0.5
@@ -123,9 +129,20 @@ def _resolve(path: str, base: Path) -> Path:
     return p if p.is_absolute() else base / p
 
 
+def default_checkpoint(cfg: SegmentationConfig, base: Path) -> Path:
+    """The default checkpoint auto mode uses: ``cfg.default_checkpoint``, or the synthetic-only
+    model when that is absent and the config keeps the default (may not exist)."""
+    path = _resolve(cfg.default_checkpoint, base)
+    if not path.is_file() and cfg.default_checkpoint == DEFAULT_CHECKPOINT:
+        fallback = _resolve(SYNTHETIC_CHECKPOINT, base)
+        if fallback.is_file():
+            return fallback
+    return path
+
+
 def how_to_get_a_segmenter(cfg: SegmentationConfig) -> str:
-    return ("train the synthetic-world segmenter with `make segmenter` (writes "
-            f"{cfg.default_checkpoint} and its .sha256), or set segmentation.checkpoint=PATH "
+    return ("train the segmenter with `make segmenter` (CamVid + the synthetic world; writes "
+            f"{cfg.default_checkpoint} and its .sha256; `make segmenter-synthetic` without CamVid), or set segmentation.checkpoint=PATH "
             "(+ segmentation.checkpoint_sha256=HEX), or segmentation.weights=coco for torchvision's COCO Mask "
             "R-CNN (downloaded into torch hub's cache when online), or segmentation.coco_checkpoint=PATH to "
             "torchvision's maskrcnn_resnet50_fpn_coco-bf2d0c1e.pth (+ segmentation.coco_sha256=HEX)")
@@ -153,7 +170,7 @@ def choose_labeller(cfg: SegmentationConfig, base_dir: Path, rec) -> tuple[str, 
             from autolabel.weights import coco_maskrcnn, fetch
 
             return "coco", fetch(coco_maskrcnn())[0]
-        default = _resolve(cfg.default_checkpoint, base_dir)
+        default = default_checkpoint(cfg, base_dir)
         if default.is_file():
             return "model", default
     if cfg.mode != "model" and has_source:
@@ -233,7 +250,7 @@ class Segmentation(Stage):
             w = coco_maskrcnn()
             return {"weights": w.url, "sha256_prefix": w.sha256}
         else:
-            path, pinned = _resolve(cfg.default_checkpoint, base_dir), None
+            path, pinned = default_checkpoint(cfg, base_dir), None
             if not path.is_file():
                 return None
         if pinned:

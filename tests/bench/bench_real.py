@@ -19,6 +19,14 @@ height alone, and what labelling a real-resolution recording costs (KITTI 06, 12
   frames only (CamVid's three train drives and KITTI 06, through the build's ``ingest`` and
   ``importance`` stages) and measured on CamVid's val drive (101 frames it never saw), PSNR
   over the 8x16 area-downsample + bicubic code (24 bits per cell against 10 per token).
+- ``real.camvid_iou.<class>``: the real-frame segmenter (``make segmenter``:
+  ``work/models/segmenter.pt``) on CamVid val (101 frames of drive 0016E5, never trained on;
+  SegNet's split, so the train set holds other frames of that drive), pixel IoU of the semantic
+  map painted from its PointRend instances at 512x384, unlabelled pixels ignored; competitor:
+  the synthetic-only model (``make segmenter-synthetic``) on the same frames, also reported
+  alone as ``real.camvid_iou_synthetic_only.vehicle`` (the domain gap). Targets: vehicle 0.60,
+  pedestrian 0.30. ``real.segmentation_fps_512x256``: that model on 512x256 frames, one at a
+  time, one torch thread. Without either checkpoint these figures are skipped (logged).
 """
 
 from __future__ import annotations
@@ -198,3 +206,105 @@ def bench_tokenizer_camvid(quick: bool) -> list[Figure]:
                         f"RMSE {m['rmse']:.4f} vs {b['rmse']:.4f}, masked RMSE {m.get('masked_rmse', float('nan')):.4f} "
                         f"vs {b.get('masked_rmse', float('nan')):.4f} (importance from CamVid's labels), codes used "
                         f"{m['codebook_usage']:.3f}")]
+
+
+CAMVID_IOU = ("vehicle", "pedestrian", "two_wheeler")
+
+
+def _quick_segmenters(cv) -> tuple:
+    """Two tiny segmenters trained for a few steps, real + synthetic and synthetic only (quick
+    mode: a smoke run of the figures' code, not a result)."""
+    from autolabel.segmentation.maskrcnn import ArchConfig, PointHeadConfig
+    from autolabel.segmentation.train import RunConfig, TrainConfig, real_recipe, train_segmenter
+    from pipelines.sources.spec import open_recording
+    from tests.conftest import REPO
+
+    arch = ArchConfig(fpn_channels=32, mask_head_channels=32, mask_head_layers=2, box_head_dim=64,
+                      rpn_post_nms_train=200, box_batch_per_image=64,
+                      point_head=PointHeadConfig(hidden=32, layers=2, train_points=49))
+    synth = ("synthetic:seed=5,frames=6,width=256,height=128,fps=2",)
+    small = TrainConfig(train=synth, heldout=(), arch=arch, min_size=128, max_size=256, steps=4, warmup_steps=1)
+    real = real_recipe((f"camvid:{cv}?split=train&seq=0001TP",), (), synthetic=synth, base=small)
+    out = REPO / "work" / "bench" / "real"
+    paths = []
+    for name, cfg in (("quick-segmenter.pt", real), ("quick-segmenter-synthetic.pt", small)):
+        paths.append(out / name)
+        train_segmenter(open_recording, cfg, RunConfig(out=str(paths[-1]), cache_dir=str(REPO / "work" / "sources"),
+                                                       threads=1, progress=False))
+    return tuple(paths)
+
+
+@register("real", figures=[*(f"real.camvid_iou.{c}" for c in CAMVID_IOU), "real.camvid_iou_synthetic_only.vehicle",
+                           "real.segmentation_fps_512x256"],
+          sources=["autolabel/segmentation", "pipelines/sources/camvid.py", "pipelines/sources/synthetic"],
+          needs=["camvid"])
+def bench_segmentation_camvid(quick: bool) -> list[Figure]:
+    import time
+
+    import torch
+
+    from autolabel.segmentation.maskrcnn import InferenceConfig, load_segmenter
+    from autolabel.segmentation.metrics import evaluate_truths
+    from autolabel.segmentation.train import DEFAULT_HELDOUT, DEFAULT_OUT, REAL_MIN_SIZE, REAL_OUT
+    from autolabel.segmentation.truth import read_truth
+    from pipelines.sources.camvid import camvid_specs
+    from pipelines.sources.spec import open_recording
+    from tests.conftest import REPO, SHARED_DATA
+
+    cv = SHARED_DATA / "camvid"
+    real_ckpt, synth_ckpt = _quick_segmenters(cv) if quick else (REPO / REAL_OUT, REPO / DEFAULT_OUT)
+    for ckpt, how in ((real_ckpt, "make segmenter"), (synth_ckpt, "make segmenter-synthetic")):
+        if not ckpt.is_file():
+            log.warning("%s absent (run `%s`): the CamVid segmentation figures are skipped", ckpt, how)
+            return []
+    torch.set_num_threads(1)  # as the build runs it (one thread per worker)
+    truths = []
+    for spec in camvid_specs(cv, "val"):
+        rec = open_recording(spec, cache_dir=REPO / "work" / "sources")
+        truths += read_truth(rec, range(4 if quick else len(rec)))
+    inf = InferenceConfig(min_size=REAL_MIN_SIZE, max_size=512, refine=True)  # 480x360 -> 512x384
+    real_model, real_info = load_segmenter(real_ckpt)
+    synth_model, synth_info = load_segmenter(synth_ckpt)
+    t0 = time.perf_counter()
+    real = evaluate_truths(real_model, truths, inf, batch_size=1)["metrics"]
+    real_s = time.perf_counter() - t0
+    synth = evaluate_truths(synth_model, truths, inf, batch_size=1)["metrics"]
+    iou, iou_s = real["pixel_iou"], synth["pixel_iou"]
+
+    # throughput at 512x256 (the synthetic world's frames, processed as they are), one thread
+    frames = []
+    for rec in (open_recording(s, cache_dir=REPO / "work" / "sources") for s in DEFAULT_HELDOUT[:1]):
+        frames += [rec.frame(i) for i in range(min(len(rec), 4 if quick else 20))]
+    real_model.predict([frames[0]], inf)  # warm-up
+    t0 = time.perf_counter()
+    for f in frames:
+        real_model.predict([f], inf)
+    fps = len(frames) / (time.perf_counter() - t0)
+
+    rep_path = real_ckpt.with_name(real_ckpt.name + ".json")
+    trained = ""
+    if rep_path.is_file():
+        rep = json.loads(rep_path.read_text())
+        curve = ", ".join(f"{h['step']}: {h['pixel_iou']['vehicle']:.2f}/{h['pixel_iou']['pedestrian']:.2f}"
+                          for h in rep.get("history", []) if "pixel_iou" in h)
+        trained = (f"; trained on {rep['train_frames']} frames ({rep['config']['steps']} steps, "
+                   f"{100 * (rep['config'].get('real_share') or 0):.0f} % of each batch real) in "
+                   f"{rep['wall_s'] / 60:.1f} min wall ({rep['threads']} thread); curve on these val frames "
+                   f"(step: vehicle/pedestrian) {curve}")
+    where = (f"CamVid val ({len(truths)} frames of drive 0016E5; SegNet's split, whose train set holds other "
+             f"frames of the same drive), 512x384 processing, unlabelled pixels ignored, PointRend masks; "
+             f"checkpoint sha256 {real_info['sha256'][:12]}")
+    synth_words = f"synthetic-only model (make segmenter-synthetic, sha256 {synth_info['sha256'][:12]})"
+    figs = [Figure(f"real.camvid_iou.{c}", float(iou[c]), "IoU", baselines={synth_words: float(iou_s[c])},
+                   better="higher", target={"vehicle": 0.6, "pedestrian": 0.3}.get(c),
+                   target_op=">=", note=(where + trained) if c == "vehicle" else
+                   f"same frames; instance mask IoU {real['instance_mask_iou_mean']:.3f}")
+            for c in CAMVID_IOU]
+    figs.append(Figure("real.camvid_iou_synthetic_only.vehicle", float(iou_s["vehicle"]), "IoU",
+                       note=f"the domain gap: {synth_words} on the same frames and processing; pedestrian "
+                            f"{iou_s['pedestrian']:.3f}, two_wheeler {iou_s['two_wheeler']:.3f}"))
+    figs.append(Figure("real.segmentation_fps_512x256", fps, "frames/s",
+                       note=f"the real-frame segmenter, {len(frames)} synthetic 512x256 frames one at a time, "
+                            f"PointRend masks, 1 torch thread; on CamVid at 512x384 "
+                            f"{len(truths) / real_s:.2f} frames/s (evaluation included)"))
+    return figs

@@ -1,4 +1,5 @@
-"""Segmentation benchmarks: the `make segmenter` model on held-out synthetic seeds.
+"""Segmentation benchmarks: the synthetic-only model (`make segmenter-synthetic`) on held-out
+synthetic seeds (the real-frame model on CamVid: group ``real``).
 
 Held-out data: :data:`autolabel.segmentation.train.DEFAULT_HELDOUT` (synthetic seeds
 2001-2003, 20 frames at 1 Hz, 512x256; ``quick``: the first 6 frames of each), never
@@ -16,7 +17,7 @@ trained on. Figures:
   build runs it), bilinear / refined masks interleaved frame by frame (wall time; shared
   machines are noisy, the ratio less so).
 
-Without the checkpoint (``work/models/segmenter-synthetic.pt``; ``make segmenter``) the
+Without the checkpoint (``work/models/segmenter-synthetic.pt``; ``make segmenter-synthetic``) the
 group reports nothing and logs why. Quick mode trains a tiny model for 4 steps instead
 (a smoke run of this code, not a result).
 """
@@ -79,7 +80,7 @@ def bench_segmentation(quick: bool) -> list[Figure]:
     repo = _repo()
     ckpt = _quick_checkpoint(repo) if quick else repo / DEFAULT_OUT
     if not ckpt.is_file():
-        log.warning("%s absent (run `make segmenter`): segmentation figures skipped", ckpt)
+        log.warning("%s absent (run `make segmenter-synthetic`): segmentation figures skipped", ckpt)
         return []
     torch.set_num_threads(1)  # as in the build (threads_per_worker=1)
     model, info = load_segmenter(ckpt)

@@ -1,0 +1,117 @@
+"""The real-frame segmenter recipe (``make segmenter``): batches that mix real and synthetic
+frames in a set share, the ``--camvid`` command line, and the build's choice of default
+checkpoint (the real-frame model, else the synthetic-only one)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from autolabel.segmentation.train import (
+    DEFAULT_OUT,
+    DEFAULT_TRAIN,
+    REAL_MIN_SIZE,
+    REAL_OUT,
+    REAL_SHARE,
+    Sample,
+    TrainConfig,
+    batch_pools,
+    draw_batch,
+    parse_args,
+    real_recipe,
+)
+from pipelines.contracts.errors import ConfigError, D3navError
+
+
+def _samples(n_real: int, n_synth: int) -> list[Sample]:
+    z = np.zeros((2, 2), np.uint16)
+    return [Sample(np.zeros((2, 2, 3), np.uint8), z, np.zeros(0, np.int64), real=k < n_real)
+            for k in range(n_real + n_synth)]
+
+
+def test_batches_draw_the_real_share_deterministically():
+    samples = _samples(10, 90)  # real frames are 10 % of the frames
+    cfg = TrainConfig(real_share=0.75, batch_size=2)
+    pools = batch_pools(samples, cfg)
+    assert [len(p) for p in pools] == [10, 90]
+    draws = [draw_batch(np.random.default_rng(3), pools, cfg) for _ in range(2)]
+    assert draws[0] == draws[1]  # deterministic from the generator
+    rng = np.random.default_rng(0)
+    picked = [k for _ in range(2000) for k in draw_batch(rng, pools, cfg)]
+    share = np.mean([samples[k].real for k in picked])
+    assert abs(share - 0.75) < 0.03, share  # not the 10 % a uniform draw gives
+    assert all(len(set(draw_batch(rng, pools, cfg))) == 2 for _ in range(200))  # distinct frames
+
+
+def test_uniform_draws_without_a_share_or_with_one_domain():
+    cfg = TrainConfig(batch_size=2)
+    assert len(batch_pools(_samples(5, 5), cfg)) == 1
+    one = batch_pools(_samples(0, 8), TrainConfig(real_share=0.75))
+    assert len(one) == 1 and len(one[0]) == 8  # all synthetic: drawn uniformly (and logged)
+    # the uniform draw is the one the synthetic recipe always made (its checkpoints stay reproducible)
+    a, b = np.random.default_rng(7), np.random.default_rng(7)
+    assert draw_batch(a, one, cfg) == [int(k) for k in b.choice(8, size=2, replace=False)]
+    with pytest.raises(ConfigError, match="real_share"):
+        batch_pools(_samples(2, 2), TrainConfig(real_share=1.5))
+
+
+def test_camvid_command_line_is_the_real_recipe(tmp_path):
+    listed = []
+
+    def specs(root, split):
+        listed.append((root, split))
+        return [f"camvid:{root}?split={split}&seq=A", f"camvid:{root}?split={split}&seq=B"][: 2 if split == "train" else 1]
+
+    cfg, run = parse_args(["--camvid", str(tmp_path)], specs)
+    assert listed == [(str(tmp_path.resolve()), "train"), (str(tmp_path.resolve()), "val")]
+    assert cfg.train[:2] == (f"camvid:{tmp_path}?split=train&seq=A", f"camvid:{tmp_path}?split=train&seq=B")
+    assert cfg.train[2:] == DEFAULT_TRAIN and cfg.heldout == (f"camvid:{tmp_path}?split=val&seq=A",)
+    assert (cfg.min_size, cfg.real_share, run.out) == (REAL_MIN_SIZE, REAL_SHARE, REAL_OUT)
+    assert cfg == real_recipe(cfg.train[:2], cfg.heldout)
+    # explicit flags win; --train replaces the synthetic seeds, --heldout the val drive
+    cfg, run = parse_args(["--camvid", str(tmp_path), "--train", "synthetic:seed=3", "--heldout", "synthetic:seed=4",
+                           "--real-share", "0.5", "--min-size", "300", "--out", str(tmp_path / "m.pt")], specs)
+    assert cfg.train[2:] == ("synthetic:seed=3",) and cfg.heldout == ("synthetic:seed=4",)
+    assert (cfg.real_share, cfg.min_size, run.out) == (0.5, 300, str(tmp_path / "m.pt"))
+    # without --camvid: the synthetic-only recipe, unchanged
+    cfg, run = parse_args([])
+    assert (cfg.train, cfg.min_size, cfg.real_share, run.out) == (DEFAULT_TRAIN, 256, None, DEFAULT_OUT)
+    with pytest.raises(ConfigError, match="camvid"):
+        parse_args(["--camvid", str(tmp_path)])  # no way to list the folder
+    with pytest.raises(ConfigError, match="real training recordings"):
+        real_recipe((), ())
+
+
+def test_camvid_folder_lists_one_recording_per_drive(tmp_path):
+    from pipelines.sources.camvid import camvid_specs
+    from tests.sources.test_camvid import write_tree
+
+    write_tree(tmp_path / "cv")
+    assert camvid_specs(tmp_path / "cv", "train") == [f"camvid:{tmp_path / 'cv'}?split=train&seq=0001TP",
+                                                      f"camvid:{tmp_path / 'cv'}?split=train&seq=0006R0"]
+    with pytest.raises(D3navError, match="val"):
+        camvid_specs(tmp_path / "cv", "val")
+    (tmp_path / "cv" / "test").mkdir()
+    with pytest.raises(D3navError, match="empty"):
+        camvid_specs(tmp_path / "cv", "test")
+
+
+def test_build_prefers_the_real_frame_segmenter_then_the_synthetic_one(tmp_path):
+    from pipelines.stages.segmentation import (
+        DEFAULT_CHECKPOINT,
+        SYNTHETIC_CHECKPOINT,
+        SegmentationConfig,
+        default_checkpoint,
+    )
+
+    cfg = SegmentationConfig()
+    assert default_checkpoint(cfg, tmp_path) == tmp_path / DEFAULT_CHECKPOINT  # neither: the one to train
+    (tmp_path / SYNTHETIC_CHECKPOINT).parent.mkdir(parents=True)
+    (tmp_path / SYNTHETIC_CHECKPOINT).write_bytes(b"synthetic")
+    assert default_checkpoint(cfg, tmp_path) == tmp_path / SYNTHETIC_CHECKPOINT
+    (tmp_path / DEFAULT_CHECKPOINT).write_bytes(b"real")
+    assert default_checkpoint(cfg, tmp_path) == tmp_path / DEFAULT_CHECKPOINT
+    # a default set by the user has no fall-back: a missing file stays missing
+    own = SegmentationConfig(default_checkpoint="mine.pt")
+    (tmp_path / DEFAULT_CHECKPOINT).unlink()
+    assert default_checkpoint(own, tmp_path) == tmp_path / "mine.pt"
