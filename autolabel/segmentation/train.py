@@ -22,14 +22,16 @@ seeds below, :data:`REAL_SHARE` of each batch drawn from the real frames, :data:
 steps, held out: CamVid's val drive. Its checkpoint ``work/models/segmenter.pt`` is the one the
 build uses by default. Figures: ``tests/bench/RESULTS.md`` (group ``real``, ``real.camvid_iou.*``).
 
-Synthetic-only data (``make segmenter-synthetic``, the default here): synthetic seeds 1001-1012 (50 frames at 2 Hz, so
-consecutive frames differ; 600 frames, 4242 instances), held out: seeds 2001-2003
+Synthetic-only data (``make segmenter-synthetic``, the default here): synthetic seeds
+1001-1012 (50 frames at 2 Hz, so consecutive frames differ; 600 frames, about 4500
+instances), held out: seeds 2001-2003
 (20 frames at 1 Hz). None of them is a recording of the default build (seeds 1-10).
 
-The default schedule (ResNet-18-FPN, 64 channels, 512x256, batch 2, 1600 steps, one
-torch thread) is sized to finish in under an hour of one CPU core; the held-out pixel IoU
-was still rising at its end. Measured figures: ``tests/bench/RESULTS.md`` (group
-``segmentation``).
+The default schedule (ResNet-18-FPN, 64 channels, 512x256, batch 2, 1000 steps) is the real
+recipe's, so the synthetic-only model is the same recipe without the real frames and the two
+compare like with like on CamVid (the domain gap). It was 1600 steps until the real recipe
+came; the held-out pixel IoU was still rising at their end. Measured figures:
+``tests/bench/RESULTS.md`` (group ``segmentation``; the comparison: group ``real``).
 """
 
 from __future__ import annotations
@@ -74,8 +76,9 @@ DEFAULT_HELDOUT = tuple(f"synthetic:seed={s},frames=20,fps=1" for s in range(200
 REAL_OUT = "work/models/segmenter.pt"
 REAL_MIN_SIZE = 384
 REAL_SHARE = 0.75
-# 1000 steps of batch 2 (~5 passes over CamVid's 367 train frames at REAL_SHARE): what fits
-# this 2-core machine's hour with two torch threads at 512x384 (see the bench note).
+# 1000 steps of batch 2 (~4 passes over CamVid's 367 train frames at REAL_SHARE): what fits
+# this 2-core machine's hour with two torch threads at 512x384 (see the bench note); the
+# synthetic-only default (TrainConfig.steps) is the same schedule.
 REAL_STEPS = 1000
 
 
@@ -89,8 +92,8 @@ class TrainConfig:
     # Processing resolution of training and evaluation (see InferenceConfig).
     min_size: int = 256
     max_size: int = 512
-    # 1600 steps of batch 2: ~35 CPU-min at 512x256 with one thread (see the module docstring).
-    steps: int = 1600
+    # 1000 steps of batch 2, the real recipe's schedule too (see the module docstring).
+    steps: int = 1000
     batch_size: int = 2
     lr: float = 1e-3
     weight_decay: float = 1e-4
