@@ -463,7 +463,7 @@ def parse_args(argv: Sequence[str] | None,
     p = argparse.ArgumentParser(
         prog="d3nav train-segmenter",
         description="Train the Mask R-CNN + PointRend segmenter on recordings with instance "
-                    "ground truth (default: the synthetic world, the `make segmenter` model).",
+                    "ground truth (default: the synthetic world, the `make segmenter-synthetic` model; --camvid DIR: the `make segmenter` model).",
         epilog="Examples:\n  d3nav train-segmenter --camvid ../shared/data/camvid --out work/models/segmenter.pt\n"
                "  d3nav train-segmenter --out work/models/segmenter-synthetic.pt\n"
                "  d3nav train-segmenter --train cityscapes:data/cs?split=train "
