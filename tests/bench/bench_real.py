@@ -11,8 +11,8 @@ height alone, and what labelling a real-resolution recording costs (KITTI 06, 12
   video; the figure names are the issue's). The focal length error of that camera, and its
   VO Sim(3) ATE over the same video opened with the true calibration.
 - ``real.s_per_frame.<stage>``: one build of the per-recording stages (ingest to importance,
-  default configs, one worker) on KITTI 06, seconds per frame from the manifest's stage
-  times; ``real.projected_71k_frames_h`` sums them over the 71k frames of a one-hour-plus drive
+  default configs, one worker, the segmenter a build in this checkout would use) on KITTI 06,
+  seconds per frame from the manifest's stage times; ``real.projected_71k_frames_h`` sums them over the 71k frames of a one-hour-plus drive
   (one worker; the global stages, tokenizer training and shards, are not per frame and not in it).
 - ``real.tokenizer_camvid_psnr_gain_db``: the build's tokenizer recipe (default ``TrainConfig``,
   600 steps, ``cpu`` preset, importance maps from the recordings' labels) trained on real
@@ -135,14 +135,20 @@ def bench_cost(quick: bool) -> list[Figure]:
     from pipelines.engine import Pipeline
     from pipelines.runner import build
     from pipelines.stages import default_stages
+    from pipelines.stages.segmentation import SegmentationConfig, default_checkpoint
+    from tests.conftest import REPO
 
     root, rec, n = _kitti(quick)
     stages = [s for s in default_stages() if s.name in PER_RECORDING]
+    # the segmenter `make dataset` in this checkout would use (the build below runs in a temporary
+    # folder, where the relative default path would find none and cost nothing)
+    seg_ckpt = default_checkpoint(SegmentationConfig(), REPO)
     pipe = Pipeline(stages)
     spec = f"kitti:{root}?id=kitti06" + (f"&clip=0-{(n - 1) / 10:g}" if n < len(rec) else "")
     with tempfile.TemporaryDirectory() as tmp:
         cfg = load_config(None, [f"build.workdir={tmp}", "build.workers=1", f"recordings={json.dumps([spec])}",
-                                 'splits.train=["kitti06"]', "splits.required=[]"], pipe.config_classes())
+                                 'splits.train=["kitti06"]', "splits.required=[]",
+                                 f"segmentation.default_checkpoint={seg_ckpt}"], pipe.config_classes())
         report = build(pipe, cfg, base_dir=Path(tmp))
         failed = [(o.task.label, o.error) for o in report.outcomes if o.status == "failed"]
         if failed:
@@ -289,7 +295,7 @@ def bench_segmentation_camvid(quick: bool) -> list[Figure]:
                           for h in rep.get("history", []) if "pixel_iou" in h)
         trained = (f"; trained on {rep['train_frames']} frames ({rep['config']['steps']} steps, "
                    f"{100 * (rep['config'].get('real_share') or 0):.0f} % of each batch real) in "
-                   f"{rep['wall_s'] / 60:.1f} min wall ({rep['threads']} thread); curve on these val frames "
+                   f"{rep['wall_s'] / 60:.1f} min wall ({rep['threads']} torch threads); curve on these val frames "
                    f"(step: vehicle/pedestrian) {curve}")
     where = (f"CamVid val ({len(truths)} frames of drive 0016E5; SegNet's split, whose train set holds other "
              f"frames of the same drive), 512x384 processing, unlabelled pixels ignored, PointRend masks; "
@@ -298,7 +304,7 @@ def bench_segmentation_camvid(quick: bool) -> list[Figure]:
     figs = [Figure(f"real.camvid_iou.{c}", float(iou[c]), "IoU", baselines={synth_words: float(iou_s[c])},
                    better="higher", target={"vehicle": 0.6, "pedestrian": 0.3}.get(c),
                    target_op=">=", note=(where + trained) if c == "vehicle" else
-                   f"same frames; instance mask IoU {real['instance_mask_iou_mean']:.3f}")
+                   f"same frames; matched instance mask IoU {real['instance_mask_iou'][c]:.3f}")
             for c in CAMVID_IOU]
     figs.append(Figure("real.camvid_iou_synthetic_only.vehicle", float(iou_s["vehicle"]), "IoU",
                        note=f"the domain gap: {synth_words} on the same frames and processing; pedestrian "
