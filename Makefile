@@ -18,7 +18,7 @@ help:
 	@echo "make report       HTML report of the build + screenshot"
 	@echo "make train-gpt    train the world model, sized to the device (plan printed first) -> work/gpt"
 	@echo "make drive        the driving agent on RECORDING=spec with GPT_CKPT -> work/drive"
-	@echo "make segmenter   the segmenter the build uses, trained on CamVid (CAMVID=$(CAMVID)) + the synthetic world -> work/models/segmenter.pt"
+	@echo "make segmenter    the segmenter the build uses, trained on CamVid (CAMVID=$(CAMVID)) + the synthetic world -> work/models/segmenter.pt"
 	@echo "make segmenter-synthetic  the synthetic-only segmenter (no CamVid needed) -> work/models/segmenter-synthetic.pt"
 	@echo "make world-model  the 10,000-frame world-model dataset + the GPT trained on it -> work/world-model"
 	@echo "make scaling-curve the world model trained on 1/8 .. all of its drives, scored on test -> work/world-model/scaling"

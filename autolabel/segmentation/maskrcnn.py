@@ -14,8 +14,8 @@ Backbones (:class:`ArchConfig.backbone`), all built with ``weights=None``:
 
 Processing resolution (:class:`InferenceConfig`): a frame of any size is resized
 (``cv2.INTER_AREA`` when shrinking) so that its shorter side is ``min_size`` unless the
-longer side would exceed ``max_size`` (torchvision's rule; 256 / 512 turns a 2:1 frame
-into 512x256); boxes and masks come back in the input frame's pixels.
+longer side would exceed ``max_size`` (torchvision's rule; the default 384 / 512 turns a 4:3
+frame into 512x384, a 16:9 one into 512x288 and a 2:1 one into 512x256); boxes and masks come back in the input frame's pixels.
 The detector's own resize is bypassed (we normalise and batch ourselves), so
 training targets, boxes and masks share one geometry: pixel ``i`` at coordinate
 ``i`` (torchvision's ``roi_align(aligned=False)``), ground-truth boxes

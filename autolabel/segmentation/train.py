@@ -114,6 +114,10 @@ class TrainConfig:
     init_sha256: str | None = None
     seed: int = 0
 
+    def __post_init__(self):
+        if self.real_share is not None and not 0.0 <= self.real_share <= 1.0:
+            raise ConfigError("real_share", f"must be in [0, 1], got {self.real_share}")
+
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["arch"] = self.arch.to_dict()
@@ -127,7 +131,8 @@ class RunConfig:
     out: str = DEFAULT_OUT
     cache_dir: str = "work/sources"
     # Torch threads. 1 by default: on a small, busy CPU two threads spin on each other
-    # (a step was several times slower with 2 than with 1).
+    # (a step was several times slower with 2 than with 1). Alone on this 2-core machine, 2
+    # were about 1.5x faster, so make segmenter passes SEG_THREADS=2.
     threads: int = 1
     eval_every: int = 400
     checkpoint_every: int = 100
@@ -233,8 +238,6 @@ def batch_pools(samples: Sequence[Sample], cfg: TrainConfig) -> list[np.ndarray]
     every = np.arange(len(samples))
     if cfg.real_share is None:
         return [every]
-    if not 0.0 <= cfg.real_share <= 1.0:
-        raise ConfigError("real_share", f"must be in [0, 1], got {cfg.real_share}")
     real = np.array([s.real for s in samples], bool)
     if real.all() or not real.any():
         log.warning("real_share=%g asked for, but the training frames are all %s: drawing uniformly",
@@ -253,6 +256,8 @@ def draw_batch(rng: np.random.Generator, pools: Sequence[np.ndarray], cfg: Train
     picked: list[int] = []
     while len(picked) < min(cfg.batch_size, sum(len(p) for p in pools)):
         pool = pools[0] if rng.uniform() < cfg.real_share else pools[1]
+        if all(int(k) in picked for k in pool):  # that domain is used up in this batch
+            pool = pools[1] if pool is pools[0] else pools[0]
         k = int(pool[rng.integers(len(pool))])
         if k not in picked:
             picked.append(k)
@@ -497,7 +502,7 @@ def parse_args(argv: Sequence[str] | None,
     p.add_argument("--freeze-detector", action="store_true", help="train the point head only")
     p.add_argument("--real-share", type=float, default=d.real_share,
                    help="share of each batch drawn from real recordings when training on real and "
-                        "synthetic ones (default: uniform over frames)")
+                        f"synthetic ones (default: uniform over frames; with --camvid {REAL_SHARE})")
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--threads", type=int, default=r.threads)
     p.add_argument("--eval-every", type=int, default=r.eval_every)
@@ -513,7 +518,9 @@ def parse_args(argv: Sequence[str] | None,
         if camvid_specs is None:
             raise ConfigError("camvid", "this entry point cannot list CamVid folders; run `d3nav train-segmenter`")
         root = str(Path(a.camvid).resolve())  # the same folder reads as the same config from anywhere
-        real = real_recipe(camvid_specs(root, "train"), camvid_specs(root, "val"), synthetic=train)
+        real_train = camvid_specs(root, "train")
+        val = () if a.heldout or a.no_heldout else camvid_specs(root, "val")
+        real = real_recipe(real_train, val, synthetic=train)
         train, heldout, min_size, steps = real.train, real.heldout, real.min_size, real.steps
         real_share = real.real_share if a.real_share is None else a.real_share
     if a.heldout:

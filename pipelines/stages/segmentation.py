@@ -85,7 +85,8 @@ class SegmentationConfig:
     # PointRend refinement of the masks (False: bilinear upsampling of the 28x28 masks).
     refine: bool = True
     # Processing resolution (shorter side, longer-side cap), pixels: 4:3 frames 512 wide as the
-    # default segmenter trains (InferenceConfig); 2:1 and wider frames are bound by max_size.
+    # default segmenter trains (InferenceConfig), 16:9 ones at 512x288 (256 until the real-frame
+    # segmenter: 455x256); 2:1 and wider frames are bound by max_size and unchanged.
     min_size: int = 384
     max_size: int = 512
     score_threshold: float = 0.5

@@ -52,7 +52,57 @@ def test_uniform_draws_without_a_share_or_with_one_domain():
     a, b = np.random.default_rng(7), np.random.default_rng(7)
     assert draw_batch(a, one, cfg) == [int(k) for k in b.choice(8, size=2, replace=False)]
     with pytest.raises(ConfigError, match="real_share"):
-        batch_pools(_samples(2, 2), TrainConfig(real_share=1.5))
+        TrainConfig(real_share=1.5)  # refused before any frame is read
+
+
+def test_a_used_up_domain_does_not_stall_the_batch():
+    samples = _samples(1, 5)
+    for share in (1.0, 0.0):
+        cfg = TrainConfig(real_share=share, batch_size=3)
+        batch = draw_batch(np.random.default_rng(0), batch_pools(samples if share else _samples(5, 1), cfg), cfg)
+        assert len(set(batch)) == 3  # one frame of the asked-for domain, the rest from the other
+
+
+def test_mixed_training_tags_real_frames_and_resumes_exactly(tmp_path, monkeypatch):
+    """CamVid-layout frames are the real pool, synthetic ones the other; a run interrupted after
+    its partial checkpoint and resumed gives the uninterrupted run's weights."""
+    import torch
+
+    from autolabel.segmentation import train as T
+    from autolabel.segmentation.maskrcnn import load_segmenter
+    from autolabel.segmentation.train import RunConfig, train_segmenter
+    from pipelines.sources.spec import open_recording
+    from tests.autolabel.test_segmentation import TINY, TINY_ARCH
+    from tests.sources.test_camvid import write_tree
+
+    root = write_tree(tmp_path / "cv")
+    cfg = TrainConfig(train=(f"camvid:{root}?split=train&seq=0001TP", TINY), heldout=(), arch=TINY_ARCH,
+                      min_size=128, max_size=256, steps=4, warmup_steps=1, real_share=0.5)
+    seen = []
+    pools = T.batch_pools
+    monkeypatch.setattr(T, "batch_pools", lambda s, c: seen.append([x.real for x in s]) or pools(s, c))
+    run = dict(cache_dir=str(tmp_path / "src"), threads=1, progress=False, eval_every=2, checkpoint_every=2)
+    full = train_segmenter(open_recording, cfg, RunConfig(out=str(tmp_path / "a.pt"), **run))
+    assert seen[0] == [True] * 3 + [False] * 6  # the three CamVid frames, then the six synthetic ones
+    real = T.Segmenter.forward_train
+    calls = {"n": 0}
+
+    def boom(self, *a, **k):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt("simulated interruption")
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(T.Segmenter, "forward_train", boom)
+    with pytest.raises(KeyboardInterrupt):
+        train_segmenter(open_recording, cfg, RunConfig(out=str(tmp_path / "b.pt"), **run))
+    monkeypatch.setattr(T.Segmenter, "forward_train", real)
+    resumed = train_segmenter(open_recording, cfg, RunConfig(out=str(tmp_path / "b.pt"), **run))
+    a, _ = load_segmenter(tmp_path / "a.pt")
+    b, _ = load_segmenter(tmp_path / "b.pt")
+    for (k, va), vb in zip(a.state_dict().items(), b.state_dict().values(), strict=True):
+        assert torch.equal(va, vb), k
+    assert resumed["history"] == full["history"]
 
 
 def test_camvid_command_line_is_the_real_recipe(tmp_path):
@@ -76,6 +126,9 @@ def test_camvid_command_line_is_the_real_recipe(tmp_path):
     # without --camvid: the synthetic-only recipe, unchanged
     cfg, run = parse_args([])
     assert (cfg.train, cfg.min_size, cfg.real_share, run.out) == (DEFAULT_TRAIN, 256, None, DEFAULT_OUT)
+    listed.clear()
+    parse_args(["--camvid", str(tmp_path), "--no-heldout"], specs)
+    assert listed == [(str(tmp_path.resolve()), "train")]  # val/ is not needed, so not listed
     with pytest.raises(ConfigError, match="camvid"):
         parse_args(["--camvid", str(tmp_path)])  # no way to list the folder
     with pytest.raises(ConfigError, match="real training recordings"):

@@ -31,6 +31,7 @@ height alone, and what labelling a real-resolution recording costs (KITTI 06, 12
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import tempfile
@@ -142,7 +143,9 @@ def bench_cost(quick: bool) -> list[Figure]:
     stages = [s for s in default_stages() if s.name in PER_RECORDING]
     # the segmenter `make dataset` in this checkout would use (the build below runs in a temporary
     # folder, where the relative default path would find none and cost nothing)
-    seg_ckpt = default_checkpoint(SegmentationConfig(), REPO)
+    # (quick mode: none, so a smoke run does not depend on what this checkout has trained)
+    seg_ckpt = REPO / "work" / "bench" / "real" / "no-segmenter.pt" if quick else \
+        default_checkpoint(SegmentationConfig(), REPO)
     pipe = Pipeline(stages)
     spec = f"kitti:{root}?id=kitti06" + (f"&clip=0-{(n - 1) / 10:g}" if n < len(rec) else "")
     with tempfile.TemporaryDirectory() as tmp:
@@ -230,7 +233,8 @@ def _quick_segmenters(cv) -> tuple:
                       point_head=PointHeadConfig(hidden=32, layers=2, train_points=49))
     synth = ("synthetic:seed=5,frames=6,width=256,height=128,fps=2",)
     small = TrainConfig(train=synth, heldout=(), arch=arch, min_size=128, max_size=256, steps=4, warmup_steps=1)
-    real = real_recipe((f"camvid:{cv}?split=train&seq=0001TP",), (), synthetic=synth, base=small)
+    real = dataclasses.replace(real_recipe((f"camvid:{cv}?split=train&seq=0001TP",), (), synthetic=synth),
+                               arch=arch, min_size=128, max_size=256, steps=4, warmup_steps=1)
     out = REPO / "work" / "bench" / "real"
     paths = []
     for name, cfg in (("quick-segmenter.pt", real), ("quick-segmenter-synthetic.pt", small)):
