@@ -337,8 +337,35 @@ def test_coco_checkpoint_loader_with_same_keys_and_shapes(tmp_path):
 # ----------------------------------------------------------------------------- training
 
 
-def test_training_resume_equals_uninterrupted(tmp_path, cache, monkeypatch):
+def train_interrupted(monkeypatch, cfg: TrainConfig, run: RunConfig, at_step: int = 3) -> None:
+    """Train ``cfg`` and stop it with a KeyboardInterrupt at step ``at_step`` (1-based), as a
+    killed run would stop; the partial checkpoint of the steps before stays behind."""
     from autolabel.segmentation import train as T
+
+    real = T.Segmenter.forward_train
+    calls = {"n": 0}
+
+    def boom(self, *a, **k):
+        calls["n"] += 1
+        if calls["n"] == at_step:
+            raise KeyboardInterrupt("simulated interruption")
+        return real(self, *a, **k)
+
+    with monkeypatch.context() as m:
+        m.setattr(T.Segmenter, "forward_train", boom)
+        with pytest.raises(KeyboardInterrupt):
+            train_segmenter(open_recording, cfg, run)
+
+
+def assert_same_weights(a: Path, b: Path) -> None:
+    """The two checkpoints hold bit-identical weights."""
+    ma, _ = load_segmenter(a)
+    mb, _ = load_segmenter(b)
+    for (k, va), vb in zip(ma.state_dict().items(), mb.state_dict().values(), strict=True):
+        assert torch.equal(va, vb), k
+
+
+def test_training_resume_equals_uninterrupted(tmp_path, cache, monkeypatch):
 
     run = dict(cache_dir=str(cache), threads=1, progress=False, eval_every=2, checkpoint_every=2)
     # a held-out recording that is also trained on would report training-data metrics
@@ -354,26 +381,11 @@ def test_training_resume_equals_uninterrupted(tmp_path, cache, monkeypatch):
     assert full["train_frames"] == 6 and full["train_instances"] > 0
 
     # interrupted after step 2 (its partial checkpoint written), then resumed
-    real = T.Segmenter.forward_train
-    calls = {"n": 0}
-
-    def boom(self, *a, **k):
-        calls["n"] += 1
-        if calls["n"] == 3:
-            raise KeyboardInterrupt("simulated interruption")
-        return real(self, *a, **k)
-
-    monkeypatch.setattr(T.Segmenter, "forward_train", boom)
-    with pytest.raises(KeyboardInterrupt):
-        train_segmenter(open_recording, cfg, RunConfig(out=str(tmp_path / "b.pt"), **run))
+    train_interrupted(monkeypatch, cfg, RunConfig(out=str(tmp_path / "b.pt"), **run))
     assert (tmp_path / "b.pt.partial").is_file() and not (tmp_path / "b.pt").exists()
-    monkeypatch.setattr(T.Segmenter, "forward_train", real)
     resumed = train_segmenter(open_recording, cfg, RunConfig(out=str(tmp_path / "b.pt"), **run))
     assert not (tmp_path / "b.pt.partial").exists()
-    a, _ = load_segmenter(tmp_path / "a.pt")
-    b, _ = load_segmenter(tmp_path / "b.pt")
-    for (k, va), vb in zip(a.state_dict().items(), b.state_dict().values(), strict=True):
-        assert torch.equal(va, vb), k
+    assert_same_weights(tmp_path / "a.pt", tmp_path / "b.pt")
     assert resumed["history"] == full["history"]
     # a finished run is not trained again; a different config refuses the partial of another
     again = train_segmenter(open_recording, cfg, RunConfig(out=str(tmp_path / "b.pt"), **run))

@@ -66,13 +66,15 @@ def test_a_used_up_domain_does_not_stall_the_batch():
 def test_mixed_training_tags_real_frames_and_resumes_exactly(tmp_path, monkeypatch):
     """CamVid-layout frames are the real pool, synthetic ones the other; a run interrupted after
     its partial checkpoint and resumed gives the uninterrupted run's weights."""
-    import torch
-
     from autolabel.segmentation import train as T
-    from autolabel.segmentation.maskrcnn import load_segmenter
     from autolabel.segmentation.train import RunConfig, train_segmenter
     from pipelines.sources.spec import open_recording
-    from tests.autolabel.test_segmentation import TINY, TINY_ARCH
+    from tests.autolabel.test_segmentation import (
+        TINY,
+        TINY_ARCH,
+        assert_same_weights,
+        train_interrupted,
+    )
     from tests.sources.test_camvid import write_tree
 
     root = write_tree(tmp_path / "cv")
@@ -84,24 +86,9 @@ def test_mixed_training_tags_real_frames_and_resumes_exactly(tmp_path, monkeypat
     run = dict(cache_dir=str(tmp_path / "src"), threads=1, progress=False, eval_every=2, checkpoint_every=2)
     full = train_segmenter(open_recording, cfg, RunConfig(out=str(tmp_path / "a.pt"), **run))
     assert seen[0] == [True] * 3 + [False] * 6  # the three CamVid frames, then the six synthetic ones
-    real = T.Segmenter.forward_train
-    calls = {"n": 0}
-
-    def boom(self, *a, **k):
-        calls["n"] += 1
-        if calls["n"] == 3:
-            raise KeyboardInterrupt("simulated interruption")
-        return real(self, *a, **k)
-
-    monkeypatch.setattr(T.Segmenter, "forward_train", boom)
-    with pytest.raises(KeyboardInterrupt):
-        train_segmenter(open_recording, cfg, RunConfig(out=str(tmp_path / "b.pt"), **run))
-    monkeypatch.setattr(T.Segmenter, "forward_train", real)
+    train_interrupted(monkeypatch, cfg, RunConfig(out=str(tmp_path / "b.pt"), **run))
     resumed = train_segmenter(open_recording, cfg, RunConfig(out=str(tmp_path / "b.pt"), **run))
-    a, _ = load_segmenter(tmp_path / "a.pt")
-    b, _ = load_segmenter(tmp_path / "b.pt")
-    for (k, va), vb in zip(a.state_dict().items(), b.state_dict().values(), strict=True):
-        assert torch.equal(va, vb), k
+    assert_same_weights(tmp_path / "a.pt", tmp_path / "b.pt")
     assert resumed["history"] == full["history"]
 
 
