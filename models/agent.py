@@ -539,9 +539,9 @@ def drive(recording, gpt, tokenizer, quantizer, fps: float, horizon_s: float, ou
     csv_path = out / "controls.csv"
     bar = None
     if progress:
-        from tqdm import tqdm
+        from pipelines.progress import progress_bar
 
-        bar = tqdm(total=len(src_idx), desc="drive", unit="frame")
+        bar = progress_bar(len(src_idx), "drive", "frame")
     with open(csv_path, "w", newline="") as fh:
         wcsv = csv.DictWriter(fh, fieldnames=fields)
         wcsv.writeheader()

@@ -65,7 +65,7 @@ class TrainConfig:
     device: str = "auto"  # auto = cuda:LOCAL_RANK when CUDA is present, else cpu
     dtype: str = "auto"  # auto = bf16 on CUDA with bf16, fp16 on older CUDA, fp32 on CPU; or fp32 / bf16 / fp16
     threads: int | None = None  # torch intra-op threads on CPU (None = leave torch's choice)
-    progress: bool = True  # tqdm bar on rank 0
+    progress: bool = True  # on rank 0: a bar in a terminal, a log line every ~10 s otherwise (pipelines.progress)
     shuffle_buffer: int = 4096  # windows held for shuffling a streamed (Parquet) source
 
     @classmethod
@@ -313,9 +313,9 @@ def train(model_cfg: GPTConfig, cfg: TrainConfig, train_source, val_source, out_
 
     bar = None
     if is_main and cfg.progress:
-        from tqdm import tqdm
+        from pipelines.progress import progress_bar
 
-        bar = tqdm(total=cfg.max_steps, initial=step, unit="step", desc="gpt", dynamic_ncols=True)
+        bar = progress_bar(cfg.max_steps, "gpt", "step", initial=step, dynamic_ncols=True)
     t0 = time.perf_counter()
     tokens_seen, status, message = 0, "done", ""
     model.train()

@@ -276,7 +276,7 @@ def train_tokenizer(frames_dirs: Sequence[str | Path], importance_dirs: Sequence
     with ``val_importance_dirs`` (default ``importance_dirs``) for the masked RMSE.
     ``train_ranges``: the frames to train on per recording (None = all). ``init_checkpoint``: fine-tune from these weights (its config must equal
     ``model_cfg``). ``work_dir`` holds the resumable state (default ``out_dir/.train``).
-    ``bar(iterable, total=, desc=)``: a progress-bar wrapper (``progress=True``: tqdm).
+    ``bar(iterable, total=, desc=)``: a progress-bar wrapper (``progress=True``: :func:`pipelines.progress.track`).
     """
     import torch
 
@@ -340,9 +340,9 @@ def train_tokenizer(frames_dirs: Sequence[str | Path], importance_dirs: Sequence
 
     steps = range(step, cfg.steps)
     if bar is None and progress:
-        from tqdm import tqdm
+        from pipelines.progress import track
 
-        bar = lambda it, total=None, desc="": tqdm(it, total=total, desc=desc, unit="step")  # noqa: E731
+        bar = lambda it, total=None, desc="": track(it, total=total, desc=desc, unit="step")  # noqa: E731
     it = bar(steps, total=cfg.steps - step, desc="train tokenizer") if bar else steps
     model.train()
     t0, first = time.perf_counter(), step

@@ -33,9 +33,10 @@ class LineProgress:
     24.7 s`` at the end."""
 
     def __init__(self, total: int | None, desc: str = "", unit: str = "it", interval_s: float = LOG_INTERVAL_S,
-                 clock=time.monotonic):
+                 clock=time.monotonic, initial: int = 0):
         self.total, self.desc, self.unit, self.interval_s, self.clock = total, desc, unit, interval_s, clock
-        self.n = 0
+        # a resumed run starts at ``initial`` of ``total``: its rate and ETA count this run's work only
+        self.n = self.initial = initial
         self.t0 = self.last = clock()
         self.closed = False
 
@@ -44,7 +45,7 @@ class LineProgress:
         now = self.clock()
         if now - self.last >= self.interval_s:
             self.last = now
-            rate = self.n / max(now - self.t0, 1e-9)
+            rate = (self.n - self.initial) / max(now - self.t0, 1e-9)
             of = f"/{self.total}" if self.total else ""
             eta = (f", ETA {(self.total - self.n) / rate:.0f} s" if self.total and rate > 0 else "")
             log.info("%s: %d%s %s (%.1f %s/s%s)", self.desc, self.n, of, self.unit, rate, self.unit, eta)
@@ -52,19 +53,21 @@ class LineProgress:
     def close(self) -> None:
         if not self.closed:
             self.closed = True
-            log.info("%s: %d %s in %.1f s", self.desc, self.n, self.unit, self.clock() - self.t0)
+            log.info("%s: %d %s in %.1f s", self.desc, self.n - self.initial, self.unit, self.clock() - self.t0)
 
     def set_postfix(self, **_kw) -> None:  # tqdm's API; the log line has no room for it
         pass
 
 
-def progress_bar(total: int | None, desc: str = "", unit: str = "it", **tqdm_kw):
-    """A tqdm bar in a terminal, a :class:`LineProgress` otherwise (same ``update`` / ``close``)."""
+def progress_bar(total: int | None, desc: str = "", unit: str = "it", initial: int = 0, **tqdm_kw):
+    """A tqdm bar in a terminal, a :class:`LineProgress` otherwise (same ``update`` /
+    ``set_postfix`` / ``close``). ``initial``: work already done of ``total`` (a resumed run).
+    The one place d3nav makes a bar: every long loop's progress goes through here."""
     if is_terminal():
         from tqdm import tqdm
 
-        return tqdm(total=total, desc=desc, unit=unit, **tqdm_kw)
-    return LineProgress(total, desc, unit)
+        return tqdm(total=total, desc=desc, unit=unit, initial=initial, **tqdm_kw)
+    return LineProgress(total, desc, unit, initial=initial)
 
 
 def track(iterable: Iterable, total: int | None = None, desc: str = "", unit: str = "it", **tqdm_kw) -> Iterator:

@@ -273,11 +273,13 @@ def lr_at(step: int, cfg: TrainConfig) -> float:
 
 
 def _bar(progress: bool):
+    """``bar(iterable, **kw)``: progress as :mod:`pipelines.progress` shows it (a bar in a
+    terminal, a log line every ~10 s otherwise), or the plain iterable."""
     if not progress:
         return lambda it, **kw: it
-    from tqdm import tqdm
+    from pipelines.progress import track
 
-    return lambda it, **kw: tqdm(it, leave=False, **kw)
+    return lambda it, **kw: track(it, leave=False, **kw)
 
 
 def _init_model(cfg: TrainConfig) -> Segmenter:
@@ -373,8 +375,12 @@ def train_segmenter(open_recording: OpenRecording, cfg: TrainConfig = TrainConfi
 
     sums: dict[str, float] = {}
     n_sum = 0
-    it = bar(range(step, cfg.steps), total=cfg.steps, initial=step, desc="train-segmenter", unit="step")
-    for s in it:
+    steps_bar = None
+    if run.progress:
+        from pipelines.progress import progress_bar
+
+        steps_bar = progress_bar(cfg.steps, "train-segmenter", "step", initial=step, leave=False)
+    for s in range(step, cfg.steps):
         model.train()
         if cfg.freeze_detector:
             model.detector.eval()
@@ -394,8 +400,9 @@ def train_segmenter(open_recording: OpenRecording, cfg: TrainConfig = TrainConfi
             sums[k] = sums.get(k, 0.0) + float(v.detach())
         n_sum += 1
         step = s + 1
-        if hasattr(it, "set_postfix"):
-            it.set_postfix(loss=f"{float(loss.detach()):.3f}")
+        if steps_bar is not None:
+            steps_bar.update(1)
+            steps_bar.set_postfix(loss=f"{float(loss.detach()):.3f}")
         if step % run.eval_every == 0 or step == cfg.steps:
             entry = {"step": step, "loss": {k: v / n_sum for k, v in sums.items()}}
             entry.update(evaluate_heldout(model, heldout, cfg))
@@ -404,6 +411,8 @@ def train_segmenter(open_recording: OpenRecording, cfg: TrainConfig = TrainConfi
             log.info("step %d: %s", step, json.dumps(entry))
         if step % run.checkpoint_every == 0 and step < cfg.steps:
             save_partial()
+    if steps_bar is not None:
+        steps_bar.close()
 
     model.refinable = True
     wall = spent["wall_s"] + time.perf_counter() - t_wall

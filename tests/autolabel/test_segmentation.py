@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import shutil
 from pathlib import Path
 
@@ -78,10 +79,11 @@ def tiny_rec(cache):
     return open_recording(TINY, cache_dir=cache)
 
 
-def tiny_train(out: Path, cache: Path, steps: int = 3) -> dict:
+def tiny_train(out: Path, cache: Path, steps: int = 3, progress: bool = False) -> dict:
     cfg = TrainConfig(train=(TINY,), heldout=(), arch=TINY_ARCH, min_size=128, max_size=256, steps=steps,
                       warmup_steps=1)
-    return train_segmenter(open_recording, cfg, RunConfig(out=str(out), cache_dir=str(cache), threads=1, progress=False))
+    return train_segmenter(open_recording, cfg, RunConfig(out=str(out), cache_dir=str(cache), threads=1,
+                                                          progress=progress))
 
 
 @pytest.fixture(scope="module")
@@ -647,3 +649,12 @@ def test_segmentation_stage_key_covers_the_checkpoint(tmp_path):
     assert st.key_material(SegmentationConfig(mode="source", default_checkpoint="seg.pt"), tmp_path) is None
     pinned = SegmentationConfig(checkpoint="other.pt", checkpoint_sha256="EF" * 32)
     assert st.key_material(pinned, tmp_path) == {"checkpoint_sha256": "ef" * 32}
+
+
+def test_training_progress_in_a_log_is_lines_not_redraws(tmp_path, cache, caplog, capsys):
+    # stderr is not a terminal under pytest, as under nohup or `make segmenter 2> log`
+    with caplog.at_level(logging.INFO, logger="d3nav.progress"):
+        tiny_train(tmp_path / "seg.pt", cache, steps=2, progress=True)
+    assert "\r" not in capsys.readouterr().err
+    lines = [r.getMessage() for r in caplog.records]
+    assert "train-segmenter: 2 step in" in " ".join(lines)

@@ -42,3 +42,30 @@ def test_progress_written_to_a_file_has_no_redraws(tmp_path):
         r = subprocess.run([sys.executable, "-c", code], cwd=REPO, stderr=f, stdout=subprocess.DEVNULL, timeout=60)
     text = log.read_text()
     assert r.returncode == 0 and "\r" not in text and text.count("\n") <= 3 and "ingest[r]: 300 frames in" in text
+
+
+def test_a_resumed_run_counts_its_rate_and_eta_from_where_it_resumed(caplog):
+    now = [0.0]
+    bar = LineProgress(1000, "train-segmenter", "step", interval_s=10.0, clock=lambda: now[0], initial=600)
+    with caplog.at_level(logging.INFO, logger="d3nav.progress"):
+        for _ in range(40):
+            now[0] += 0.5  # 2 steps/s from step 600
+            bar.update(1)
+        bar.close()
+    lines = [r.getMessage() for r in caplog.records]
+    assert lines[0] == "train-segmenter: 620/1000 step (2.0 step/s, ETA 190 s)"
+    assert lines[-1] == "train-segmenter: 40 step in 20.0 s"
+
+
+def test_every_long_loop_makes_its_bar_through_pipelines_progress():
+    # A tqdm made elsewhere redraws into a log file (kilobytes of carriage returns per loop
+    # under nohup or in CI); pipelines.progress is the one module that may create one.
+    offenders = []
+    for pkg in ("pipelines", "autolabel", "models"):
+        for path in sorted((REPO / pkg).rglob("*.py")):
+            if path.relative_to(REPO).as_posix() == "pipelines/progress.py":
+                continue
+            text = path.read_text()
+            if "from tqdm" in text or "import tqdm" in text:
+                offenders.append(path.relative_to(REPO).as_posix())
+    assert offenders == []

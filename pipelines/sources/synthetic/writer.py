@@ -180,9 +180,9 @@ def _write(cfg: WorldConfig, root: Path, rec_id: str, progress: bool, threads: i
     cause_ids, cause_events = world.ego.causes_at(times_ns)
     frames = range(cfg.frames)
     if progress:
-        from tqdm import tqdm
+        from pipelines.progress import track
 
-        frames = tqdm(frames, desc=f"render {rec_id}", unit="frames")
+        frames = track(frames, desc=f"render {rec_id}", unit="frames")
     for i in frames:
         fr = renderer.render(i, int(times_ns[i]))
         name = f"{times_ms[i]}.png"
