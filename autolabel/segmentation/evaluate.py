@@ -8,6 +8,7 @@ import json
 from collections.abc import Sequence
 from pathlib import Path
 
+from autolabel.segmentation.checkpoints import preferred_checkpoint
 from autolabel.segmentation.metrics import evaluate_truths
 from autolabel.segmentation.truth import read_truth
 
@@ -28,9 +29,9 @@ def eval_segmentation(recordings: Sequence, checkpoint: str | None = None, sha25
     """
     from autolabel.segmentation.maskrcnn import InferenceConfig, load_coco_maskrcnn, load_segmenter
     from autolabel.segmentation.overlay import overlay_sheet
-    from autolabel.segmentation.train import DEFAULT_OUT, REAL_OUT
 
-    ckpt = checkpoint or (REAL_OUT if Path(REAL_OUT).is_file() else DEFAULT_OUT)
+    # the build's choice too (preferred_checkpoint): the real-frame model, else the synthetic-only one
+    ckpt = checkpoint or str(preferred_checkpoint(Path(".")))
     model, info = (load_coco_maskrcnn if coco else load_segmenter)(ckpt, sha256)
     inf = InferenceConfig(min_size=min_size, max_size=max_size, refine=refine,
                           score_threshold=score_threshold)

@@ -50,6 +50,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from autolabel.segmentation.checkpoints import REAL_CHECKPOINT, SYNTHETIC_CHECKPOINT
 from autolabel.segmentation.maskrcnn import (
     ArchConfig,
     CheckpointError,
@@ -67,13 +68,13 @@ from pipelines.contracts.errors import ConfigError, D3navError
 
 log = logging.getLogger(__name__)
 
-DEFAULT_OUT = "work/models/segmenter-synthetic.pt"
+DEFAULT_OUT = SYNTHETIC_CHECKPOINT
 DEFAULT_TRAIN = tuple(f"synthetic:seed={s},frames=50,fps=2" for s in range(1001, 1013))
 DEFAULT_HELDOUT = tuple(f"synthetic:seed={s},frames=20,fps=1" for s in range(2001, 2004))
 # The real-frame recipe (``--camvid DIR``, ``make segmenter``): CamVid's train drives with the
 # synthetic training seeds, held out: CamVid's val drive. CamVid's 480x360 frames are processed
 # 512 wide (512x384, so the shorter side is 384); the synthetic 512x256 frames stay as they are.
-REAL_OUT = "work/models/segmenter.pt"
+REAL_OUT = REAL_CHECKPOINT
 REAL_MIN_SIZE = 384
 REAL_SHARE = 0.75
 # 1000 steps of batch 2 (~4 passes over CamVid's 367 train frames at REAL_SHARE): what fits

@@ -46,6 +46,11 @@ from typing import Literal
 
 import numpy as np
 
+from autolabel.segmentation.checkpoints import (
+    REAL_CHECKPOINT,
+    preferred_checkpoint,
+    resolve,
+)
 from pipelines.contracts.errors import D3navError, SourceError
 from pipelines.engine import RAW, Stage, StageResult
 from pipelines.stages.ingest import CAMERA_FILE, INDEX_FILE
@@ -57,9 +62,9 @@ RUN_INFO = "info.json"  # labeller, checkpoint and counts of the run
 SEMANTIC_FILE = "semantic_128x256.npy"  # uint8 (N, 128, 256) class ids
 INSTANCES_FILE = "instances.parquet"  # one row per instance
 
-DEFAULT_CHECKPOINT = "work/models/segmenter.pt"  # make segmenter: CamVid + synthetic
-# make segmenter-synthetic; used when DEFAULT_CHECKPOINT is absent and the config keeps that default
-SYNTHETIC_CHECKPOINT = "work/models/segmenter-synthetic.pt"
+# make segmenter (CamVid + synthetic); make segmenter-synthetic, used when DEFAULT_CHECKPOINT
+# is absent and the config keeps that default (autolabel.segmentation.checkpoints)
+DEFAULT_CHECKPOINT = REAL_CHECKPOINT
 THING_NAMES = ("vehicle", "two_wheeler", "pedestrian")
 
 
@@ -80,7 +85,7 @@ class SegmentationConfig:
     # Extra detector label -> d3nav class entries (e.g. {autorickshaw: vehicle}).
     class_map: dict[str, str] = field(default_factory=dict)
     # Used in auto mode when present (relative paths: from the build's base folder); left at
-    # its default, SYNTHETIC_CHECKPOINT is the fall-back.
+    # its default, the synthetic-only model is the fall-back (autolabel.segmentation.checkpoints).
     default_checkpoint: str = DEFAULT_CHECKPOINT
     # PointRend refinement of the masks (False: bilinear upsampling of the 28x28 masks).
     refine: bool = True
@@ -125,20 +130,11 @@ def rle_decode(runs: np.ndarray, height: int, width: int) -> np.ndarray:
 # ----------------------------------------------------------------------------- labellers
 
 
-def _resolve(path: str, base: Path) -> Path:
-    p = Path(path).expanduser()
-    return p if p.is_absolute() else base / p
-
-
 def default_checkpoint(cfg: SegmentationConfig, base: Path) -> Path:
     """The default checkpoint auto mode uses: ``cfg.default_checkpoint``, or the synthetic-only
-    model when that is absent and the config keeps the default (may not exist)."""
-    path = _resolve(cfg.default_checkpoint, base)
-    if not path.is_file() and cfg.default_checkpoint == DEFAULT_CHECKPOINT:
-        fallback = _resolve(SYNTHETIC_CHECKPOINT, base)
-        if fallback.is_file():
-            return fallback
-    return path
+    model when that is absent and the config keeps the default (may not exist); the same
+    choice as ``d3nav eval-segmentation`` makes (:func:`preferred_checkpoint`)."""
+    return preferred_checkpoint(base, cfg.default_checkpoint)
 
 
 def how_to_get_a_segmenter(cfg: SegmentationConfig) -> str:
@@ -164,9 +160,9 @@ def choose_labeller(cfg: SegmentationConfig, base_dir: Path, rec) -> tuple[str, 
     has_source = CAP_SEMANTIC in rec.capabilities
     if cfg.mode != "source":
         if cfg.checkpoint:
-            return "model", _resolve(cfg.checkpoint, base_dir)
+            return "model", resolve(cfg.checkpoint, base_dir)
         if cfg.coco_checkpoint:
-            return "coco", _resolve(cfg.coco_checkpoint, base_dir)
+            return "coco", resolve(cfg.coco_checkpoint, base_dir)
         if cfg.weights == "coco":
             from autolabel.weights import coco_maskrcnn, fetch
 
@@ -242,9 +238,9 @@ class Segmentation(Stage):
         if cfg.mode in ("source", "none"):
             return None
         if cfg.checkpoint:
-            path, pinned = _resolve(cfg.checkpoint, base_dir), cfg.checkpoint_sha256
+            path, pinned = resolve(cfg.checkpoint, base_dir), cfg.checkpoint_sha256
         elif cfg.coco_checkpoint:
-            path, pinned = _resolve(cfg.coco_checkpoint, base_dir), cfg.coco_sha256
+            path, pinned = resolve(cfg.coco_checkpoint, base_dir), cfg.coco_sha256
         elif cfg.weights == "coco":  # identified by what torchvision publishes, fetched only when it runs
             from autolabel.weights import coco_maskrcnn
 

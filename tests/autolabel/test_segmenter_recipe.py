@@ -4,6 +4,8 @@ checkpoint (the real-frame model, else the synthetic-only one)."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -137,20 +139,25 @@ def test_camvid_folder_lists_one_recording_per_drive(tmp_path):
 
 
 def test_build_prefers_the_real_frame_segmenter_then_the_synthetic_one(tmp_path):
+    from autolabel.segmentation.checkpoints import SYNTHETIC_CHECKPOINT, preferred_checkpoint
     from pipelines.stages.segmentation import (
         DEFAULT_CHECKPOINT,
-        SYNTHETIC_CHECKPOINT,
         SegmentationConfig,
         default_checkpoint,
     )
 
     cfg = SegmentationConfig()
-    assert default_checkpoint(cfg, tmp_path) == tmp_path / DEFAULT_CHECKPOINT  # neither: the one to train
+
+    def chosen() -> Path:  # the build and d3nav eval-segmentation make one choice
+        assert default_checkpoint(cfg, tmp_path) == preferred_checkpoint(tmp_path)
+        return default_checkpoint(cfg, tmp_path)
+
+    assert chosen() == tmp_path / DEFAULT_CHECKPOINT  # neither: the one to train
     (tmp_path / SYNTHETIC_CHECKPOINT).parent.mkdir(parents=True)
     (tmp_path / SYNTHETIC_CHECKPOINT).write_bytes(b"synthetic")
-    assert default_checkpoint(cfg, tmp_path) == tmp_path / SYNTHETIC_CHECKPOINT
+    assert chosen() == tmp_path / SYNTHETIC_CHECKPOINT
     (tmp_path / DEFAULT_CHECKPOINT).write_bytes(b"real")
-    assert default_checkpoint(cfg, tmp_path) == tmp_path / DEFAULT_CHECKPOINT
+    assert chosen() == tmp_path / DEFAULT_CHECKPOINT
     # a default set by the user has no fall-back: a missing file stays missing
     own = SegmentationConfig(default_checkpoint="mine.pt")
     (tmp_path / DEFAULT_CHECKPOINT).unlink()
