@@ -222,26 +222,19 @@ CAMVID_IOU = ("vehicle", "pedestrian", "two_wheeler")
 
 def _quick_segmenters(cv) -> tuple:
     """Two tiny segmenters trained for a few steps, real + synthetic and synthetic only (quick
-    mode: a smoke run of the figures' code, not a result)."""
-    from autolabel.segmentation.maskrcnn import ArchConfig, PointHeadConfig
-    from autolabel.segmentation.train import RunConfig, TrainConfig, real_recipe, train_segmenter
-    from pipelines.sources.spec import open_recording
+    mode: a smoke run of the figures' code, not a result): bench_segmentation's quick model,
+    and the same model and schedule on the real recipe."""
+    from autolabel.segmentation.train import real_recipe
+    from tests.bench.bench_segmentation import QUICK_SYNTHETIC, quick_train_config, train_quick
     from tests.conftest import REPO
 
-    arch = ArchConfig(fpn_channels=32, mask_head_channels=32, mask_head_layers=2, box_head_dim=64,
-                      rpn_post_nms_train=200, box_batch_per_image=64,
-                      point_head=PointHeadConfig(hidden=32, layers=2, train_points=49))
-    synth = ("synthetic:seed=5,frames=6,width=256,height=128,fps=2",)
-    small = TrainConfig(train=synth, heldout=(), arch=arch, min_size=128, max_size=256, steps=4, warmup_steps=1)
-    real = dataclasses.replace(real_recipe((f"camvid:{cv}?split=train&seq=0001TP",), (), synthetic=synth),
-                               arch=arch, min_size=128, max_size=256, steps=4, warmup_steps=1)
+    small = quick_train_config()
+    real = dataclasses.replace(real_recipe((f"camvid:{cv}?split=train&seq=0001TP",), (), synthetic=QUICK_SYNTHETIC),
+                               arch=small.arch, min_size=small.min_size, max_size=small.max_size, steps=small.steps,
+                               warmup_steps=small.warmup_steps)
     out = REPO / "work" / "bench" / "real"
-    paths = []
-    for name, cfg in (("quick-segmenter.pt", real), ("quick-segmenter-synthetic.pt", small)):
-        paths.append(out / name)
-        train_segmenter(open_recording, cfg, RunConfig(out=str(paths[-1]), cache_dir=str(REPO / "work" / "sources"),
-                                                       threads=1, progress=False))
-    return tuple(paths)
+    return (train_quick(real, out / "quick-segmenter.pt", REPO),
+            train_quick(small, out / "quick-segmenter-synthetic.pt", REPO))
 
 
 @register("real", figures=[*(f"real.camvid_iou.{c}" for c in CAMVID_IOU), "real.camvid_iou_synthetic_only.vehicle",

@@ -27,6 +27,7 @@ from __future__ import annotations
 import json
 import logging
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -41,22 +42,34 @@ def _repo():
     return REPO
 
 
-def _quick_checkpoint(repo):
-    """A tiny segmenter trained for a few steps (quick mode: a smoke run of the figures' code)."""
-    from autolabel.segmentation.maskrcnn import ArchConfig, PointHeadConfig
-    from autolabel.segmentation.train import RunConfig, TrainConfig, train_segmenter
+QUICK_SYNTHETIC = ("synthetic:seed=5,frames=6,width=256,height=128,fps=2",)
 
-    out = repo / "work" / "bench" / "segmentation" / "quick-segmenter.pt"
+
+def quick_train_config():
+    """The tiny segmenter quick mode trains for 4 steps on :data:`QUICK_SYNTHETIC` (a smoke
+    run of the figures' code, not a result); bench_real's quick pair uses its arch too."""
+    from autolabel.segmentation.maskrcnn import ArchConfig, PointHeadConfig
+    from autolabel.segmentation.train import TrainConfig
+
     arch = ArchConfig(fpn_channels=32, mask_head_channels=32, mask_head_layers=2, box_head_dim=64,
                       rpn_post_nms_train=200, box_batch_per_image=64,
                       point_head=PointHeadConfig(hidden=32, layers=2, train_points=49))
-    cfg = TrainConfig(train=("synthetic:seed=5,frames=6,width=256,height=128,fps=2",), heldout=(), arch=arch,
-                      min_size=128, max_size=256, steps=4, warmup_steps=1)
+    return TrainConfig(train=QUICK_SYNTHETIC, heldout=(), arch=arch, min_size=128, max_size=256, steps=4,
+                       warmup_steps=1)
+
+
+def train_quick(cfg, out: Path, repo: Path) -> Path:
+    """``cfg`` trained into ``out`` on one thread (a finished run is returned, not retrained)."""
+    from autolabel.segmentation.train import RunConfig, train_segmenter
     from pipelines.sources.spec import open_recording
 
     train_segmenter(open_recording, cfg, RunConfig(out=str(out), cache_dir=str(repo / "work" / "sources"),
-                                                   threads=1, progress=False))  # a finished run is returned, not retrained
+                                                   threads=1, progress=False))
     return out
+
+
+def _quick_checkpoint(repo: Path) -> Path:
+    return train_quick(quick_train_config(), repo / "work" / "bench" / "segmentation" / "quick-segmenter.pt", repo)
 
 
 @register("segmentation", figures=[
