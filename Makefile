@@ -79,7 +79,7 @@ segmenter: install
 
 # the synthetic-only segmenter (the build's fall-back when work/models/segmenter.pt is absent)
 segmenter-synthetic: install
-	nice -n 10 $(VENV)/bin/d3nav train-segmenter --out work/models/segmenter-synthetic.pt $(ARGS)
+	nice -n 10 $(VENV)/bin/d3nav train-segmenter --threads $(SEG_THREADS) --out work/models/segmenter-synthetic.pt $(ARGS)
 
 # the world model on the built dataset (GPU used when present)
 train-gpt: install

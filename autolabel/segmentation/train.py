@@ -27,10 +27,11 @@ Synthetic-only data (``make segmenter-synthetic``, the default here): synthetic 
 instances), held out: seeds 2001-2003
 (20 frames at 1 Hz). None of them is a recording of the default build (seeds 1-10).
 
-The default schedule (ResNet-18-FPN, 64 channels, 512x256, batch 2, 1000 steps) is the real
+The default schedule (ResNet-18-FPN, 64 channels, 512x256, batch 2, 2000 steps) is the real
 recipe's, so the synthetic-only model is the same recipe without the real frames and the two
 compare like with like on CamVid (the domain gap). It was 1600 steps until the real recipe
-came; the held-out pixel IoU was still rising at their end. Measured figures:
+came, then 1000 (the real recipe's first schedule: CamVid val pedestrian IoU was still
+moving at its end, 0.23), then 2000. Measured figures:
 ``tests/bench/RESULTS.md`` (group ``segmentation``; the comparison: group ``real``).
 """
 
@@ -77,10 +78,11 @@ DEFAULT_HELDOUT = tuple(f"synthetic:seed={s},frames=20,fps=1" for s in range(200
 REAL_OUT = REAL_CHECKPOINT
 REAL_MIN_SIZE = 384
 REAL_SHARE = 0.75
-# 1000 steps of batch 2 (~4 passes over CamVid's 367 train frames at REAL_SHARE): what fits
-# this 2-core machine's hour with two torch threads at 512x384 (see the bench note); the
-# synthetic-only default (TrainConfig.steps) is the same schedule.
-REAL_STEPS = 1000
+# 2000 steps of batch 2 (~8 passes over CamVid's 367 train frames at REAL_SHARE): about an
+# hour of this 2-core machine with two torch threads at 512x384, inside the 90 min budget (see
+# the bench note; 1000 steps left pedestrians short); the synthetic-only default
+# (TrainConfig.steps) is the same schedule.
+REAL_STEPS = 2000
 
 
 @dataclass(frozen=True)
@@ -93,8 +95,8 @@ class TrainConfig:
     # Processing resolution of training and evaluation (see InferenceConfig).
     min_size: int = 256
     max_size: int = 512
-    # 1000 steps of batch 2, the real recipe's schedule too (see the module docstring).
-    steps: int = 1000
+    # 2000 steps of batch 2, the real recipe's schedule too (see the module docstring).
+    steps: int = 2000
     batch_size: int = 2
     lr: float = 1e-3
     weight_decay: float = 1e-4
