@@ -426,7 +426,7 @@ def train_segmenter(ctx: typer.Context):
 @app.command("eval-segmentation")
 def eval_segmentation_cmd(
     recording: list[str] = typer.Argument(..., help="Recording specs with instance ground truth."),
-    checkpoint: Path | None = typer.Option(None, "--checkpoint", help="Segmenter checkpoint (default: the make segmenter model)."),
+    checkpoint: Path | None = typer.Option(None, "--checkpoint", help="Segmenter checkpoint (default: work/models/segmenter.pt from make segmenter, else work/models/segmenter-synthetic.pt from make segmenter-synthetic)."),
     sha256: str | None = typer.Option(None, "--sha256"),
     no_refine: bool = typer.Option(False, "--no-refine", help="Plain bilinear masks instead of PointRend."),
     max_frames: int | None = typer.Option(None, "--max-frames"),

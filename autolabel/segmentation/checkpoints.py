@@ -4,8 +4,9 @@ Two models, both ``d3nav train-segmenter``: :data:`REAL_CHECKPOINT` (``make segm
 CamVid's real train frames with the synthetic world) and :data:`SYNTHETIC_CHECKPOINT`
 (``make segmenter-synthetic``: the same recipe without CamVid, for users without it). The
 build's auto mode and ``d3nav eval-segmentation`` both take the real-frame model when it is
-there and the synthetic-only one otherwise, through :func:`preferred_checkpoint`, so the two
-never disagree on which model "the default" is. No torch here: the stage imports it at plan time.
+there and the synthetic-only one otherwise, through :func:`preferred_checkpoint` (the build
+from its base folder, ``eval-segmentation`` from the working directory: the same files when
+run from the repository). No torch here: the stage imports it at plan time.
 """
 
 from __future__ import annotations

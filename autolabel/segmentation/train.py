@@ -135,7 +135,7 @@ class RunConfig:
     cache_dir: str = "work/sources"
     # Torch threads. 1 by default: on a small, busy CPU two threads spin on each other
     # (a step was several times slower with 2 than with 1). Alone on this 2-core machine, 2
-    # were about 1.5x faster, so make segmenter passes SEG_THREADS=2.
+    # were about 1.5x faster, so make segmenter and make segmenter-synthetic pass SEG_THREADS=2.
     threads: int = 1
     eval_every: int = 400
     checkpoint_every: int = 100
@@ -383,39 +383,41 @@ def train_segmenter(open_recording: OpenRecording, cfg: TrainConfig = TrainConfi
         from pipelines.progress import progress_bar
 
         steps_bar = progress_bar(cfg.steps, "train-segmenter", "step", initial=step, leave=False)
-    for s in range(step, cfg.steps):
-        model.train()
-        if cfg.freeze_detector:
-            model.detector.eval()
-        for g in opt.param_groups:
-            g["lr"] = lr_at(s, cfg)
-        pick = draw_batch(rng, pools, cfg)
-        batch = [to_target(*augment(samples[int(k)], rng, cfg.flip, cfg.jitter), samples[int(k)].labels)
-                 for k in pick]
-        losses = model.forward_train([b[0] for b in batch], [b[1] for b in batch],
-                                     freeze_detector=cfg.freeze_detector, generator=gen)
-        loss = sum(losses.values())
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
-        opt.step()
-        for k, v in losses.items():
-            sums[k] = sums.get(k, 0.0) + float(v.detach())
-        n_sum += 1
-        step = s + 1
+    try:
+        for s in range(step, cfg.steps):
+            model.train()
+            if cfg.freeze_detector:
+                model.detector.eval()
+            for g in opt.param_groups:
+                g["lr"] = lr_at(s, cfg)
+            pick = draw_batch(rng, pools, cfg)
+            batch = [to_target(*augment(samples[int(k)], rng, cfg.flip, cfg.jitter), samples[int(k)].labels)
+                     for k in pick]
+            losses = model.forward_train([b[0] for b in batch], [b[1] for b in batch],
+                                         freeze_detector=cfg.freeze_detector, generator=gen)
+            loss = sum(losses.values())
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+            opt.step()
+            for k, v in losses.items():
+                sums[k] = sums.get(k, 0.0) + float(v.detach())
+            n_sum += 1
+            step = s + 1
+            if steps_bar is not None:
+                steps_bar.update(1)
+                steps_bar.set_postfix(loss=f"{float(loss.detach()):.3f}")
+            if step % run.eval_every == 0 or step == cfg.steps:
+                entry = {"step": step, "loss": {k: v / n_sum for k, v in sums.items()}}
+                entry.update(evaluate_heldout(model, heldout, cfg))
+                history.append(entry)
+                sums, n_sum = {}, 0
+                log.info("step %d: %s", step, json.dumps(entry))
+            if step % run.checkpoint_every == 0 and step < cfg.steps:
+                save_partial()
+    finally:  # a failed step still ends the bar (its closing log line, a cleared terminal line)
         if steps_bar is not None:
-            steps_bar.update(1)
-            steps_bar.set_postfix(loss=f"{float(loss.detach()):.3f}")
-        if step % run.eval_every == 0 or step == cfg.steps:
-            entry = {"step": step, "loss": {k: v / n_sum for k, v in sums.items()}}
-            entry.update(evaluate_heldout(model, heldout, cfg))
-            history.append(entry)
-            sums, n_sum = {}, 0
-            log.info("step %d: %s", step, json.dumps(entry))
-        if step % run.checkpoint_every == 0 and step < cfg.steps:
-            save_partial()
-    if steps_bar is not None:
-        steps_bar.close()
+            steps_bar.close()
 
     model.refinable = True
     wall = spent["wall_s"] + time.perf_counter() - t_wall

@@ -62,8 +62,8 @@ RUN_INFO = "info.json"  # labeller, checkpoint and counts of the run
 SEMANTIC_FILE = "semantic_128x256.npy"  # uint8 (N, 128, 256) class ids
 INSTANCES_FILE = "instances.parquet"  # one row per instance
 
-# make segmenter (CamVid + synthetic); make segmenter-synthetic, used when DEFAULT_CHECKPOINT
-# is absent and the config keeps that default (autolabel.segmentation.checkpoints)
+# The real-frame model (make segmenter). When it is absent and the config keeps this default,
+# the synthetic-only one (make segmenter-synthetic): checkpoints.preferred_checkpoint.
 DEFAULT_CHECKPOINT = REAL_CHECKPOINT
 THING_NAMES = ("vehicle", "two_wheeler", "pedestrian")
 
