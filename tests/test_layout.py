@@ -3,8 +3,9 @@ algorithms in ``autolabel/`` and ``models/`` below the DAG.
 
 ``pipelines/contracts/`` (errors, schema and token ids, file helpers, camera and sensor
 streams, classes) imports nothing else of the project. ``autolabel/`` and ``models/``
-import each other and the packages in :data:`ALGORITHMS_MAY_IMPORT` (the contracts and
-the dataset format, through which models read datasets), never the engine, runner,
+import each other and the packages in :data:`ALGORITHMS_MAY_IMPORT` (the contracts, the
+dataset format, through which models read datasets, and ``pipelines.progress``, the one way
+long work reports itself, which imports nothing of the project), never the engine, runner,
 stages, manifest, cache or sources, not even through the dataset modules they use.
 Function-level imports count too: a lazy import is still a dependency.
 """
@@ -18,7 +19,7 @@ REPO = Path(__file__).resolve().parents[1]
 PROJECT = ("autolabel", "models", "pipelines", "dataset_cards")
 
 # The one written-down allowance: what the algorithm packages may import of pipelines/.
-ALGORITHMS_MAY_IMPORT = ("pipelines.contracts", "pipelines.dataset")
+ALGORITHMS_MAY_IMPORT = ("pipelines.contracts", "pipelines.dataset", "pipelines.progress")
 
 
 def project_files() -> list[Path]:
