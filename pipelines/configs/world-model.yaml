@@ -75,3 +75,9 @@ splits:
 
 ingest:
   fps: 10.0
+
+# The world's own instance labels, whatever checkpoints work/models holds: in auto mode a
+# segmenter checkpoint on disk would win over source labels and cost ~0.2 s per frame (~35 min
+# over 10,000 frames), and the dataset would depend on what this machine happened to train.
+segmentation:
+  mode: source
