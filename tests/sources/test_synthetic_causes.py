@@ -131,6 +131,13 @@ def test_ground_truth_files_record_the_cause(tmp_path):
     assert (mine.cause == "stop_pedestrian").all()
     assert (mine.visible_px > 0).mean() > 0.9
     assert (agents[agents.agent_id != aid].cause == "").all()
+    # reactive vehicles say why they drive as they do; every other agent leaves it empty
+    from pipelines.sources.synthetic.reactions import REACTIONS
+
+    moving = agents[agents.reaction != ""]
+    assert len(moving) > 0 and set(moving.reaction) <= set(REACTIONS)
+    assert (agents[agents.kind == "pedestrian"].reaction == "").all()
+    assert (agents[agents.parked].reaction == "").all()
     assert math.isclose(float(ego.speed.min()), 0.0, abs_tol=1e-6)
 
 

@@ -14,6 +14,10 @@ position (no lanes), oncoming traffic keeps to the right half, some vehicles ove
 and cut in front of the ego vehicle, pedestrians walk, stand, or cross anywhere.
 The agents the ego vehicle reacts to (:mod:`~pipelines.sources.synthetic.causes`) come
 first, on the paths the ego's drive planned for them; the rest are drawn around them.
+With ``WorldConfig.reactive_traffic`` (the default) moving vehicles react too: they
+slow for bends, follow slower traffic, and stop behind standing vehicles and for
+pedestrians in their way (:mod:`~pipelines.sources.synthetic.reactions`), and each
+frame records why (``Agent.reaction``).
 """
 
 from __future__ import annotations
@@ -29,10 +33,18 @@ from pipelines.contracts.classes import CLASS_ID
 from pipelines.sources.synthetic.causes import CauseTrack
 from pipelines.sources.synthetic.config import WorldConfig
 from pipelines.sources.synthetic.ego import (
+    A_LAT,
     EGO_HALF_WIDTH,
     EGO_LENGTH_FRONT,
     EGO_LENGTH_REAR,
     EgoTrack,
+)
+from pipelines.sources.synthetic.reactions import (
+    Obstacles,
+    bend_caps,
+    coarse_index,
+    drive,
+    stack_obstacles,
 )
 from pipelines.sources.synthetic.road import Road
 from pipelines.sources.synthetic.textures import M, srgb
@@ -184,6 +196,7 @@ class Agent:
     phase: np.ndarray  # walk-cycle phase, rad
     active: np.ndarray  # bool: on the built stretch of road
     event: int = -1  # index into EgoTrack.causes when this agent is the cause of an ego event
+    reaction: np.ndarray | None = None  # (K+1,) int8 reactions.REACTIONS ids; None: not reactive
 
     @property
     def klass(self) -> int:
@@ -281,6 +294,10 @@ class _Path:
     half_l: float
     half_w: float
     yaw_rel: np.ndarray | None = None  # yaw relative to the road (overrides motion yaw)
+    pedestrian: bool = False
+    parked: bool = False  # at the kerb: moving vehicles are drawn clear of it, not stopped by it
+    v_des: np.ndarray | None = None  # (K+1,) m/s: the speed a reactive vehicle would like
+    reaction: np.ndarray | None = None  # (K+1,) int8: why a reactive vehicle drives as it does
 
 
 class _Planner:
@@ -294,6 +311,11 @@ class _Planner:
         # checking grid: every 5th tick (0.05 s at 100 Hz)
         self.chk = np.arange(0, self.t.shape[0], 5)
         self.taken: list[_Path] = []
+        # reactive traffic: the integration grid and the road's bend caps per direction
+        self.grid = coarse_index(self.t.shape[0], float(self.t[1] - self.t[0])) if self.t.shape[0] > 1 \
+            else np.zeros(1, int)
+        self.bend_fwd, self.bend_bwd = bend_caps(road.s, road.curvature, A_LAT)
+        self._obstacles: tuple[int, Obstacles] | None = None
 
     def width(self, s: np.ndarray) -> np.ndarray:
         return self.road.width_at(np.clip(s, 0, self.road.length))
@@ -319,7 +341,10 @@ class _Planner:
                 weave_amp: float, oncoming: bool) -> _Path:
         rng, t = self.rng, self.t
         a = int(rng.integers(0, t.shape[0]))
-        v = _smooth_profile(rng, t, *speed, knot_s=(3.0, 8.0), p_zero=0.08)
+        # reactive vehicles stop only for what is ahead of them (reactions.py); the others
+        # also stand at random (the same draws either way)
+        v = _smooth_profile(rng, t, *speed, knot_s=(3.0, 8.0),
+                            p_zero=0.0 if self.cfg.reactive_traffic else 0.08)
         sign = -1.0 if oncoming else 1.0
         ahead = rng.uniform(25.0, 140.0) if oncoming else rng.uniform(-25.0, 80.0)
         s = _integrate(v, t, a, self.s_e[a] + ahead, sign)
@@ -330,7 +355,35 @@ class _Planner:
         else:
             base = rng.uniform(-0.1, 0.45) * w
         d = np.clip(base + _weave(rng, t, weave_amp, 0.6), -lim, lim)
-        return _Path(s, d, sign, half_l, half_w)
+        return _Path(s, d, sign, half_l, half_w, v_des=v)
+
+    def obstacles(self) -> Obstacles:
+        """The ego and every path taken so far, on the integration grid (cached per count)."""
+        if self._obstacles is None or self._obstacles[0] != len(self.taken):
+            ego = (self.s_e + (EGO_LENGTH_FRONT - EGO_LENGTH_REAR) / 2, self.d_e,
+                   (EGO_LENGTH_FRONT + EGO_LENGTH_REAR) / 2, EGO_HALF_WIDTH, False)
+            tracks = [ego] + [(q.s, q.d, q.half_l, q.half_w, q.pedestrian) for q in self.taken
+                              if not q.parked]
+            self._obstacles = (len(self.taken), stack_obstacles(tracks, self.grid, self.t))
+        return self._obstacles[1]
+
+    def react(self, p: _Path) -> _Path:
+        """``p`` driven forward from its start, its speed capped by what is ahead of it
+        (:func:`reactions.drive`). Its lateral wander follows the distance travelled, not
+        the clock, so a vehicle that waits does not drift sideways; the band it checks is
+        re-derived from the first pass and driven again once."""
+        assert p.v_des is not None
+        bend = self.bend_fwd if p.heading_sign > 0 else self.bend_bwd
+        dt = np.diff(self.t)
+        dist_des = np.concatenate([[0.0], np.cumsum((p.v_des[1:] + p.v_des[:-1]) / 2 * dt)])
+        d = p.d
+        for _ in range(2):
+            s, why = drive(p.v_des, float(p.s[0]), d, p.heading_sign, p.half_l, p.half_w, self.t,
+                           self.grid, self.obstacles(), self.road.s, bend)
+            d = np.interp(np.abs(s - s[0]), dist_des, p.d)
+        lim = np.maximum(self.width(s) / 2 - p.half_w - 0.25, 0.1)
+        return _Path(s, np.clip(d, -lim, lim), p.heading_sign, p.half_l, p.half_w,
+                     v_des=p.v_des, reaction=why)
 
     def cut_in(self, half_l: float, half_w: float) -> _Path | None:
         """Overtake on the right (or left) and merge in front of the ego vehicle."""
@@ -371,13 +424,13 @@ class _Planner:
             d = side * (w / 2 + rng.uniform(0.5, max(fp - 0.5, 0.6))) if mode == "walk" \
                 else side * (w / 2 - rng.uniform(0.3, 0.7))
             d = d + 0.15 * np.sin(t * rng.uniform(0.2, 0.5))
-            return _Path(s, np.asarray(d, float), sign, 0.3, 0.3)
+            return _Path(s, np.asarray(d, float), sign, 0.3, 0.3, pedestrian=True)
         if mode == "stand":
             s = np.full(t.shape, s_a)
             w = self.width(s)
             d = side * (w / 2 + rng.uniform(-0.6, fp - 0.4))
             yaw = np.full(t.shape, rng.uniform(-math.pi, math.pi))
-            return _Path(s, d, 1.0, 0.3, 0.3, yaw_rel=yaw)
+            return _Path(s, d, 1.0, 0.3, 0.3, yaw_rel=yaw, pedestrian=True)
         # cross: from one side to the other at time tc, anywhere (diagonally too)
         tc = rng.uniform(-2.0, t[-1])
         w0 = float(self.width(np.array([s_a]))[0])
@@ -390,7 +443,7 @@ class _Planner:
         d = d0 + (d1 - d0) * f
         idle = 0.0 if rng.uniform() < 0.5 else math.pi  # facing along the road when waiting
         yaw = np.where((f > 0) & (f < 1), math.atan2(d1 - d0, ds), idle)
-        return _Path(s, d, 1.0, 0.3, 0.3, yaw_rel=yaw)
+        return _Path(s, d, 1.0, 0.3, 0.3, yaw_rel=yaw, pedestrian=True)
 
     def cause_path(self, tr: CauseTrack, tpl: Template) -> _Path:
         """The path of an agent the ego vehicle reacts to (planned with the ego's drive).
@@ -401,7 +454,8 @@ class _Planner:
         hl, hw = tpl.size[0] / 2, tpl.size[1] / 2
         if tr.kind == "pedestrian":
             direction = 1.0 if tr.d[-1] >= tr.d[0] else -1.0
-            return _Path(tr.s, tr.d, 1.0, 0.3, 0.3, yaw_rel=np.full(tr.s.shape, direction * math.pi / 2))
+            return _Path(tr.s, tr.d, 1.0, 0.3, 0.3, yaw_rel=np.full(tr.s.shape, direction * math.pi / 2),
+                         pedestrian=True)
         if not tr.parked:
             return _Path(tr.s, tr.d, 1.0, hl, hw)
         c = self.chk
@@ -413,7 +467,7 @@ class _Planner:
             d = max(d, float(self.d_e[c][beside].max()) + EGO_HALF_WIDTH + hw + 0.65)
         w = float(self.width(tr.s[:1])[0])
         d = min(d, w / 2 - hw - 0.05)
-        return _Path(tr.s, np.full(tr.s.shape, d), 1.0, hl, hw, yaw_rel=np.zeros(tr.s.shape))
+        return _Path(tr.s, np.full(tr.s.shape, d), 1.0, hl, hw, yaw_rel=np.zeros(tr.s.shape), parked=True)
 
     def parked(self, half_l: float, half_w: float, angled: bool) -> _Path:
         rng, t = self.rng, self.t
@@ -428,7 +482,7 @@ class _Planner:
             yaw += math.pi
         n = t.shape[0]
         return _Path(np.full(n, s0), np.full(n, d0), 1.0, ext if angled else half_l,
-                     half_w if not angled else half_l, yaw_rel=np.full(n, yaw))
+                     half_w if not angled else half_l, yaw_rel=np.full(n, yaw), parked=True)
 
 
 def _to_world(road: Road, p: _Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -463,7 +517,7 @@ def _make_agent(agent_id: int, kind: str, tpl: Template, road: Road, ego: EgoTra
         colour=srgb(palette[int(rng.integers(len(palette)))]) * rng.uniform(0.85, 1.1),
         colour2=srgb(second[int(rng.integers(len(second)))]),
         seed=int(rng.integers(1, 2**31 - 1)), parked=parked,
-        x=x, y=y, yaw=yaw, phase=phase, active=active, event=event,
+        x=x, y=y, yaw=yaw, phase=phase, active=active, event=event, reaction=path.reaction,
     )
 
 
@@ -481,11 +535,13 @@ def build_traffic(cfg: WorldConfig, road: Road, ego: EgoTrack, rng: np.random.Ge
                            size=cfg.n_vehicles)
     jobs += [("cut_in", str(k)) for k in rng.choice(["car", "car", "auto", "two_wheeler"],
                                                      size=cfg.n_cut_ins)]
-    jobs += [("moving", str(k)) for k in veh_kinds]
-    jobs += [("moving", "two_wheeler")] * cfg.n_two_wheelers
-    jobs += [("pedestrian", "pedestrian")] * cfg.n_pedestrians
-    jobs += [("parked", str(k)) for k in rng.choice(["car", "car", "auto", "two_wheeler"],
-                                                     size=cfg.n_parked)]
+    moving = [("moving", str(k)) for k in veh_kinds] + [("moving", "two_wheeler")] * cfg.n_two_wheelers
+    others = [("pedestrian", "pedestrian")] * cfg.n_pedestrians
+    others += [("parked", str(k)) for k in rng.choice(["car", "car", "auto", "two_wheeler"],
+                                                       size=cfg.n_parked)]
+    # reactive vehicles react to what was placed before them: so pedestrians and parked
+    # vehicles first (the same kinds are drawn; the paths are drawn in another order)
+    jobs += others + moving if cfg.reactive_traffic else moving + others
     agents: list[Agent] = []
     for e_i, tr in enumerate(ego.causes):
         tpl = templates.get(tr.kind) or pedestrian_template(float(rng.uniform(0.9, 1.1)))
@@ -503,6 +559,8 @@ def build_traffic(cfg: WorldConfig, road: Road, ego: EgoTrack, rng: np.random.Ge
                 tw = kind == "two_wheeler"
                 cand = plan.vehicle(hl, hw, speeds[kind], 1.2 if tw else 0.6,
                                     oncoming=rng.uniform() < 0.4)
+                if cfg.reactive_traffic:
+                    cand = plan.react(cand)
             elif job == "cut_in":
                 cand = plan.cut_in(hl, hw)
             elif job == "pedestrian":

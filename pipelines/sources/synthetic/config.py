@@ -19,7 +19,7 @@ from typing import Any
 from pipelines.contracts.errors import SpecError
 
 # Bump whenever the generated files change for the same parameters.
-GENERATOR_VERSION = "1.2.0"
+GENERATOR_VERSION = "1.3.0"  # 1.3.0: reactive traffic
 
 
 @dataclass(frozen=True)
@@ -65,6 +65,9 @@ class WorldConfig:
     n_pedestrians: int = 18  # walking along the footpath, standing, or crossing anywhere
     n_parked: int = 14  # parked cars, autos and two-wheelers at the kerb
     n_cut_ins: int = 2  # vehicles that overtake and cut in front of the ego vehicle
+    # moving vehicles slow for bends, follow, and stop behind standing vehicles and for
+    # pedestrians in their way (reactions.py); False: drawn around the rest, as before 1.3.0
+    reactive_traffic: bool = True
     # --- sensors --------------------------------------------------------------------
     imu_rate_hz: float = 100.0  # also the rate the ego model is integrated at
     speed_rate_hz: float = 20.0

@@ -23,7 +23,9 @@ Layout of ``<out>/<id>/`` (frames named by their integer timestamp in millisecon
     gt/agents.parquet     one row per agent per frame: frame, timestamp_ns, agent_id,
                           class_id, kind, centre_x/y/z, size_l/w/h, yaw, active, parked,
                           visible_px, cause (the ego cause this agent is at that frame,
-                          "" when none; see pipelines.sources.synthetic.causes)
+                          "" when none; see pipelines.sources.synthetic.causes),
+                          reaction (why a reactive moving vehicle drives as it does:
+                          reactions.REACTIONS; "" for every other agent)
     gt/ego.parquet        one row per frame: frame, timestamp_ns, speed (m/s), accel
                           (m/s^2), yaw_rate (rad/s), cause (why the ego drives as it
                           does: causes.CAUSES), cause_agent_id (-1 = no agent)
@@ -61,6 +63,7 @@ from pipelines.sources.synthetic.config import (
     default_id,
     spec_identity,
 )
+from pipelines.sources.synthetic.reactions import REACTIONS
 from pipelines.sources.synthetic.sensors import Streams, hold_index, sample_streams
 from pipelines.sources.synthetic.world import SENSORS, World, build_world, rng_for
 
@@ -176,7 +179,7 @@ def _write(cfg: WorldConfig, root: Path, rec_id: str, progress: bool, threads: i
         hi = np.stack([a.template.mesh.bounds()[1] for a in world.traffic.agents])
     rows: dict[str, list] = {k: [] for k in (
         "frame", "timestamp_ns", "agent_id", "class_id", "kind", "centre_x", "centre_y", "centre_z",
-        "size_l", "size_w", "size_h", "yaw", "active", "parked", "visible_px", "cause")}
+        "size_l", "size_w", "size_h", "yaw", "active", "parked", "visible_px", "cause", "reaction")}
     cause_ids, cause_events = world.ego.causes_at(times_ns)
     frames = range(cfg.frames)
     if progress:
@@ -214,6 +217,9 @@ def _write(cfg: WorldConfig, root: Path, rec_id: str, progress: bool, threads: i
                 rows["visible_px"].append(int(fr.visible_px[ag.id]))
                 mine = ag.event >= 0 and cause_events[i] == ag.event
                 rows["cause"].append(CAUSES[cause_ids[i]] if mine else "")
+                k = min(int(round((int(times_ns[i]) - world.traffic.t0_ns) / world.traffic.dt_ns)),
+                        ag.x.shape[0] - 1)
+                rows["reaction"].append(REACTIONS[int(ag.reaction[k])] if ag.reaction is not None else "")
 
     poses = world.ego.camera_poses(times_ns)
     streams = sample_streams(cfg, world.ego, int(times_ns[-1]), rng_for(cfg, SENSORS))
@@ -222,7 +228,7 @@ def _write(cfg: WorldConfig, root: Path, rec_id: str, progress: bool, threads: i
     agent_types = {
         "frame": pa.int32(), "timestamp_ns": pa.int64(), "agent_id": pa.int32(), "class_id": pa.uint8(),
         "kind": pa.string(), "active": pa.bool_(), "parked": pa.bool_(), "visible_px": pa.int32(),
-        "cause": pa.string(),
+        "cause": pa.string(), "reaction": pa.string(),
     }
     pq.write_table(pa.table({k: pa.array(v, type=agent_types.get(k, pa.float64()))
                              for k, v in rows.items()}), gt / "agents.parquet")
