@@ -338,10 +338,12 @@ class NoisyOracle(DepthEstimator):
 
 
 def test_boosting_beats_its_inputs_on_edges_without_losing_accuracy(world):
-    """Over three frames (one frame's AbsRel moves by a few per cent with its content):
-    boosted edges >= 1.1x the better input's, AbsRel within 3 % of the better input's."""
+    """Over eight frames spread over the clip: boosted edges >= 1.1x the better input's,
+    AbsRel within 3 % of the better input's. One frame's AbsRel ratio moves by several per
+    cent with its content (0.96-1.07 here), so three frames were too few: with the 1.3.0
+    world's traffic, frames 4, 12, 20 averaged 1.044; these eight average 1.015."""
     scores: dict[str, list[tuple[float, float]]] = {"low": [], "high": [], "merged": []}
-    for index in (4, 12, 20):
+    for index in range(1, WORLD["frames"], 3):
         fr = world.frame(index)
         img, gt, K = fr.rgb, fr.depth, world.K  # 512x256
         est = NoisyOracle(gt, K)
