@@ -134,10 +134,15 @@ class EgoTrack:
         tau = (t - (self.t0_ns + k * self.dt_ns)).astype(np.float64) * 1e-9
         return k, tau
 
+    def steps_at(self, t_ns: np.ndarray) -> np.ndarray:
+        """Indices of the IMU steps (the tick grid every track is on) that times ``t_ns``
+        (ns) fall in."""
+        return self._step(t_ns)[0]
+
     def causes_at(self, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Cause ids and event indices (-1 = none) of the IMU steps that times ``t_ns``
         (ns) fall in."""
-        k, _ = self._step(t_ns)
+        k = self.steps_at(t_ns)
         return self.cause[k], self.cause_event[k]
 
     def state_at(self, t_ns: np.ndarray) -> dict[str, np.ndarray]:
@@ -183,9 +188,10 @@ def camera_pose(x: np.ndarray, y: np.ndarray, psi: np.ndarray, height: float,
     return out
 
 
-def _curve_speed_cap(road: Road) -> np.ndarray:
-    """Speed (m/s) per centreline sample at which the lateral acceleration is A_LAT."""
-    return np.sqrt(A_LAT / np.maximum(np.abs(road.curvature), 1e-6))
+def curve_speed_cap(curvature: np.ndarray, a_lat: float = A_LAT) -> np.ndarray:
+    """Speed (m/s) per sample of ``curvature`` (1/m) at which the lateral acceleration is
+    ``a_lat`` (m/s^2)."""
+    return np.sqrt(a_lat / np.maximum(np.abs(curvature), 1e-6))
 
 
 def _nearly_straight(road: Road, lo: float, hi: float, max_curvature: float) -> bool:
@@ -219,7 +225,7 @@ def _speed_plan(cfg: WorldConfig, road: Road, rng: np.random.Generator, off: np.
     win = int(20.0 / DS) | 1
     v = np.convolve(np.pad(v, win // 2, mode="edge"), np.ones(win) / win, mode="valid")
     cause = np.where(np.abs(v - base) > 0.05, CAUSE_ID["unexplained"], CAUSE_ID["free"])
-    for cap, name in ((_curve_speed_cap(road), "bend"),
+    for cap, name in ((curve_speed_cap(road.curvature), "bend"),
                       (np.where(pothole_samples(road, off, cfg.pothole_density),
                                 POTHOLE_SPEED_MPS, np.inf), "pothole")):
         binding = cap < v
@@ -315,7 +321,7 @@ def simulate_ego(cfg: WorldConfig, road: Road, rng: np.random.Generator,
     off, swerving, parked = _plan_swerves(cfg, road, rng, off, list(stop_s))
     px, py = road.to_world(road.s, off)
     v_plan, plan_cause = _speed_plan(cfg, road, rng, off)
-    v_cap_road = _curve_speed_cap(road)
+    v_cap_road = curve_speed_cap(road.curvature)
     events: list = []
     for s_at in stop_s:
         i = int(round(s_at / DS))

@@ -28,8 +28,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
+
+from pipelines.sources.synthetic.ego import curve_speed_cap
 
 REACTIONS = ("free", "bend", "follow", "stop_vehicle", "stop_pedestrian")
 REACTION_ID = {r: i for i, r in enumerate(REACTIONS)}
@@ -60,11 +63,10 @@ class Obstacles:
     half_w: np.ndarray
     pedestrian: np.ndarray
 
+    @cached_property
     def lists(self) -> tuple[list[list[float]], list[list[float]]]:
         """``s`` and ``v`` as nested Python lists (made once, for :func:`drive`'s loop)."""
-        if not hasattr(self, "_lists"):
-            object.__setattr__(self, "_lists", (self.s.tolist(), self.v.tolist()))
-        return self._lists
+        return self.s.tolist(), self.v.tolist()
 
     @classmethod
     def empty(cls, k: int) -> Obstacles:
@@ -96,14 +98,19 @@ def bend_caps(road_s: np.ndarray, curvature: np.ndarray, a_lat: float) -> tuple[
     """Speed caps (m/s) over the road's samples for travel towards +s and towards -s:
     lateral acceleration ``a_lat`` (m/s^2) in the bend itself, braking at ``A_PLAN``
     before it."""
-    cap = np.sqrt(a_lat / np.maximum(np.abs(curvature), 1e-6))
+    cap = curve_speed_cap(curvature, a_lat)
     ds = np.diff(road_s)
-    fwd, bwd = cap.copy(), cap.copy()
-    for j in range(cap.shape[0] - 2, -1, -1):  # towards +s: brake ahead of what lies at larger s
-        fwd[j] = min(fwd[j], math.sqrt(fwd[j + 1] ** 2 + 2 * A_PLAN * ds[j]))
-    for j in range(1, cap.shape[0]):
-        bwd[j] = min(bwd[j], math.sqrt(bwd[j - 1] ** 2 + 2 * A_PLAN * ds[j - 1]))
-    return fwd, bwd
+    # towards -s is towards +s on the reversed road
+    return _brake_before(cap, ds), _brake_before(cap[::-1], ds[::-1])[::-1]
+
+
+def _brake_before(cap: np.ndarray, ds: np.ndarray) -> np.ndarray:
+    """``cap`` (m/s) lowered so that each sample can still brake at ``A_PLAN`` to every later
+    one's; ``ds``: the gaps (m) between samples."""
+    out = cap.copy()
+    for j in range(out.shape[0] - 2, -1, -1):
+        out[j] = min(out[j], math.sqrt(out[j + 1] ** 2 + 2 * A_PLAN * ds[j]))
+    return out
 
 
 def _at(values: list[float], s0: float, ds: float, s: float) -> float:
@@ -146,7 +153,7 @@ def drive(v_des: np.ndarray, s0: float, d: np.ndarray, sign: float, half_l: floa
     bounds = np.searchsorted(ks, np.arange(k_n + 1)).tolist()
     qs_l = qs.tolist()
     in_band = [qs_l[bounds[k]:bounds[k + 1]] for k in range(k_n)]
-    obs_s, obs_v = obstacles.lists()
+    obs_s, obs_v = obstacles.lists
     obs_hl, obs_ped = obstacles.half_l.tolist(), obstacles.pedestrian.tolist()
     want_l = v_des[idx].tolist()
     tk_l = tk.tolist()

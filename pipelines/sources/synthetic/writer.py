@@ -181,6 +181,7 @@ def _write(cfg: WorldConfig, root: Path, rec_id: str, progress: bool, threads: i
         "frame", "timestamp_ns", "agent_id", "class_id", "kind", "centre_x", "centre_y", "centre_z",
         "size_l", "size_w", "size_h", "yaw", "active", "parked", "visible_px", "cause", "reaction")}
     cause_ids, cause_events = world.ego.causes_at(times_ns)
+    ticks = world.ego.steps_at(times_ns)  # the traffic's tracks share the ego's tick grid
     frames = range(cfg.frames)
     if progress:
         from pipelines.progress import track
@@ -217,9 +218,7 @@ def _write(cfg: WorldConfig, root: Path, rec_id: str, progress: bool, threads: i
                 rows["visible_px"].append(int(fr.visible_px[ag.id]))
                 mine = ag.event >= 0 and cause_events[i] == ag.event
                 rows["cause"].append(CAUSES[cause_ids[i]] if mine else "")
-                k = min(int(round((int(times_ns[i]) - world.traffic.t0_ns) / world.traffic.dt_ns)),
-                        ag.x.shape[0] - 1)
-                rows["reaction"].append(REACTIONS[int(ag.reaction[k])] if ag.reaction is not None else "")
+                rows["reaction"].append(REACTIONS[int(ag.reaction[ticks[i]])] if ag.reaction is not None else "")
 
     poses = world.ego.camera_poses(times_ns)
     streams = sample_streams(cfg, world.ego, int(times_ns[-1]), rng_for(cfg, SENSORS))
