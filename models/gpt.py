@@ -32,6 +32,15 @@ Positions (our choice, documented): every token gets
   trained on a thousand frames would otherwise have to discover the lookup through
   attention first (measured on commaVQ: see ``models/commavq.py``). It is causal:
   every looked-up token lies in an earlier frame block.
+  The future-trajectory slot (predicted at BOS_TRAJ, after the input frames) gets, with
+  ``traj_history``, the past-trajectory tokens of the last input frames (lag 1 = the
+  last input frame's) in the same way. Past and future templates share their ids (the
+  past mirrored), so "the same id" is the constant-velocity answer, scored from the
+  first layer; the deviations (a decelerating past that ends in a stop) are learnt from
+  there. Without it the model had to find the last frame's past token 129 positions back
+  through attention, and on the world-model build it did not: it predicted driving on
+  through stops the past-token table reads off that one token (model/CV DTW 6.2 on the
+  stop windows, the table 0.95).
 
 All of these are computed from the token ids themselves (:func:`layout_positions`),
 so a prefix being generated gets the same positions as a training window.
@@ -88,7 +97,7 @@ SIZES: dict[str, dict[str, int]] = {
 
 # Fields that change the shapes of the weights: a checkpoint must match them to resume.
 ARCH_FIELDS = ("image_vocab", "traj_vocab", "tokens_per_frame", "grid_h", "grid_w", "block_size",
-               "max_frames", "n_layer", "n_head", "n_embd", "bias", "history_frames")
+               "max_frames", "n_layer", "n_head", "n_embd", "bias", "history_frames", "traj_history")
 
 
 @dataclass
@@ -109,6 +118,9 @@ class GPTConfig:
     dropout_attn: float = 0.0  # on the attention weights inside scaled_dot_product_attention
     bias: bool = False  # no biases in Linear / LayerNorm: a little faster, as good (nanoGPT)
     history_frames: int = 3  # same-slot tokens of this many earlier frames as inputs (module doc); 0 = plain GPT
+    # the future-trajectory slot's history: the past-trajectory tokens of the last history_frames
+    # input frames handed to the position that predicts it (module doc); False = none (checkpoints before 2026-12-24)
+    traj_history: bool = False
 
     def __post_init__(self):
         if self.grid_h * self.grid_w != self.tokens_per_frame:
@@ -175,7 +187,8 @@ def layout_positions(idx: torch.Tensor, cfg: GPTConfig) -> dict[str, torch.Tenso
     ``frame`` (block index, 0 before the first block), ``kind`` (KIND_*), ``row``,
     ``col`` (0 outside image slots); ``prev`` (B, L, history_frames): the tokens of the
     slot that position i predicts (the slot of i + 1) in the 1st, 2nd, ... earlier frame
-    block, with ``prev_ok`` (bool, same shape) false where there is none.
+    block (with ``cfg.traj_history``, at BOS_TRAJ: the past-trajectory tokens of the last,
+    second-last, ... frame block), with ``prev_ok`` (bool, same shape) false where there is none.
     """
     v = cfg.vocab
     b, n = idx.shape
@@ -214,6 +227,17 @@ def layout_positions(idx: torch.Tensor, cfg: GPTConfig) -> dict[str, torch.Tenso
         ok = nxt_ok & (start >= 0)
         prev.append(torch.gather(idx, 1, torch.where(ok, start + off + 1, 0)))
         prev_ok.append(ok)
+    if cfg.traj_history and cfg.traj_slots:
+        # BOS_TRAJ predicts the future trajectory: its history is the past-trajectory slot
+        # (offset 1) of the latest input frame block (lag 1) and of the blocks before it
+        is_bt = idx == v.bos_traj
+        start = last_bf
+        for k in range(cfg.history_frames):
+            if k:
+                start = torch.where(start >= 1, torch.gather(last_bf, 1, (start - 1).clamp(min=0)), -1)
+            ok = is_bt & (start >= 0)
+            prev[k] = torch.where(ok, torch.gather(idx, 1, torch.where(ok, start + 1, 0)), prev[k])
+            prev_ok[k] = prev_ok[k] | ok
     if cfg.history_frames:
         prev_t, ok_t = torch.stack(prev, -1), torch.stack(prev_ok, -1)
     else:
@@ -409,18 +433,57 @@ def normalise_weights(weights: dict[str, float] | tuple[float, float, float]) ->
     return (t / t.sum()).float()
 
 
+def template_soft_targets(templates, share: float, sigma_m: float) -> torch.Tensor:
+    """Soft targets of the trajectory tokens, one row per true template: (K, K) float32
+    rows summing to 1, ``(1 - share)`` on the template itself and ``share`` spread over all
+    templates by a Gaussian kernel of their distance to it (the mean distance of matching
+    waypoints, metres; ``sigma_m`` its width, the kernel includes the template itself).
+
+    ``templates``: (K, N, 2) or (K, 2N) metres (the dataset's trajectory templates).
+    Why: the K templates are points of one metric space, and a near miss is a better
+    prediction than a far one. With ~15 training windows per template (3800 windows,
+    K = 256 on the world-model build) hard one-hot targets let the model learn each
+    template as an unrelated class and memorise the training drives (measured: top-1
+    accuracy 0.41 on training windows, 0.07 on the test drives). This is label smoothing
+    whose smoothing mass goes to the geometric neighbours instead of uniformly.
+    """
+    t = torch.tensor(templates, dtype=torch.float64)  # a copy: the dataset's arrays are read-only
+    t = t.reshape(t.shape[0], -1, 2)
+    if not 0.0 <= share <= 1.0 or not sigma_m > 0:
+        raise WorldModelError(f"trajectory smoothing share {share} must be in [0, 1] and its width {sigma_m} m > 0")
+    d = (t[:, None] - t[None]).norm(dim=-1).mean(-1)  # (K, K) mean waypoint distance, metres
+    kernel = torch.exp(-0.5 * (d / sigma_m) ** 2)
+    kernel = kernel / kernel.sum(1, keepdim=True)
+    return ((1.0 - share) * torch.eye(t.shape[0], dtype=torch.float64) + share * kernel).float()
+
+
 def weighted_loss(logits: torch.Tensor, targets: torch.Tensor, components: torch.Tensor,
-                  weights: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+                  weights: torch.Tensor, traj_targets: torch.Tensor | None = None,
+                  traj_offset: int = 0) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """Convex combination of the per-component mean cross-entropies.
 
     ``logits``: (B, L, V); ``targets``: (B, L) next tokens; ``components``: (B, L)
     component id of each target (0 image, 1 video, 2 traj, -1 none: PAD and structural
     tokens carry no loss); ``weights``: (3,) from :func:`normalise_weights`. A component
-    absent from the batch drops out and the others' weights are renormalised. Returns
-    (loss, {component: (sum of CE, count)} as float64 tensors of shape (2,)).
+    absent from the batch drops out and the others' weights are renormalised.
+    ``traj_targets``: (K, K) soft targets of the trajectory tokens
+    (:func:`template_soft_targets`; ids ``traj_offset + k``): the traj component's loss is
+    then the cross-entropy against row ``k`` of the true template ``k`` (None = one-hot).
+    Returns (loss, {component: (sum of CE, count)} as float64 tensors of shape (2,)); the
+    reported sums are always the plain (one-hot) cross-entropy, so they stay comparable.
     """
-    ce = F.cross_entropy(logits.float().flatten(0, 1), targets.flatten(), reduction="none")
+    flat = logits.float().flatten(0, 1)
+    ce = F.cross_entropy(flat, targets.flatten(), reduction="none")
     comp = components.flatten()
+    fit = ce
+    if traj_targets is not None:
+        m = comp == 2
+        if bool(m.any()):
+            k = traj_targets.shape[0]
+            logp = F.log_softmax(flat[m], dim=-1)[:, traj_offset:traj_offset + k]
+            q = traj_targets.to(flat.device)[targets.flatten()[m] - traj_offset]
+            fit = ce.clone()
+            fit[m] = -(q * logp).sum(-1)
     total = logits.new_zeros((), dtype=torch.float32)
     wsum = logits.new_zeros((), dtype=torch.float32)
     parts: dict[str, torch.Tensor] = {}
@@ -430,7 +493,7 @@ def weighted_loss(logits: torch.Tensor, targets: torch.Tensor, components: torch
         s = (ce * m).sum()
         parts[name] = torch.stack([s.detach().double(), cnt.double()])
         if cnt > 0 and weights[i] > 0:
-            total = total + weights[i] * s / cnt
+            total = total + weights[i] * ((fit * m).sum() if fit is not ce else s) / cnt
             wsum = wsum + weights[i]
     if wsum == 0:  # nothing to learn from in this batch: a zero loss that still has a graph
         return logits.sum() * 0.0, parts

@@ -28,7 +28,15 @@ from pathlib import Path
 import torch
 import torch.distributed as dist
 
-from models.gpt import COMPONENTS, GPT, GPTConfig, WorldModelError, normalise_weights, weighted_loss
+from models.gpt import (
+    COMPONENTS,
+    GPT,
+    GPTConfig,
+    WorldModelError,
+    normalise_weights,
+    template_soft_targets,
+    weighted_loss,
+)
 from models.gpt_checkpoint import check_arch, load_checkpoint, save_checkpoint
 from models.gpt_data import VocabMismatchError, WindowSampler, iterate_batches
 
@@ -67,6 +75,14 @@ class TrainConfig:
     threads: int | None = None  # torch intra-op threads on CPU (None = leave torch's choice)
     progress: bool = True  # on rank 0: a bar in a terminal, a log line every ~10 s otherwise (pipelines.progress)
     shuffle_buffer: int = 4096  # windows held for shuffling a streamed (Parquet) source
+    # Trajectory targets smoothed over the geometric neighbours of the true template
+    # (models.gpt.template_soft_targets): the share of each target moved to them (0 = one-hot
+    # targets) and the kernel's width, metres of mean waypoint distance. Needs the templates.
+    traj_smoothing: float = 0.0
+    traj_smoothing_m: float = 1.0
+    # Share of the input image tokens replaced by random codes in each training window (the
+    # targets stay clean; :func:`corrupt_image_inputs`): 0 = none.
+    image_noise: float = 0.0
 
     @classmethod
     def from_dict(cls, d: dict) -> TrainConfig:
@@ -88,6 +104,30 @@ class TrainResult:
     last_checkpoint: str | None
     best_checkpoint: str | None
     history: list[dict] = field(default_factory=list)
+
+
+# ---------------------------------------------------------------- input noise
+
+
+def corrupt_image_inputs(tokens: torch.Tensor, components: torch.Tensor, share: float, image_vocab: int,
+                         generator: torch.Generator | None = None) -> torch.Tensor:
+    """A copy of the input ids ``tokens`` (B, L) with a ``share`` of the image tokens (those
+    whose ``components`` (B, L) are image or video) replaced by uniformly random codes in
+    [0, ``image_vocab``); trajectory and structural tokens are kept.
+
+    Why: with 40 training drives the model can tell each training window by its exact image
+    tokens and learn its future trajectory by heart (top-1 accuracy 0.44 on the training
+    windows that stop for a cause, 0.00 on the test drives' while the past-token table reads
+    off the stop with 0.23). Noisy codes make the exact tokens unreliable, so what the
+    trajectory tokens say counts for more, and image predictions must hold up when a cell
+    differs from anything seen (a denoising objective; the targets are the clean tokens).
+    """
+    if not 0.0 <= share < 1.0:
+        raise WorldModelError(f"image_noise {share} must be in [0, 1)")
+    is_img = (components == 0) | (components == 1)
+    hit = is_img & (torch.rand(tokens.shape, generator=generator, device=tokens.device) < share)
+    noise = torch.randint(0, image_vocab, tokens.shape, generator=generator, device=tokens.device)
+    return torch.where(hit, noise.to(tokens.dtype), tokens)
 
 
 # ---------------------------------------------------------------- evaluation
@@ -183,7 +223,7 @@ def lr_at(step: int, cfg: TrainConfig) -> float:
 def train(model_cfg: GPTConfig, cfg: TrainConfig, train_source, val_source, out_dir: str | Path,
           init_from: str | Path | None = None, resume: bool = True,
           callback: Callable[[int, GPT, dict], None] | None = None, data_id: str | None = None,
-          eval_reserve_s: float = 0.0) -> TrainResult:
+          eval_reserve_s: float = 0.0, traj_templates=None) -> TrainResult:
     """Train one phase; ``out_dir`` receives ``last.pt`` and ``best.pt``.
 
     ``train_source`` / ``val_source``: window sources of :mod:`models.gpt_data` whose
@@ -193,6 +233,9 @@ def train(model_cfg: GPTConfig, cfg: TrainConfig, train_source, val_source, out_
     ``callback(step, model, metrics)`` runs after every step (progress hooks, tests).
     ``data_id``: identity of the training data (the dataset's ``dataset_id``), kept in the
     checkpoints; resuming a checkpoint written for other data is refused.
+    ``traj_templates``: (K, N, 2) metres, the dataset's trajectory templates; needed when
+    ``cfg.traj_smoothing`` > 0 and the model has trajectory slots (the soft targets of
+    :func:`models.gpt.template_soft_targets`; the held-out loss stays one-hot).
 
     ``cfg.max_time_s`` ends the phase before the budget is spent: training stops once the
     time left is less than one held-out evaluation (``eval_reserve_s``, the planner's
@@ -214,6 +257,16 @@ def train(model_cfg: GPTConfig, cfg: TrainConfig, train_source, val_source, out_
         torch.set_num_threads(cfg.threads)
     is_main = rank == 0
     weights = normalise_weights(cfg.loss_weights)
+    soft = None
+    if cfg.traj_smoothing > 0 and model_cfg.traj_slots and model_cfg.traj_vocab:
+        if traj_templates is None:
+            raise WorldModelError(f"traj_smoothing={cfg.traj_smoothing} needs the dataset's trajectory templates "
+                                  f"(meta/trajectory_templates.parquet); none were given")
+        soft = template_soft_targets(traj_templates, cfg.traj_smoothing, cfg.traj_smoothing_m)
+        if soft.shape[0] != model_cfg.traj_vocab:
+            raise VocabMismatchError(f"{soft.shape[0]} trajectory templates for a model with K={model_cfg.traj_vocab}")
+        soft = soft.to(dev)
+    traj_offset = model_cfg.vocab.traj_offset
     src_vocab = getattr(train_source, "vocab", None)
     if src_vocab is not None and (src_vocab.image_vocab, src_vocab.traj_vocab) != (model_cfg.image_vocab,
                                                                                    model_cfg.traj_vocab):
@@ -332,9 +385,12 @@ def train(model_cfg: GPTConfig, cfg: TrainConfig, train_source, val_source, out_
             sync = (not ddp) or micro == cfg.grad_accum - 1
             ctx = contextlib.nullcontext() if sync else model.no_sync()
             with ctx:
+                inp = x[:, :-1]
+                if cfg.image_noise > 0:
+                    inp = corrupt_image_inputs(inp, c[:, :-1], cfg.image_noise, model_cfg.image_vocab)
                 with autocast():
-                    logits = model(x[:, :-1])
-                loss, _ = weighted_loss(logits, x[:, 1:], c[:, 1:], weights.to(dev))
+                    logits = model(inp)
+                loss, _ = weighted_loss(logits, x[:, 1:], c[:, 1:], weights.to(dev), soft, traj_offset)
                 scaler.scale(loss / cfg.grad_accum).backward()
             loss_acc += loss.detach() / cfg.grad_accum
             tokens_seen += x.numel() * world

@@ -33,7 +33,14 @@ import torch.distributed as dist
 from models.commavq import CommaVQRecipe, run_commavq
 from models.gpt import GPT, GPTConfig, WorldModelError, grid_of
 from models.gpt_checkpoint import load_checkpoint, load_model
-from models.gpt_data import DatasetError, ShardWindows, check_vocab, layout_len, read_info
+from models.gpt_data import (
+    DatasetError,
+    ShardWindows,
+    VocabMismatchError,
+    check_vocab,
+    layout_len,
+    read_info,
+)
 from models.gpt_loop import TrainConfig, device_dtype, evaluate, train
 from models.gpt_plan import (
     GPU_TIME_S,
@@ -67,6 +74,7 @@ class GPTTrainConfig:
     dropout_resid: float | None = None  # the paper's D_R (None = dropout)
     dropout_attn: float | None = None  # the paper's D_A (None = dropout)
     history_frames: int = 3  # GPTConfig.history_frames
+    traj_history: bool = True  # GPTConfig.traj_history (the future-trajectory slot's history)
     train_split: str = "train"
     val_split: str = "validation"
     # train on only these recordings of the train split (None = all of them; a data-scaling run's share)
@@ -139,7 +147,8 @@ class PhaseInputs:
                                         traj_vocab=self.info.vocab.traj_vocab,
                                         tokens_per_frame=self.info.tokens_per_frame, grid_h=grid_h, grid_w=grid_w,
                                         block_size=cfg.block_size, max_frames=max(16, cfg.n_in + cfg.n_out),
-                                        history_frames=cfg.history_frames, **cfg.dropouts())
+                                        history_frames=cfg.history_frames, traj_history=cfg.traj_history,
+                                        **cfg.dropouts())
         self._windows: dict = {}
 
     def model_config(self, phase: str) -> GPTConfig:
@@ -184,6 +193,19 @@ class PhaseInputs:
 
     def sources(self, phase: str):
         return self.windows(self.cfg.train_split, phase), self.windows(self.cfg.val_split, phase)
+
+    def templates(self):
+        """(K, N, 2) metres: the dataset's trajectory templates (for smoothed trajectory targets)."""
+        from models.trajectory_quantizer import TemplateError, TrajectoryQuantizer
+
+        try:
+            quant = TrajectoryQuantizer.from_dataset(self.data_dir)
+        except TemplateError as e:
+            raise DatasetError(str(e)) from e
+        if quant.K != self.info.vocab.traj_vocab:
+            raise VocabMismatchError(f"{self.data_dir}/meta/trajectory_templates.parquet holds {quant.K} templates, "
+                                     f"meta/info.json says K={self.info.vocab.traj_vocab}")
+        return quant.templates.reshape(quant.K, -1, 2)
 
 
 def plan_training(data_dir: str | Path, out_dir: str | Path, cfg: GPTTrainConfig, reason: str = "",
@@ -316,7 +338,8 @@ def train_gpt(data_dir: str | Path, out_dir: str | Path, cfg: GPTTrainConfig | N
                                         f"minimum of {plan.phases[1].minimum_s:.0f} s (one step, one evaluation)")
     train_src, val = inputs.sources("finetune")
     r2 = train(inputs.model_config("finetune"), phase_cfg("finetune", budget2), train_src, val, out_dir / "finetune",
-               init_from=init_from, data_id=data_id, eval_reserve_s=reserve(1))
+               init_from=init_from, data_id=data_id, eval_reserve_s=reserve(1),
+               traj_templates=inputs.templates() if cfg.finetune.traj_smoothing > 0 else None)
     summary["finetune"] = dataclasses.asdict(r2)
     summary["status"] = r2.status
     if r2.status == "time_budget":
@@ -369,7 +392,17 @@ def cpu_recipe(quick: bool = False) -> GPTTrainConfig:
     (8x slower per step, measured) and the steps are too few to need it; held-out selection
     of ``best.pt`` on the validation split guards against over-fitting (on the default build
     with 350 fine-tuning steps the held-out loss was best at step 100 and rose after it).
-    Fine-tuning weights the trajectory loss 0.6 (its tokens are 0.9 % of a window).
+    Fine-tuning weights the trajectory loss 0.6 (its tokens are 0.9 % of a window), hands the
+    future-trajectory slot the input frames' past-trajectory tokens (``traj_history``) and
+    replaces a quarter of the input image tokens by random codes (``image_noise`` 0.25).
+    Chosen on the world-model build's validation drives (fine-tuning 950 steps from one
+    pre-trained checkpoint; the test drives were not used to choose): without noise the model
+    learnt the training drives' stops from their exact image tokens and on new drives predicted
+    driving on through every stop (DTW 72 m against constant velocity's 12 m on the stop windows,
+    top-1 accuracy 0.00 there); with it 24 m and 0.21, overall DTW 25.5 → 21.4 m. The
+    history alone changed little (overall DTW 28.5 m, stops 80 m). Geometric label smoothing
+    (``traj_smoothing`` 0.5, with dropout 0.1) gave DTW 21.0 m and accuracy 0.076 but left the
+    stops at 70 m; it is not in the recipe, the two were not tried together.
     Pre-training's held-out evaluations read 8 batches (256 windows) of the validation split,
     fine-tuning's the whole split (it chooses the model that is evaluated).
     ``quick``: size ``tiny``, a few fixed steps (benchmark smoke runs). The same recipe as a
@@ -390,7 +423,7 @@ def cpu_recipe(quick: bool = False) -> GPTTrainConfig:
                           pretrain=TrainConfig(max_steps=150, lr=lr, warmup_steps=10, loss_weights=(0.3, 0.7, 0.0),
                                                eval_interval=50, checkpoint_interval=50, eval_batches=8, **common),
                           finetune=TrainConfig(max_steps=150, lr=lr / 2, warmup_steps=10, loss_weights=(0.1, 0.3, 0.6),
-                                               eval_interval=25, checkpoint_interval=25, **common))
+                                               eval_interval=25, checkpoint_interval=25, image_noise=0.25, **common))
 
 
 def gpu_recipe(size: str = "XS") -> GPTTrainConfig:

@@ -3,6 +3,7 @@ checkpoints and resume, bad input, NaN handling, baselines and metrics."""
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -26,6 +27,7 @@ from models.gpt import (
     normalise_weights,
     sample_frames,
     sample_trajectory,
+    template_soft_targets,
     weighted_loss,
 )
 from models.gpt_checkpoint import load_checkpoint
@@ -44,7 +46,7 @@ from models.gpt_data import (
     parse_frames_sequence,
 )
 from models.gpt_eval import throughput
-from models.gpt_loop import TrainConfig, evaluate, train
+from models.gpt_loop import TrainConfig, corrupt_image_inputs, evaluate, train
 from models.gpt_train import GPTTrainConfig, main, train_gpt
 from models.next_frame import predicted_frame_psnr, psnr
 from models.traj_baselines import constant_velocity_paths, most_frequent_paths
@@ -173,6 +175,30 @@ def test_layout_positions_follow_design_layout():
     assert pos["prev"][0, j, 0] == seq[0, 2 * b + 2 + 1]
 
 
+def test_future_trajectory_slot_sees_the_input_frames_past_tokens():
+    """With traj_history the position that predicts the future trajectory (BOS_TRAJ) gets the
+    past-trajectory tokens of the last, second-last, ... input frame as its history; no other
+    position changes, and a checkpoint of the other setting is not resumed."""
+    cfg = tiny_cfg(traj_history=True)
+    v = cfg.vocab
+    seq = torch.from_numpy(full_window(np.random.default_rng(0), v, 3, 3, block=80))[None]
+    with_h, without = layout_positions(seq, cfg), layout_positions(seq, tiny_cfg())
+    b, bt = cfg.frame_block, 3 * cfg.frame_block
+    assert with_h["prev"][0, bt].tolist() == [int(seq[0, 2 * b + 1]), int(seq[0, b + 1])]  # frames 2 and 1
+    assert with_h["prev_ok"][0, bt].all() and not without["prev_ok"][0, bt].any()
+    changed = ((with_h["prev"] != without["prev"]) | (with_h["prev_ok"] != without["prev_ok"])).any(-1)
+    assert changed[0].nonzero().flatten().tolist() == [bt]
+    # the history reaches the logits of the future slot only
+    torch.manual_seed(0)
+    model = GPT(cfg).eval()
+    plain = GPT(tiny_cfg()).eval()
+    plain.load_state_dict(model.state_dict())
+    with torch.no_grad():
+        a, p = model(seq), plain(seq)
+    assert not torch.allclose(a[0, bt], p[0, bt]) and torch.allclose(a[0, :bt], p[0, :bt])
+    assert "traj_history" in GPTConfig.__dataclass_fields__ and cfg.arch_diff(tiny_cfg()) == {"traj_history": (True, False)}
+
+
 def test_causal_masking():
     cfg = tiny_cfg()
     torch.manual_seed(0)
@@ -188,8 +214,9 @@ def test_causal_masking():
             assert not torch.allclose(a[0, cut + 1:], b[0, cut + 1:])
 
 
-def test_kv_cache_matches_full_forward():
-    cfg = tiny_cfg()
+@pytest.mark.parametrize("traj_history", [False, True])
+def test_kv_cache_matches_full_forward(traj_history):
+    cfg = tiny_cfg(traj_history=traj_history)
     torch.manual_seed(0)
     model = GPT(cfg).eval()
     x = torch.from_numpy(np.stack([full_window(np.random.default_rng(i), cfg.vocab) for i in range(2)]))
@@ -246,6 +273,78 @@ def test_loss_weights_convex_and_pad_ignored():
     comp3 = torch.tensor([[IMAGE, IMAGE, VIDEO, NONE, NONE, NONE]])
     want3 = (0.2 * ce[:2].mean() + 0.3 * ce[2]) / 0.5
     assert torch.allclose(weighted_loss(logits, tgt, comp3, w)[0], want3)
+
+
+def test_template_soft_targets_follow_the_template_geometry():
+    # four templates on a line, 0, 1, 2 and 10 m from the first (every waypoint shifted alike)
+    base = np.zeros((3, 2))
+    templates = np.stack([base + [0.0, y] for y in (0.0, 1.0, 2.0, 10.0)])
+    q = template_soft_targets(templates, share=0.5, sigma_m=1.0)
+    assert q.shape == (4, 4) and torch.allclose(q.sum(1), torch.ones(4))
+    assert (q.diagonal() >= 0.5).all()  # the true template keeps at least 1 - share
+    assert q[0, 1] > q[0, 2] > q[0, 3] and q[0, 3] < 1e-6  # nearer templates get more of the share
+    assert torch.allclose(q[1, 0], q[1, 2])  # symmetric neighbours get the same
+    assert torch.equal(template_soft_targets(templates, 0.0, 1.0), torch.eye(4))  # share 0: one-hot
+    for share, sigma in ((1.5, 1.0), (0.5, 0.0)):
+        with pytest.raises(WorldModelError, match="smoothing"):
+            template_soft_targets(templates, share, sigma)
+
+
+def test_soft_trajectory_targets_change_only_the_trajectory_loss():
+    torch.manual_seed(0)
+    vocab = Vocab(V_IMG, K)
+    v = vocab.size
+    logits = torch.randn(2, 5, v)
+    off = vocab.traj_offset
+    tgt = torch.tensor([[1, 2, off + 1, off + 3, 0], [3, off + 0, 4, 5, 0]])
+    comp = torch.tensor([[IMAGE, VIDEO, TRAJ, TRAJ, NONE], [IMAGE, TRAJ, VIDEO, IMAGE, NONE]])
+    w = normalise_weights((0.2, 0.3, 0.5))
+    templates = np.stack([np.full((3, 2), float(i)) for i in range(K)])
+    q = template_soft_targets(templates, 0.4, 1.0)
+    hard, hard_parts = weighted_loss(logits, tgt, comp, w)
+    soft, soft_parts = weighted_loss(logits, tgt, comp, w, q, off)
+    # by hand: the traj component is the cross-entropy against row k of q over the K trajectory ids
+    logp = torch.log_softmax(logits, -1)
+    ce = torch.nn.functional.cross_entropy(logits.flatten(0, 1), tgt.flatten(), reduction="none").view(2, 5)
+    traj = [-(q[int(tgt[b, i]) - off] * logp[b, i, off:off + K]).sum() for b, i in ((0, 2), (0, 3), (1, 1))]
+    img = (ce[0, 0] + ce[1, 0] + ce[1, 3]) / 3
+    vid = (ce[0, 1] + ce[1, 2]) / 2
+    want = 0.2 * img + 0.3 * vid + 0.5 * torch.stack(traj).mean()
+    assert torch.allclose(soft, want, atol=1e-6) and not torch.allclose(soft, hard)
+    # the reported sums stay the one-hot cross-entropy (comparable with any other run)
+    for name in hard_parts:
+        assert torch.equal(hard_parts[name], soft_parts[name])
+    # share 0 gives the one-hot loss exactly
+    assert torch.allclose(weighted_loss(logits, tgt, comp, w, torch.eye(K), off)[0], hard)
+
+
+def test_smoothed_trajectory_targets_need_the_templates(tmp_path):
+    write_dataset(tmp_path / "ds", {"a": ("train", 10), "b": ("validation", 8)})
+    cfg = _dataset_cfg()
+    cfg.finetune.traj_smoothing = 0.5
+    src = ShardWindows(tmp_path / "ds", "train", 3, 3, stride_s=0.1, block_size=64)
+    with pytest.raises(WorldModelError, match="needs the dataset's trajectory templates"):
+        train(tiny_cfg(block_size=64), cfg.finetune, src, None, tmp_path / "run")
+
+
+def test_image_noise_corrupts_only_input_image_tokens():
+    rng = np.random.default_rng(0)
+    vocab = Vocab(V_IMG, K)
+    from models.gpt_data import full_sequence
+
+    seqs = [full_sequence(vocab, rng.integers(0, V_IMG, (6, T)), rng.integers(0, K, 6), 1, 3, None) for _ in range(64)]
+    x = torch.from_numpy(np.stack([q for q, _ in seqs]).astype(np.int64))
+    c = torch.from_numpy(np.stack([k for _, k in seqs]).astype(np.int64))
+    assert torch.equal(corrupt_image_inputs(x, c, 0.0, V_IMG), x)
+    y = corrupt_image_inputs(x, c, 0.4, V_IMG, torch.Generator().manual_seed(1))
+    img = (c == IMAGE) | (c == VIDEO)
+    assert torch.equal(y[~img], x[~img])  # trajectory, BOS and EOS tokens are kept
+    assert int(y[img].max()) < V_IMG and int(y[img].min()) >= 0
+    changed = (y != x)[img].float().mean().item()
+    assert abs(changed - 0.4 * (1 - 1 / V_IMG)) < 0.03  # a random code can equal the true one
+    assert torch.equal(y, corrupt_image_inputs(x, c, 0.4, V_IMG, torch.Generator().manual_seed(1)))
+    with pytest.raises(WorldModelError, match="image_noise"):
+        corrupt_image_inputs(x, c, 1.0, V_IMG)
 
 
 # ---------------------------------------------------------------- data
@@ -375,7 +474,8 @@ def _frames_cfg(**kw):
 def test_resume_gives_identical_training(tmp_path):
     tr, va = _array_sources()
     cfg = _frames_cfg(dropout_emb=0.1, dropout_resid=0.1, dropout_attn=0.1)
-    ref = train(cfg, tcfg(), tr, va, tmp_path / "ref")
+    noisy = functools.partial(tcfg, image_noise=0.2)  # input noise too is a function of (seed, step)
+    ref = train(cfg, noisy(), tr, va, tmp_path / "ref")
     assert ref.status == "done" and ref.step == 6 and ref.best_val is not None
 
     def crash(step, model, metrics):
@@ -383,15 +483,15 @@ def test_resume_gives_identical_training(tmp_path):
             raise KeyboardInterrupt  # the machine goes down after step 4 was written
 
     with pytest.raises(KeyboardInterrupt):
-        train(cfg, tcfg(), tr, va, tmp_path / "run", callback=crash)
+        train(cfg, noisy(), tr, va, tmp_path / "run", callback=crash)
     assert load_checkpoint(tmp_path / "run" / "last.pt")["step"] == 4
-    res = train(cfg, tcfg(), tr, va, tmp_path / "run")
+    res = train(cfg, noisy(), tr, va, tmp_path / "run")
     assert res.step == 6
     a, b = load_checkpoint(tmp_path / "ref" / "last.pt"), load_checkpoint(tmp_path / "run" / "last.pt")
     assert all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
     assert a["model_config"] == cfg.to_dict() and "optimizer" in a and a["finished"]
     assert [h["loss"] for h in ref.history] == [h["loss"] for h in res.history]
-    again = train(cfg, tcfg(), tr, va, tmp_path / "run")  # finished: nothing more to do
+    again = train(cfg, noisy(), tr, va, tmp_path / "run")  # finished: nothing more to do
     assert again.step == 6 and again.message == "already finished"
 
 

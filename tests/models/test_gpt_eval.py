@@ -16,7 +16,7 @@ import torch
 from models.eval_windows import load_windows
 from models.gpt import GPT, GPTConfig, WorldModelError
 from models.gpt_checkpoint import save_checkpoint
-from models.gpt_data import ShardSchemaError, ShardWindows, VocabMismatchError
+from models.gpt_data import DatasetError, ShardSchemaError, ShardWindows, VocabMismatchError
 from models.gpt_eval import evaluate_dataset, main
 from models.gpt_loop import TrainConfig
 from models.gpt_train import GPTTrainConfig, train_gpt
@@ -302,9 +302,9 @@ def test_cause_subsets_follow_the_cause_column(tmp_path):
     assert load_windows(plain, "test", 3, 3, 0.1).future_cause is None
 
 
-def test_trained_tiny_gpt_beats_the_most_frequent_template(tmp_path):
-    """The future template equals the last input frame's past template here: a copy the model can learn
-    (measured: F1 0.85 vs 0.10, DTW 10 vs 62 m after 80 steps; ~20 s on a loaded 2-core machine)."""
+def _copy_task(tmp_path, smoothing: float = 0.0):
+    """A tiny GPT trained on a task whose future template equals the last input frame's past
+    template (a copy the model can learn); (dataset, recipe, train summary, test trajectory metrics)."""
     rng = np.random.default_rng(0)
 
     def kinds(n):
@@ -317,13 +317,32 @@ def test_trained_tiny_gpt_beats_the_most_frequent_template(tmp_path):
               eval_batch_size=32)
     cfg = GPTTrainConfig(size="tiny", n_in=3, n_out=3, stride_s=0.1, block_size=64, dropout=0.0, history_frames=1,
                          pretrain=TrainConfig(max_steps=10, loss_weights=(0.3, 0.7, 0.0), **tc),
-                         finetune=TrainConfig(max_steps=80, loss_weights=(0.05, 0.15, 0.8), **tc))
-    train_gpt(ds, tmp_path / "run", cfg)
+                         finetune=TrainConfig(max_steps=80, loss_weights=(0.05, 0.15, 0.8), traj_smoothing=smoothing,
+                                              **tc))
+    out = train_gpt(ds, tmp_path / "run", cfg)
     res = evaluate_dataset(tmp_path / "run" / "finetune" / "best.pt", ds, None, "test", 3, 3, 0.1, frames=False,
                            speed_repeats=1)
-    tr = res["traj"]
+    return ds, cfg, out, res["traj"]
+
+
+def test_trained_tiny_gpt_beats_the_most_frequent_template(tmp_path):
+    """Measured: F1 0.85 vs 0.10, DTW 10 vs 62 m after 80 steps; ~20 s on a loaded 2-core machine."""
+    _, _, _, tr = _copy_task(tmp_path)
     assert tr["model"]["f1"] > tr["mostfreq"]["f1"] + 0.3
     assert tr["model"]["dtw_m"] < 0.5 * tr["mostfreq"]["dtw_m"]
+
+
+def test_smoothed_trajectory_targets_train_from_the_dataset_templates(tmp_path):
+    """The same copy task with geometric label smoothing (the CPU recipe's fine-tuning): the
+    templates are read from the dataset, the model still learns the copy, and the held-out CE
+    is the one-hot one. A dataset without its templates file is named."""
+    ds, cfg, out, tr = _copy_task(tmp_path, smoothing=0.3)
+    assert tr["model"]["f1"] > tr["mostfreq"]["f1"] + 0.3
+    assert tr["model"]["dtw_m"] < 0.5 * tr["mostfreq"]["dtw_m"]
+    assert math.isfinite(out["heldout"]["traj"])
+    (ds / "meta" / "trajectory_templates.parquet").unlink()
+    with pytest.raises(DatasetError, match="trajectory_templates"):
+        train_gpt(ds, tmp_path / "run2", cfg)
 
 
 # ---------------------------------------------------------------- bad input
