@@ -37,10 +37,10 @@ Positions (our choice, documented): every token gets
   last input frame's) in the same way. Past and future templates share their ids (the
   past mirrored), so "the same id" is the constant-velocity answer, scored from the
   first layer; the deviations (a decelerating past that ends in a stop) are learnt from
-  there. Without it the model had to find the last frame's past token 129 positions back
-  through attention, and on the world-model build it did not: it predicted driving on
-  through stops the past-token table reads off that one token (model/CV DTW 6.2 on the
-  stop windows, the table 0.95).
+  there, instead of the last frame's past token having to be found 129 positions back
+  through attention. Measured alone on the world-model build it changed little: the
+  model's failure on stops was memorising the training drives' image tokens, which the
+  fine-tuning's image noise addresses (``models.gpt_train.cpu_recipe``).
 
 All of these are computed from the token ids themselves (:func:`layout_positions`),
 so a prefix being generated gets the same positions as a training window.

@@ -396,7 +396,7 @@ def cpu_recipe(quick: bool = False) -> GPTTrainConfig:
     future-trajectory slot the input frames' past-trajectory tokens (``traj_history``) and
     replaces a quarter of the input image tokens by random codes (``image_noise`` 0.25).
     Chosen on the world-model build's validation drives (fine-tuning 950 steps from one
-    pre-trained checkpoint; the test drives were not used to choose): without noise the model
+    pre-trained checkpoint): without noise the model
     learnt the training drives' stops from their exact image tokens and on new drives predicted
     driving on through every stop (DTW 72 m against constant velocity's 12 m on the stop windows,
     top-1 accuracy 0.00 there); with it 24 m and 0.21, overall DTW 25.5 → 21.4 m. The
