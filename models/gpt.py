@@ -221,23 +221,22 @@ def layout_positions(idx: torch.Tensor, cfg: GPTConfig) -> dict[str, torch.Tenso
     # the slot predicted at position i is off + 1 of its block; lag k's block starts at the
     # latest BOS_FRAME before lag k-1's block start
     nxt_ok = in_block & (off + 1 < cfg.frame_block)
+    # with traj_history, BOS_TRAJ (which predicts the future trajectory) looks up the
+    # past-trajectory slot (offset 1) of the latest input frame block (lag 1) and of the
+    # blocks before it: one block later than the lags of a slot inside a block
+    future_slot = (idx == v.bos_traj) if (cfg.traj_history and cfg.traj_slots) else None
     start, prev, prev_ok = last_bf, [], []
     for _ in range(cfg.history_frames):
+        current = start
         start = torch.where(start >= 1, torch.gather(last_bf, 1, (start - 1).clamp(min=0)), -1)
         ok = nxt_ok & (start >= 0)
-        prev.append(torch.gather(idx, 1, torch.where(ok, start + off + 1, 0)))
+        tok = torch.gather(idx, 1, torch.where(ok, start + off + 1, 0))
+        if future_slot is not None:
+            fut_ok = future_slot & (current >= 0)
+            tok = torch.where(fut_ok, torch.gather(idx, 1, torch.where(fut_ok, current + 1, 0)), tok)
+            ok = ok | fut_ok
+        prev.append(tok)
         prev_ok.append(ok)
-    if cfg.traj_history and cfg.traj_slots:
-        # BOS_TRAJ predicts the future trajectory: its history is the past-trajectory slot
-        # (offset 1) of the latest input frame block (lag 1) and of the blocks before it
-        is_bt = idx == v.bos_traj
-        start = last_bf
-        for k in range(cfg.history_frames):
-            if k:
-                start = torch.where(start >= 1, torch.gather(last_bf, 1, (start - 1).clamp(min=0)), -1)
-            ok = is_bt & (start >= 0)
-            prev[k] = torch.where(ok, torch.gather(idx, 1, torch.where(ok, start + 1, 0)), prev[k])
-            prev_ok[k] = prev_ok[k] | ok
     if cfg.history_frames:
         prev_t, ok_t = torch.stack(prev, -1), torch.stack(prev_ok, -1)
     else:
@@ -493,7 +492,7 @@ def weighted_loss(logits: torch.Tensor, targets: torch.Tensor, components: torch
         s = (ce * m).sum()
         parts[name] = torch.stack([s.detach().double(), cnt.double()])
         if cnt > 0 and weights[i] > 0:
-            total = total + weights[i] * ((fit * m).sum() if fit is not ce else s) / cnt
+            total = total + weights[i] * (fit * m).sum() / cnt
             wsum = wsum + weights[i]
     if wsum == 0:  # nothing to learn from in this batch: a zero loss that still has a graph
         return logits.sum() * 0.0, parts

@@ -111,6 +111,23 @@ def full_components(vocab: Vocab, seq: np.ndarray, n_in: int, n_out: int, tokens
     return comp
 
 
+def dataset_quantizer(data_dir: str | Path, traj_vocab: int):
+    """The dataset's :class:`models.trajectory_quantizer.TrajectoryQuantizer`
+    (``meta/trajectory_templates.parquet``), checked to hold ``traj_vocab`` (meta/info.json's
+    K) templates: a :class:`DatasetError` when it is missing or unreadable, a
+    :class:`VocabMismatchError` when K differs."""
+    from models.trajectory_quantizer import TemplateError, TrajectoryQuantizer
+
+    try:
+        quant = TrajectoryQuantizer.from_dataset(data_dir)
+    except TemplateError as e:
+        raise DatasetError(str(e)) from e
+    if quant.K != traj_vocab:
+        raise VocabMismatchError(f"{data_dir}/meta/trajectory_templates.parquet holds {quant.K} templates, "
+                                 f"meta/info.json says K={traj_vocab}")
+    return quant
+
+
 def full_sequence(vocab: Vocab, image_tokens: np.ndarray, past_templates: np.ndarray, future_template: int,
                   n_in: int, block_size: int | None) -> tuple[np.ndarray, np.ndarray]:
     """DESIGN.md layout (padded to ``block_size``) and its components."""

@@ -65,7 +65,7 @@ import torch
 
 from models.eval_windows import EvalWindows, batched, load_windows
 from models.gpt import GPT, WorldModelError, sample_frames, sample_trajectory
-from models.gpt_data import DatasetError, VocabMismatchError, check_vocab
+from models.gpt_data import DatasetError, check_vocab, dataset_quantizer
 from models.next_frame import load_tokenizer, next_frame_metrics
 from models.traj_baselines import (
     constant_turn_rate_paths,
@@ -221,7 +221,6 @@ def evaluate_dataset(ckpt: str | Path, data_dir: str | Path, tokenizer_ckpt: str
     from models.gpt_checkpoint import load_checkpoint, load_model
     from models.gpt_data import read_info
     from models.gpt_loop import evaluate
-    from models.trajectory_quantizer import TemplateError, TrajectoryQuantizer
 
     if threads:
         torch.set_num_threads(threads)
@@ -233,13 +232,7 @@ def evaluate_dataset(ckpt: str | Path, data_dir: str | Path, tokenizer_ckpt: str
     check_vocab(info.vocab, info.tokens_per_frame, model.cfg, f"dataset {data_dir}/meta/info.json", f"checkpoint {ckpt}")
     win = load_windows(data_dir, split, n_in, n_out, stride_s, window_stride, max_windows)
     _check_model(model, ckpt, win)
-    try:
-        quant = TrajectoryQuantizer.from_dataset(data_dir)
-    except TemplateError as e:
-        raise DatasetError(str(e)) from e
-    if quant.K != info.vocab.traj_vocab:
-        raise VocabMismatchError(f"{data_dir}/meta/trajectory_templates.parquet holds {quant.K} templates, "
-                                 f"meta/info.json says K={info.vocab.traj_vocab}")
+    quant = dataset_quantizer(data_dir, info.vocab.traj_vocab)
     weights = tuple((ck.get("train_config") or {}).get("loss_weights") or DEFAULT_LOSS_WEIGHTS)
     n = len(win)
     log.info("%s: %d %s windows of %d+%d frames (%d recordings)", data_dir, n, split, n_in, n_out,

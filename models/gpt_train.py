@@ -36,8 +36,8 @@ from models.gpt_checkpoint import load_checkpoint, load_model
 from models.gpt_data import (
     DatasetError,
     ShardWindows,
-    VocabMismatchError,
     check_vocab,
+    dataset_quantizer,
     layout_len,
     read_info,
 )
@@ -196,15 +196,7 @@ class PhaseInputs:
 
     def templates(self):
         """(K, N, 2) metres: the dataset's trajectory templates (for smoothed trajectory targets)."""
-        from models.trajectory_quantizer import TemplateError, TrajectoryQuantizer
-
-        try:
-            quant = TrajectoryQuantizer.from_dataset(self.data_dir)
-        except TemplateError as e:
-            raise DatasetError(str(e)) from e
-        if quant.K != self.info.vocab.traj_vocab:
-            raise VocabMismatchError(f"{self.data_dir}/meta/trajectory_templates.parquet holds {quant.K} templates, "
-                                     f"meta/info.json says K={self.info.vocab.traj_vocab}")
+        quant = dataset_quantizer(self.data_dir, self.info.vocab.traj_vocab)
         return quant.templates.reshape(quant.K, -1, 2)
 
 
