@@ -51,15 +51,20 @@ def road_height(points_cam: np.ndarray, pitch_rad: float, rng: np.random.Generat
 
 def road_plane(points_cam: np.ndarray, pitch_rad: float, rng: np.random.Generator,
                iterations: int = 100, max_tilt_deg: float = 10.0, rel_threshold: float = 0.03,
-               min_inliers: int = 15, max_side_deg: float = 35.0) -> tuple[float, int, np.ndarray | None]:
+               min_inliers: int = 15, max_side_deg: float = 35.0,
+               max_lateral: float | None = None) -> tuple[float, int, np.ndarray | None]:
     """:func:`road_height` with the plane's unit normal (camera coordinates, pointing up; None
     without a plane): ``(height, inliers, normal)``. ``pitch_rad`` is the prior the normal must
-    stay within ``max_tilt_deg`` of; :func:`pitch_of_up` reads the camera's pitch off the normal."""
+    stay within ``max_tilt_deg`` of; :func:`pitch_of_up` reads the camera's pitch off the normal.
+    ``max_lateral``: also drop points more than this far left or right of the camera (the
+    points' units; camera x), keeping a corridor of fixed width instead of only the cone."""
     up = up_in_camera(pitch_rad)
     P = np.asarray(points_cam, np.float64)
     P = P[np.isfinite(P).all(1)]
     below = P @ up < 0
     ahead = np.abs(P[:, 0]) < np.tan(np.radians(max_side_deg)) * np.maximum(P[:, 2], 0)
+    if max_lateral is not None:
+        ahead &= np.abs(P[:, 0]) < max_lateral
     P = P[below & (P[:, 2] > 0) & ahead]
     if len(P) < min_inliers:
         return float("nan"), 0, None

@@ -37,7 +37,7 @@ import numpy as np
 
 from autolabel.geometry import write_kitti_poses
 from autolabel.pose_graph import PoseGraphConfig, PoseGraphInputs, solve
-from autolabel.scale import pitch_from_road, road_plane
+from autolabel.scale import pitch_from_road, road_plane, robust_smooth
 from pipelines.contracts.camera import CameraModel
 from pipelines.engine import Stage, StageResult
 from pipelines.stages.ingest import CAMERA_FILE
@@ -51,6 +51,14 @@ log = logging.getLogger(__name__)
 # a plane are needed before the estimate replaces "unknown".
 PITCH_SEARCH_DEG = 20.0
 PITCH_MIN_FRAMES = 10
+# The road under the car: the final road heights are fitted again to the landmarks within
+# this many camera heights left or right of the camera (2.5 m at 1.65 m; a lane is 3-3.7 m
+# wide), at least this many on the plane. Why: beside the lane the best-textured surface is
+# often a kerb-raised footpath or parking strip; on KITTI 06 the frames' planes over the whole
+# view sat 7 % too close to the camera (a kerb's 12 cm of 1.65 m), within the corridor 0.7 %.
+LANE_HALF_WIDTH = 1.5
+LANE_MIN_INLIERS = 8
+LANE_REF_HALF_WINDOW = 10  # frames either side for the first pass's height the corridor uses
 # Scale sources that make the road heights metres (not the camera height itself).
 METRIC_SCALES = ("gps", "speed")
 
@@ -85,7 +93,8 @@ def load_streams(folder):
 def final_road_heights(poses: np.ndarray, lm_ids: np.ndarray, lm_xyz: np.ndarray, tracks: dict,
                        pitch: float, seed: int, K: np.ndarray | None = None, dist=None,
                        max_reproj_px: float = 4.0, iterations: int = 300, max_tilt_deg: float = 10.0,
-                       normals: np.ndarray | None = None) -> np.ndarray:
+                       normals: np.ndarray | None = None,
+                       lane_half_width: float | None = LANE_HALF_WIDTH) -> np.ndarray:
     """Camera height over the road per frame from the final VO map (map units), (N,); NaN where unknown.
 
     ``normals``: an (N, 3) array that receives each frame's road-plane normal (camera
@@ -101,6 +110,10 @@ def final_road_heights(poses: np.ndarray, lm_ids: np.ndarray, lm_xyz: np.ndarray
     the final bundle adjustment left where an early triangulation put it, would otherwise
     form a false plane below the road. Without them every landmark counts.
     ``iterations``: RANSAC samples per frame (offline: more than the VO's causal fit).
+    ``lane_half_width`` (camera heights; None: one pass): a second pass fits each frame's
+    plane again to the landmarks within that distance left or right of the camera, the
+    distance measured with the first pass's heights (median over nearby frames); a frame
+    with too few of them there gets NaN (the scale fills it from its neighbours).
     """
     from autolabel.geometry import inv
 
@@ -123,6 +136,7 @@ def final_road_heights(poses: np.ndarray, lm_ids: np.ndarray, lm_xyz: np.ndarray
     else:
         log.info("final road heights: no pixels or intrinsics, landmarks are not checked against their tracks")
     rejected = 0
+    points: dict[int, np.ndarray] = {}  # frame -> its landmarks that count, camera coordinates
     for k in range(n):
         ids = np.asarray(tracks["track_id"][bounds[k]:bounds[k + 1]])
         pos = np.searchsorted(sid, ids)
@@ -141,6 +155,7 @@ def final_road_heights(poses: np.ndarray, lm_ids: np.ndarray, lm_xyz: np.ndarray
             Xc = Xc[ok]
             if len(Xc) < 15:
                 continue
+        points[k] = Xc
         h, _, normal = road_plane(Xc, pitch, rng, iterations=iterations, max_tilt_deg=max_tilt_deg)
         out[k] = h
         if normals is not None and normal is not None:
@@ -148,7 +163,16 @@ def final_road_heights(poses: np.ndarray, lm_ids: np.ndarray, lm_xyz: np.ndarray
     if gate:
         log.debug("final road heights: %d landmark observations off their tracks by > %.1f px", rejected,
                   max_reproj_px)
-    return out
+    if lane_half_width is None:
+        return out
+    ref = robust_smooth(out, LANE_REF_HALF_WINDOW)
+    lane = np.full(n, np.nan)
+    for k, Xc in points.items():
+        if np.isfinite(ref[k]):
+            lane[k] = road_plane(Xc, pitch, rng, iterations=iterations, max_tilt_deg=max_tilt_deg,
+                                 min_inliers=LANE_MIN_INLIERS, max_side_deg=89.0,
+                                 max_lateral=lane_half_width * ref[k])[0]
+    return lane
 
 
 def read_camera_geometry(folder, camera: dict) -> dict:

@@ -224,6 +224,40 @@ def test_final_road_heights_skip_landmarks_off_their_tracks():
     assert np.isnan(few).all()
 
 
+def test_final_road_heights_take_the_lane_not_the_raised_strip_beside_it():
+    # KITTI 06's case: few landmarks on the lane's plain asphalt, many on textured footpaths
+    # 15 cm higher beside it (3.5-5.5 m left and right). Over the whole view the footpaths are
+    # the dominant plane and the camera reads 9 % too low; the second pass within the lane
+    # corridor (1.5 camera heights either side) finds the road under the car.
+    from autolabel.geometry import inv
+    from pipelines.stages.pose_graph import final_road_heights
+
+    rng = np.random.default_rng(5)
+    s, h, pitch, n = 0.3, 1.65, 0.02, 12
+    K = np.array([[700.0, 0, 610.0], [0, 700.0, 185.0], [0, 0, 1]])
+    poses = np.stack([body_from_camera(h, pitch) for _ in range(n)])
+    for k in range(n):
+        poses[k, 0, 3] = 1.2 * k
+    poses[:, :3, 3] *= s
+    lane = np.c_[rng.uniform(4, 20, 20), rng.uniform(-2.2, 2.2, 20), np.zeros(20)]
+    strip = np.c_[rng.uniform(6, 25, 120), rng.choice([-1, 1], 120) * rng.uniform(3.5, 5.5, 120), np.full(120, 0.15)]
+    world = np.r_[lane, strip] + rng.normal(0, 0.005, (140, 3))
+    lm_ids = np.arange(len(world), dtype=np.int64)
+    cols = {"track_id": [], "frame": [], "u": [], "v": []}
+    for k in range(n):
+        Xc = (world * s) @ inv(poses[k])[:3, :3].T + inv(poses[k])[:3, 3]
+        uv = Xc[:, :2] / Xc[:, 2:3] * 700.0 + [610.0, 185.0]
+        cols["track_id"].append(lm_ids)
+        cols["frame"].append(np.full(len(world), k))
+        cols["u"].append(uv[:, 0])
+        cols["v"].append(uv[:, 1])
+    tracks = {c: np.concatenate(v) for c, v in cols.items()}
+    lane_h = final_road_heights(poses, lm_ids, world * s, tracks, pitch, seed=0, K=K)
+    whole = final_road_heights(poses, lm_ids, world * s, tracks, pitch, seed=0, K=K, lane_half_width=None)
+    assert np.all(np.abs(lane_h / s - h) < 0.01 * h), lane_h / s
+    assert np.all(np.abs(whole / s - (h - 0.15)) < 0.02 * h), whole / s  # the strip: why the corridor
+
+
 def test_causal_graph_survives_frames_it_cannot_determine_yet():
     """No VO for the first frames and no IMU: the causal updates of those frames are
     underdetermined until GPS fixes the heading; the graph must go on (it used to stop with
