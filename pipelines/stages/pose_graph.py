@@ -20,7 +20,9 @@ Inputs ``vo``, ``tracks``, ``frames``, ``streams``; output ``pose_graph/``:
 **Pitch and height from the road.** When the source gives no camera pitch, it is read off
 the road plane of the final VO map: per frame, the plane through the landmarks below the
 camera (RANSAC, normal within :data:`PITCH_SEARCH_DEG` of level), the median of the
-frames' pitches (spread = 1.4826 MAD); the heights are then refitted with it. When the
+frames' pitches (spread = 1.4826 MAD); the heights are then refitted with it, and once more
+to the landmarks in the lane corridor (:data:`LANE_HALF_WIDTH` camera heights either side),
+so a kerb-raised footpath beside the lane does not pass for the road. When the
 source gives no camera height but GPS or wheel speed make the scale metric, the height is
 the median of the frames' road heights in metres. Both are recorded as estimated; the
 shards' ``meta/recordings.parquet`` and the card carry them, so overlays and the report's
