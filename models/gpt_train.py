@@ -386,15 +386,17 @@ def cpu_recipe(quick: bool = False) -> GPTTrainConfig:
     with 350 fine-tuning steps the held-out loss was best at step 100 and rose after it).
     Fine-tuning weights the trajectory loss 0.6 (its tokens are 0.9 % of a window), hands the
     future-trajectory slot the input frames' past-trajectory tokens (``traj_history``) and
-    replaces a quarter of the input image tokens by random codes (``image_noise`` 0.25).
+    replaces half of the input image tokens by random codes (``image_noise`` 0.5).
     Chosen on the world-model build's validation drives (fine-tuning 950 steps from one
     pre-trained checkpoint): without noise the model
     learnt the training drives' stops from their exact image tokens and on new drives predicted
     driving on through every stop (DTW 72 m against constant velocity's 12 m on the stop windows,
-    top-1 accuracy 0.00 there); with it 24 m and 0.21, overall DTW 25.5 → 21.4 m. The
-    history alone changed little (overall DTW 28.5 m, stops 80 m). Geometric label smoothing
-    (``traj_smoothing`` 0.5, with dropout 0.1) gave DTW 21.0 m and accuracy 0.076 but left the
-    stops at 70 m; it is not in the recipe, the two were not tried together.
+    top-1 accuracy 0.00 there); with noise 0.25 24 m and 0.21, with 0.5 6.6 m and 0.28, overall
+    DTW 25.5 → 21.4 → 20.8 m, accuracy 0.046 → 0.063 → 0.088. The history alone changed little
+    (overall DTW 28.5 m, stops 80 m). Geometric label smoothing (``traj_smoothing`` 0.5, with
+    embedding and residual dropout 0.1) on top of noise 0.25 gave the best overall figures
+    (DTW 18.5 m, accuracy 0.095, image CE 5.75 against 5.86) but stops at 17.6 m, worse than
+    constant velocity; it is not in the recipe, and noise 0.5 with it was not tried.
     Pre-training's held-out evaluations read 8 batches (256 windows) of the validation split,
     fine-tuning's the whole split (it chooses the model that is evaluated).
     ``quick``: size ``tiny``, a few fixed steps (benchmark smoke runs). The same recipe as a
@@ -415,7 +417,7 @@ def cpu_recipe(quick: bool = False) -> GPTTrainConfig:
                           pretrain=TrainConfig(max_steps=150, lr=lr, warmup_steps=10, loss_weights=(0.3, 0.7, 0.0),
                                                eval_interval=50, checkpoint_interval=50, eval_batches=8, **common),
                           finetune=TrainConfig(max_steps=150, lr=lr / 2, warmup_steps=10, loss_weights=(0.1, 0.3, 0.6),
-                                               eval_interval=25, checkpoint_interval=25, image_noise=0.25, **common))
+                                               eval_interval=25, checkpoint_interval=25, image_noise=0.5, **common))
 
 
 def gpu_recipe(size: str = "XS") -> GPTTrainConfig:
