@@ -259,7 +259,7 @@ def fuse(t_ns: np.ndarray, P: np.ndarray, Pc: np.ndarray, valid: np.ndarray, roa
     geometry = source_geometry(cam)
     if pitch is None:
         normals = np.full((n, 3), np.nan)
-        heights_at(0.0, max_tilt_deg=PITCH_SEARCH_DEG, normals=normals)
+        heights_at(0.0, max_tilt_deg=PITCH_SEARCH_DEG, normals=normals, lane_half_width=None)  # normals only
         est, spread, frames = pitch_from_road(normals)
         if frames >= PITCH_MIN_FRAMES:
             pitch = est
