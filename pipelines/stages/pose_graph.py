@@ -57,7 +57,7 @@ PITCH_MIN_FRAMES = 10
 # this many camera heights left or right of the camera (2.5 m at 1.65 m; a lane is 3-3.7 m
 # wide), at least this many on the plane. Why: beside the lane the best-textured surface is
 # often a kerb-raised footpath or parking strip; on KITTI 06 the frames' planes over the whole
-# view sat 7 % too close to the camera (a kerb's 12 cm of 1.65 m), within the corridor 0.7 %.
+# view sat 7 % too close to the camera (a kerb's 12 cm of 1.65 m), within the corridor 0.1 %.
 LANE_HALF_WIDTH = 1.5
 LANE_MIN_INLIERS = 8
 LANE_REF_HALF_WINDOW = 10  # frames either side for the first pass's height the corridor uses
@@ -115,7 +115,9 @@ def final_road_heights(poses: np.ndarray, lm_ids: np.ndarray, lm_xyz: np.ndarray
     ``lane_half_width`` (camera heights; None: one pass): a second pass fits each frame's
     plane again to the landmarks within that distance left or right of the camera, the
     distance measured with the first pass's heights (median over nearby frames); a frame
-    with too few of them there gets NaN (the scale fills it from its neighbours).
+    with too few of them there gets NaN (the scale fills it from its neighbours). When the
+    corridor holds a plane in under a third of the frames the first pass has one for, the
+    first pass is returned (logged).
     """
     from autolabel.geometry import inv
 
@@ -174,6 +176,12 @@ def final_road_heights(poses: np.ndarray, lm_ids: np.ndarray, lm_xyz: np.ndarray
             lane[k] = road_plane(Xc, pitch, rng, iterations=iterations, max_tilt_deg=max_tilt_deg,
                                  min_inliers=LANE_MIN_INLIERS, max_side_deg=89.0,
                                  max_lateral=lane_half_width * ref[k])[0]
+    found, wide = int(np.isfinite(lane).sum()), int(np.isfinite(out).sum())
+    if found < max(3, wide // 3):
+        log.warning("final road heights: a road plane within the lane corridor in only %d of the %d frames with "
+                    "one over the whole view; the whole view's planes are used (a footpath beside the lane may "
+                    "read as the road)", found, wide)
+        return out
     return lane
 
 

@@ -256,6 +256,11 @@ def test_final_road_heights_take_the_lane_not_the_raised_strip_beside_it():
     whole = final_road_heights(poses, lm_ids, world * s, tracks, pitch, seed=0, K=K, lane_half_width=None)
     assert np.all(np.abs(lane_h / s - h) < 0.01 * h), lane_h / s
     assert np.all(np.abs(whole / s - (h - 0.15)) < 0.02 * h), whole / s  # the strip: why the corridor
+    # no landmark in the lane at all: the whole view's planes, not no scale
+    on_strip = tracks["track_id"] >= len(lane)
+    only_strip = final_road_heights(poses, lm_ids, world * s, {c: v[on_strip] for c, v in tracks.items()}, pitch,
+                                    seed=0, K=K)
+    assert np.isfinite(only_strip).all() and np.all(np.abs(only_strip / s - (h - 0.15)) < 0.02 * h)
 
 
 def test_causal_graph_survives_frames_it_cannot_determine_yet():
