@@ -177,7 +177,7 @@ def final_road_heights(poses: np.ndarray, lm_ids: np.ndarray, lm_xyz: np.ndarray
                                  min_inliers=LANE_MIN_INLIERS, max_side_deg=89.0,
                                  max_lateral=lane_half_width * ref[k])[0]
     found, wide = int(np.isfinite(lane).sum()), int(np.isfinite(out).sum())
-    if found < max(3, wide // 3):
+    if wide and found < max(3, wide // 3):  # (no plane anywhere: nothing to warn about)
         log.warning("final road heights: a road plane within the lane corridor in only %d of the %d frames with "
                     "one over the whole view; the whole view's planes are used (a footpath beside the lane may "
                     "read as the road)", found, wide)
