@@ -180,11 +180,27 @@ def test_vo_gap_is_bridged_at_the_vo_velocity():
     assert pct(res, cam) < 1.5
 
 
+def _tracks_seeing(points_world: np.ndarray, ids: np.ndarray, poses: np.ndarray, K: np.ndarray) -> dict:
+    """A track table (``track_id``, ``frame``, ``u``, ``v``, sorted by frame) in which track
+    ``ids[i]`` sees world point ``points_world[i]`` (map units) in every frame of ``poses``
+    (camera-to-world), projected through ``K`` without distortion."""
+    from autolabel.geometry import inv
+
+    cols = {"track_id": [], "frame": [], "u": [], "v": []}
+    for k, pose in enumerate(poses):
+        Xc = points_world @ inv(pose)[:3, :3].T + inv(pose)[:3, 3]
+        uv = Xc[:, :2] / Xc[:, 2:3] * K[[0, 1], [0, 1]] + K[:2, 2]
+        cols["track_id"].append(ids)
+        cols["frame"].append(np.full(len(ids), k))
+        cols["u"].append(uv[:, 0])
+        cols["v"].append(uv[:, 1])
+    return {c: np.concatenate(v) for c, v in cols.items()}
+
+
 def test_final_road_heights_skip_landmarks_off_their_tracks():
     # a VO map (scale 0.4 map units per metre) whose road landmarks are right for 30 tracks;
     # 45 other tracks see the road too, but their landmarks lie on a false plane 0.9 m
     # lower (slid tracks / stale triangulations), so they project far from their pixels
-    from autolabel.geometry import inv
     from pipelines.stages.pose_graph import final_road_heights
 
     rng = np.random.default_rng(3)
@@ -204,15 +220,7 @@ def test_final_road_heights_skip_landmarks_off_their_tracks():
     lm_xyz[:30] += rng.normal(0, 0.003, (30, 3))
     lm_ids = np.arange(75, dtype=np.int64)
     seen_road = np.r_[good, road(45)]  # what the 75 tracks really look at (metres, body of frame 0)
-    cols = {"track_id": [], "frame": [], "u": [], "v": []}
-    for k in range(3):
-        Xc = (seen_road * s) @ inv(poses[k])[:3, :3].T + inv(poses[k])[:3, 3]
-        uv = Xc[:, :2] / Xc[:, 2:3] * 256.0 + [255.5, 127.5]
-        cols["track_id"].append(lm_ids)
-        cols["frame"].append(np.full(75, k))
-        cols["u"].append(uv[:, 0])
-        cols["v"].append(uv[:, 1])
-    tracks = {c: np.concatenate(v) for c, v in cols.items()}
+    tracks = _tracks_seeing(seen_road * s, lm_ids, poses, K)
     gated = final_road_heights(poses, lm_ids, lm_xyz, tracks, pitch, seed=0, K=K)
     assert np.all(np.abs(gated / s - h) < 0.05 * h)
     # without pixels or intrinsics every landmark counts and the false plane wins
@@ -229,7 +237,6 @@ def test_final_road_heights_take_the_lane_not_the_raised_strip_beside_it():
     # 15 cm higher beside it (3.5-5.5 m left and right). Over the whole view the footpaths are
     # the dominant plane and the camera reads 9 % too low; the second pass within the lane
     # corridor (1.5 camera heights either side) finds the road under the car.
-    from autolabel.geometry import inv
     from pipelines.stages.pose_graph import final_road_heights
 
     rng = np.random.default_rng(5)
@@ -243,15 +250,7 @@ def test_final_road_heights_take_the_lane_not_the_raised_strip_beside_it():
     strip = np.c_[rng.uniform(6, 25, 120), rng.choice([-1, 1], 120) * rng.uniform(3.5, 5.5, 120), np.full(120, 0.15)]
     world = np.r_[lane, strip] + rng.normal(0, 0.005, (140, 3))
     lm_ids = np.arange(len(world), dtype=np.int64)
-    cols = {"track_id": [], "frame": [], "u": [], "v": []}
-    for k in range(n):
-        Xc = (world * s) @ inv(poses[k])[:3, :3].T + inv(poses[k])[:3, 3]
-        uv = Xc[:, :2] / Xc[:, 2:3] * 700.0 + [610.0, 185.0]
-        cols["track_id"].append(lm_ids)
-        cols["frame"].append(np.full(len(world), k))
-        cols["u"].append(uv[:, 0])
-        cols["v"].append(uv[:, 1])
-    tracks = {c: np.concatenate(v) for c, v in cols.items()}
+    tracks = _tracks_seeing(world * s, lm_ids, poses, K)
     lane_h = final_road_heights(poses, lm_ids, world * s, tracks, pitch, seed=0, K=K)
     whole = final_road_heights(poses, lm_ids, world * s, tracks, pitch, seed=0, K=K, lane_half_width=None)
     assert np.all(np.abs(lane_h / s - h) < 0.01 * h), lane_h / s
