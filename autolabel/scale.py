@@ -15,6 +15,14 @@ from __future__ import annotations
 
 import numpy as np
 
+# The road under the car: a road plane fitted again to the points within this many camera
+# heights left or right of the camera (2.5 m at 1.65 m; a lane is 3-3.7 m wide), at least
+# this many on the plane. Why: beside the lane the best-textured surface is often a
+# kerb-raised footpath or parking strip; on KITTI 06 the frames' planes over the whole view
+# sat 7 % too close to the camera (a kerb's 12 cm of 1.65 m), within the corridor 0.1 %.
+LANE_HALF_WIDTH = 1.5
+LANE_MIN_INLIERS = 8
+
 
 def body_from_camera(height_m: float, pitch_rad: float) -> np.ndarray:
     """4x4 ``T_body_cam``: camera coordinates → body coordinates (metres)."""
@@ -100,6 +108,19 @@ def road_plane(points_cam: np.ndarray, pitch_rad: float, rng: np.random.Generato
     n = Vt[2] if Vt[2] @ up > 0 else -Vt[2]
     h = float(-(n @ centre))
     return (h if h > 0 else float("nan")), int(inl.sum()), (n if h > 0 else None)
+
+
+def lane_height(points_cam: np.ndarray, pitch_rad: float, rng: np.random.Generator, ref_height: float,
+                half_width: float = LANE_HALF_WIDTH, iterations: int = 100, max_tilt_deg: float = 10.0) -> float:
+    """Camera height over the road plane of the points (M, 3), camera coordinates, that lie within
+    ``half_width * ref_height`` left or right of the camera (the lane corridor); points' units,
+    NaN without a plane of :data:`LANE_MIN_INLIERS`. ``ref_height``: the camera height in the
+    points' units from a wider fit (:func:`road_plane`), which makes the corridor's width
+    metric without knowing the scale."""
+    if not (np.isfinite(ref_height) and ref_height > 0):
+        return float("nan")
+    return road_plane(points_cam, pitch_rad, rng, iterations=iterations, max_tilt_deg=max_tilt_deg,
+                      min_inliers=LANE_MIN_INLIERS, max_side_deg=89.0, max_lateral=half_width * ref_height)[0]
 
 
 def pitch_of_up(up: np.ndarray) -> float:

@@ -109,7 +109,7 @@ def _run_odometry(rec, out: Path, tracker: TrackerConfig, vo: VOConfig, progress
     (out / "metric.json").write_text(json.dumps({
         "scale_source": fused["result"].counts.get("scale_source"), "camera_height_m": fused["camera_height_m"],
         "camera_pitch_rad": fused["camera_pitch_rad"], "camera_geometry": geometry,
-        "warnings": fused["warnings"]}, indent=1, sort_keys=True, default=float))
+        "road_heights": fused["road_heights"], "warnings": fused["warnings"]}, indent=1, sort_keys=True, default=float))
     camera = camera_record(rec, fused)
     (out / "camera.json").write_text(json.dumps(camera, indent=1, sort_keys=True, default=float))
     for w in fused["warnings"]:

@@ -21,7 +21,7 @@ Inputs ``vo``, ``tracks``, ``frames``, ``streams``; output ``pose_graph/``:
 the road plane of the final VO map: per frame, the plane through the landmarks below the
 camera (RANSAC, normal within :data:`PITCH_SEARCH_DEG` of level), the median of the
 frames' pitches (spread = 1.4826 MAD); the heights are then refitted with it, and once more
-to the landmarks in the lane corridor (:data:`LANE_HALF_WIDTH` camera heights either side),
+to the landmarks in the lane corridor (:data:`autolabel.scale.LANE_HALF_WIDTH` camera heights either side),
 so a kerb-raised footpath beside the lane does not pass for the road. When the
 source gives no camera height but GPS or wheel speed make the scale metric, the height is
 the median of the frames' road heights in metres. Both are recorded as estimated; the
@@ -39,7 +39,7 @@ import numpy as np
 
 from autolabel.geometry import write_kitti_poses
 from autolabel.pose_graph import PoseGraphConfig, PoseGraphInputs, solve
-from autolabel.scale import pitch_from_road, road_plane, robust_smooth
+from autolabel.scale import LANE_HALF_WIDTH, lane_height, pitch_from_road, road_plane, robust_smooth
 from pipelines.contracts.camera import CameraModel
 from pipelines.engine import Stage, StageResult
 from pipelines.stages.ingest import CAMERA_FILE
@@ -53,14 +53,17 @@ log = logging.getLogger(__name__)
 # a plane are needed before the estimate replaces "unknown".
 PITCH_SEARCH_DEG = 20.0
 PITCH_MIN_FRAMES = 10
-# The road under the car: the final road heights are fitted again to the landmarks within
-# this many camera heights left or right of the camera (2.5 m at 1.65 m; a lane is 3-3.7 m
-# wide), at least this many on the plane. Why: beside the lane the best-textured surface is
-# often a kerb-raised footpath or parking strip; on KITTI 06 the frames' planes over the whole
-# view sat 7 % too close to the camera (a kerb's 12 cm of 1.65 m), within the corridor 0.1 %.
-LANE_HALF_WIDTH = 1.5
-LANE_MIN_INLIERS = 8
-LANE_REF_HALF_WINDOW = 10  # frames either side for the first pass's height the corridor uses
+# The road under the car: the final road heights are fitted again within the lane corridor
+# (autolabel.scale.LANE_HALF_WIDTH says how wide and why), its width measured with the first
+# pass's heights: their median over this many frames either side.
+LANE_REF_HALF_WINDOW = 10
+# ... and the corridor's heights replace the whole view's only where they put the road at
+# least this much farther below the camera (median over the frames): the sign of a raised
+# strip beside the lane pulling the whole view's plane up. Without one the whole view,
+# with more landmarks, is the steadier estimate: on the synthetic world (no kerbs) the
+# corridor read 3-4 % closer (ratio 0.96-0.97) and took the mono ATE from 0.83 to 1.44 %
+# of the path; on KITTI 06 it read 3 % farther and took the metric ATE from 2.1 to 0.27 %.
+LANE_RAISED_MIN = 1.01
 # Scale sources that make the road heights metres (not the camera height itself).
 METRIC_SCALES = ("gps", "speed")
 
@@ -96,7 +99,7 @@ def final_road_heights(poses: np.ndarray, lm_ids: np.ndarray, lm_xyz: np.ndarray
                        pitch: float, seed: int, K: np.ndarray | None = None, dist=None,
                        max_reproj_px: float = 4.0, iterations: int = 300, max_tilt_deg: float = 10.0,
                        normals: np.ndarray | None = None,
-                       lane_half_width: float | None = LANE_HALF_WIDTH) -> np.ndarray:
+                       lane_half_width: float | None = LANE_HALF_WIDTH, report: dict | None = None) -> np.ndarray:
     """Camera height over the road per frame from the final VO map (map units), (N,); NaN where unknown.
 
     ``normals``: an (N, 3) array that receives each frame's road-plane normal (camera
@@ -115,9 +118,13 @@ def final_road_heights(poses: np.ndarray, lm_ids: np.ndarray, lm_xyz: np.ndarray
     ``lane_half_width`` (camera heights; None: one pass): a second pass fits each frame's
     plane again to the landmarks within that distance left or right of the camera, the
     distance measured with the first pass's heights (median over nearby frames); a frame
-    with too few of them there gets NaN (the scale fills it from its neighbours). When the
-    corridor holds a plane in under a third of the frames the first pass has one for, the
-    first pass is returned (logged).
+    with too few of them there gets NaN (the scale fills it from its neighbours). The
+    first pass is returned instead (logged) when the corridor holds a plane in under a
+    third of the frames the first pass has one for, or when it does not put the road
+    :data:`LANE_RAISED_MIN` farther below the camera than the whole view does (no raised
+    strip beside the lane, :data:`LANE_RAISED_MIN` says why). ``report``: a dict that
+    receives ``plane`` (``lane corridor`` | ``whole view``), ``why`` and, with both,
+    ``corridor_over_whole`` (the median ratio of the two heights) and ``frames``.
     """
     from autolabel.geometry import inv
 
@@ -167,21 +174,36 @@ def final_road_heights(poses: np.ndarray, lm_ids: np.ndarray, lm_xyz: np.ndarray
     if gate:
         log.debug("final road heights: %d landmark observations off their tracks by > %.1f px", rejected,
                   max_reproj_px)
+    report = {} if report is None else report
+    report.update(plane="whole view", why="no lane corridor asked for")
     if lane_half_width is None:
         return out
     ref = robust_smooth(out, LANE_REF_HALF_WINDOW)
     lane = np.full(n, np.nan)
     for k, Xc in points.items():
         if np.isfinite(ref[k]):
-            lane[k] = road_plane(Xc, pitch, rng, iterations=iterations, max_tilt_deg=max_tilt_deg,
-                                 min_inliers=LANE_MIN_INLIERS, max_side_deg=89.0,
-                                 max_lateral=lane_half_width * ref[k])[0]
+            lane[k] = lane_height(Xc, pitch, rng, ref[k], lane_half_width, iterations, max_tilt_deg)
     found, wide = int(np.isfinite(lane).sum()), int(np.isfinite(out).sum())
-    if wide and found < max(3, wide // 3):  # (no plane anywhere: nothing to warn about)
+    if not wide:
+        report["why"] = "no road plane in any frame"
+        return out
+    if found < max(3, wide // 3):
+        report["why"] = f"a plane within the lane corridor in only {found} of {wide} frames"
         log.warning("final road heights: a road plane within the lane corridor in only %d of the %d frames with "
                     "one over the whole view; the whole view's planes are used (a footpath beside the lane may "
                     "read as the road)", found, wide)
         return out
+    both = np.isfinite(lane) & np.isfinite(out)
+    ratio = float(np.median(lane[both] / out[both]))
+    report.update(corridor_over_whole=ratio, frames=int(both.sum()))
+    if ratio < LANE_RAISED_MIN:
+        report["why"] = (f"the corridor puts the road {ratio:.3f}x as far below the camera as the whole view "
+                         f"(under {LANE_RAISED_MIN}: no raised strip beside the lane)")
+        log.info("final road heights: the whole view's planes (%s)", report["why"])
+        return out
+    report.update(plane="lane corridor", why=f"the corridor puts the road {ratio:.3f}x as far below the camera as "
+                                             "the whole view (a raised strip beside the lane)")
+    log.info("final road heights: the lane corridor's planes (%s)", report["why"])
     return lane
 
 
@@ -253,7 +275,8 @@ def fuse(t_ns: np.ndarray, P: np.ndarray, Pc: np.ndarray, valid: np.ndarray, roa
     (``track_id``, ``frame``, ``u``, ``v``); ``track_cam`` the tracks' camera; ``cam`` the
     frames' ``camera.json`` (height, pitch, calibration); ``gps`` / ``imu`` / ``speed``
     streams or None. Returns ``result`` (:class:`PoseGraphResult`), ``heights`` (N,) final
-    road heights (VO units), ``camera_height_m``, ``camera_pitch_rad``, ``camera_geometry``
+    road heights (VO units), ``road_heights`` (which plane they are: the ``report`` of
+    :func:`final_road_heights`), ``camera_height_m``, ``camera_pitch_rad``, ``camera_geometry``
     and ``warnings``: pitch (and height) from the road plane when the source has none.
     """
     height, pitch = cam.get("camera_height_m"), cam.get("camera_pitch_rad")
@@ -279,7 +302,8 @@ def fuse(t_ns: np.ndarray, P: np.ndarray, Pc: np.ndarray, valid: np.ndarray, roa
             geometry["pitch"]["how"] = f"road plane found in {frames} frames, fewer than {PITCH_MIN_FRAMES}"
             warnings.append(f"camera pitch unknown: the source gives none and the road plane was found in only "
                             f"{frames} frames (pitch 0 assumed for the body frame)")
-    heights = heights_at(0.0 if pitch is None else pitch)
+    road = {}
+    heights = heights_at(0.0 if pitch is None else pitch, report=road)
     inp = PoseGraphInputs(t_ns=t_ns, vo_poses=P, vo_causal=Pc, vo_valid=valid, road_height=heights,
                           road_height_causal=road_height_causal,
                           camera_height_m=height, camera_pitch_rad=pitch, gps=gps, imu=imu, speed=speed)
@@ -306,16 +330,17 @@ def fuse(t_ns: np.ndarray, P: np.ndarray, Pc: np.ndarray, valid: np.ndarray, roa
                             "is no speed or GPS (poses not metric)")
         else:
             warnings.append("no speed, camera height or GPS: the VO scale is unknown (poses not metric)")
-    return {"result": res, "heights": heights, "camera_height_m": height, "camera_pitch_rad": pitch,
-            "camera_geometry": geometry, "warnings": warnings}
+    return {"result": res, "heights": heights, "road_heights": road, "camera_height_m": height,
+            "camera_pitch_rad": pitch, "camera_geometry": geometry, "warnings": warnings}
 
 
 class PoseGraph(Stage):
     name = "pose_graph"
     # 2: causal windows (past paths from the estimate available at t);
     # 3: final road heights only from landmarks that reproject onto their tracks;
-    # 4: pitch (and, with a metric scale, height) from the road plane when the source has none
-    version = "4"
+    # 4: pitch (and, with a metric scale, height) from the road plane when the source has none;
+    # 5: final road heights from the lane corridor where a raised strip beside it shows
+    version = "5"
     inputs = ("vo", "tracks", "frames", "streams")
     outputs = ("pose_graph",)
     Config = PoseGraphConfig
@@ -364,7 +389,8 @@ class PoseGraph(Stage):
         write_kitti_poses(out / "poses.txt", res.camera)
         write_kitti_poses(out / "causal_poses.txt", res.camera_causal)
         info = {"counts": res.counts, "origin_latlon": res.origin_latlon,
-                "camera_height_m": height, "camera_pitch_rad": pitch, "camera_geometry": geometry}
+                "camera_height_m": height, "camera_pitch_rad": pitch, "camera_geometry": geometry,
+                "road_heights": fused["road_heights"]}
         (out / GRAPH_FILE).write_text(json.dumps(info, indent=1, sort_keys=True, default=float))
         counts = {k: v for k, v in res.counts.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
         if res.counts.get("gps_rejected_jumps"):

@@ -251,10 +251,23 @@ def test_final_road_heights_take_the_lane_not_the_raised_strip_beside_it():
     world = np.r_[lane, strip] + rng.normal(0, 0.005, (140, 3))
     lm_ids = np.arange(len(world), dtype=np.int64)
     tracks = _tracks_seeing(world * s, lm_ids, poses, K)
-    lane_h = final_road_heights(poses, lm_ids, world * s, tracks, pitch, seed=0, K=K)
+    report = {}
+    lane_h = final_road_heights(poses, lm_ids, world * s, tracks, pitch, seed=0, K=K, report=report)
     whole = final_road_heights(poses, lm_ids, world * s, tracks, pitch, seed=0, K=K, lane_half_width=None)
     assert np.all(np.abs(lane_h / s - h) < 0.01 * h), lane_h / s
     assert np.all(np.abs(whole / s - (h - 0.15)) < 0.02 * h), whole / s  # the strip: why the corridor
+    assert report["plane"] == "lane corridor" and report["corridor_over_whole"] > 1.05, report
+    # the same road with the footpaths level with it (no kerb): the corridor has nothing to
+    # correct, and the whole view's planes, from 7x the landmarks, are kept as they are
+    level = world.copy()
+    level[len(lane):, 2] = rng.normal(0, 0.005, len(world) - len(lane))
+    report = {}
+    got = final_road_heights(poses, lm_ids, level * s, _tracks_seeing(level * s, lm_ids, poses, K), pitch, seed=0,
+                             K=K, report=report)
+    ref = final_road_heights(poses, lm_ids, level * s, _tracks_seeing(level * s, lm_ids, poses, K), pitch, seed=0,
+                             K=K, lane_half_width=None)
+    assert report["plane"] == "whole view" and "no raised strip" in report["why"], report
+    assert np.array_equal(got, ref) and np.all(np.abs(got / s - h) < 0.01 * h), got / s
     # no landmark in the lane at all: the whole view's planes, not no scale
     on_strip = tracks["track_id"] >= len(lane)
     only_strip = final_road_heights(poses, lm_ids, world * s, {c: v[on_strip] for c, v in tracks.items()}, pitch,
