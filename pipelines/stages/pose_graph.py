@@ -15,14 +15,16 @@ Inputs ``vo``, ``tracks``, ``frames``, ``streams``; output ``pose_graph/``:
                    ``camera_height_m``, ``camera_pitch_rad`` and ``camera_geometry``
                    (for each, its value, ``source``: ``source`` | ``road_plane`` | ``prior`` |
                    ``spec`` | ``unknown``, and how it was estimated; ``intrinsics``: ``source``,
-                   or ``prior`` / ``spec`` for a video without a calibration file)
+                   or ``prior`` / ``spec`` for a video without a calibration file), and
+                   ``road_heights``: which road plane set the heights and why
 
 **Pitch and height from the road.** When the source gives no camera pitch, it is read off
 the road plane of the final VO map: per frame, the plane through the landmarks below the
 camera (RANSAC, normal within :data:`PITCH_SEARCH_DEG` of level), the median of the
 frames' pitches (spread = 1.4826 MAD); the heights are then refitted with it, and once more
-to the landmarks in the lane corridor (:data:`autolabel.scale.LANE_HALF_WIDTH` camera heights either side),
-so a kerb-raised footpath beside the lane does not pass for the road. When the
+to the landmarks in the lane corridor (:data:`autolabel.scale.LANE_HALF_WIDTH` camera heights
+either side), kept where they show a raised strip beside the lane (:data:`LANE_RAISED_MIN`),
+so a kerb-raised footpath does not pass for the road; ``graph.json`` says which. When the
 source gives no camera height but GPS or wheel speed make the scale metric, the height is
 the median of the frames' road heights in metres. Both are recorded as estimated; the
 shards' ``meta/recordings.parquet`` and the card carry them, so overlays and the report's
