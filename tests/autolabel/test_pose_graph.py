@@ -261,11 +261,9 @@ def test_final_road_heights_take_the_lane_not_the_raised_strip_beside_it():
     # correct, and the whole view's planes, from 7x the landmarks, are kept as they are
     level = world.copy()
     level[len(lane):, 2] = rng.normal(0, 0.005, len(world) - len(lane))
-    report = {}
-    got = final_road_heights(poses, lm_ids, level * s, _tracks_seeing(level * s, lm_ids, poses, K), pitch, seed=0,
-                             K=K, report=report)
-    ref = final_road_heights(poses, lm_ids, level * s, _tracks_seeing(level * s, lm_ids, poses, K), pitch, seed=0,
-                             K=K, lane_half_width=None)
+    report, level_tracks = {}, _tracks_seeing(level * s, lm_ids, poses, K)
+    got = final_road_heights(poses, lm_ids, level * s, level_tracks, pitch, seed=0, K=K, report=report)
+    ref = final_road_heights(poses, lm_ids, level * s, level_tracks, pitch, seed=0, K=K, lane_half_width=None)
     assert report["plane"] == "whole view" and "no raised strip" in report["why"], report
     assert np.array_equal(got, ref) and np.all(np.abs(got / s - h) < 0.01 * h), got / s
     # no landmark in the lane at all: the whole view's planes, not no scale
