@@ -7,7 +7,8 @@
   reported in the note with each part's share. Models: the dataset's tokenizer and
   templates and the GPT at ``work/gpt-synth/finetune/best.pt`` (``make train-gpt``-style
   run on the default dataset); without that checkpoint, a randomly initialised GPT of
-  the same size (the rate does not depend on the weights; the note says which).
+  the architecture the CPU recipe trains (the rate does not depend on the weights; the
+  note says which).
 - ``agent.past_path_ade_m``: mean waypoint error (m) of the agent's own causal past path
   (what it feeds the world model) against the recording's exact motion; baseline, same
   frames: the dataset's ``traj_past`` (the pose graph's causal estimate with GPS / IMU).
@@ -86,18 +87,19 @@ def bench_agent(quick: bool) -> list[Figure]:
             g, tok, q, fps, horizon = load_models(ckpt, data, tok_ckpt)
             which = f"trained GPT {GPT_CKPT} ({g.num_params() / 1e6:.2f} M parameters)"
         else:
-            from models.gpt_data import read_info
+            from models.gpt_checkpoint import save_checkpoint
+            from models.gpt_train import PhaseInputs, cpu_recipe
 
-            info = read_info(data)
+            # the architecture `d3nav train-gpt` gives on a CPU (the CPU recipe's size and slots),
+            # so the rate is the one a trained checkpoint would have
+            recipe = cpu_recipe()
             with tempfile.TemporaryDirectory() as d:
-                from models.gpt_checkpoint import save_checkpoint
-
-                gc = GPTConfig.from_size("XS", image_vocab=info.vocab.image_vocab, traj_vocab=info.vocab.traj_vocab,
-                                         tokens_per_frame=info.tokens_per_frame)
+                gc = PhaseInputs(data, d, recipe).model_config("finetune")
                 torch.manual_seed(0)
-                save_checkpoint(Path(d) / "xs.pt", {"model_config": gc.to_dict(), "model": GPT(gc).state_dict()})
-                g, tok, q, fps, horizon = load_models(Path(d) / "xs.pt", data, tok_ckpt)
-            which = f"randomly initialised XS GPT ({g.num_params() / 1e6:.2f} M parameters; no {GPT_CKPT})"
+                save_checkpoint(Path(d) / "random.pt", {"model_config": gc.to_dict(), "model": GPT(gc).state_dict()})
+                g, tok, q, fps, horizon = load_models(Path(d) / "random.pt", data, tok_ckpt)
+            which = (f"randomly initialised GPT of the CPU recipe's size {recipe.size!r} "
+                     f"({g.num_params() / 1e6:.2f} M parameters; no {GPT_CKPT})")
         cfg = AgentConfig()
         rows = pq.read_table(sorted((data / "data").glob("test-*.parquet"))[0],
                              columns=["recording_id", "frame_index", "traj_past", "traj_past_valid"]).to_pandas()
