@@ -204,14 +204,16 @@ def evaluate_dataset(ckpt: str | Path, data_dir: str | Path, tokenizer_ckpt: str
                      frames: bool = True, frame_temperature: float = 0.0, top_k: int | None = None,
                      figure: str | Path | None = None, figure_windows: int = 4, turn_deg: float = 15.0,
                      stop_mps: float = 1.0, speed_repeats: int = 2, seed: int = 0, threads: int | None = None,
-                     speed_threads: int | None = 1, device: str = "cpu") -> dict:
+                     speed_threads: int | None = 1, device: str = "cpu",
+                     train_recordings: list[str] | None = None) -> dict:
     """Metrics of checkpoint ``ckpt`` on ``split`` of dataset folder ``data_dir`` (module doc).
 
     ``tokenizer_ckpt``: the VQ-VAE the dataset was encoded with (verified by sha256
     against ``meta/info.json``); None skips the next-frame metrics, as ``frames=False``
     does (:func:`pipelines.manifest.dataset_tokenizer` finds the build's own). ``figure``: write a Figure-4 grid PNG of ``figure_windows``
     windows there (needs the tokenizer). The baselines are fitted on the ``train`` split's
-    windows. Returns a JSON-ready dict: ``ce`` (nats), ``traj`` (F1 etc. and path metrics
+    windows (only those of ``train_recordings`` when given: a model trained on some of the
+    drives is compared with baselines fitted on the same drives). Returns a JSON-ready dict: ``ce`` (nats), ``traj`` (F1 etc. and path metrics
     in metres per method), ``subsets`` (DTW per method on the turning / stopping windows),
     ``next_frame`` (PSNR dB, RMSE, token accuracy, model vs copy-last), ``speed`` (per second;
     batch 1 timed with ``speed_threads`` torch threads, the batched figures with ``threads``).
@@ -242,6 +244,12 @@ def evaluate_dataset(ckpt: str | Path, data_dir: str | Path, tokenizer_ckpt: str
     pred, traj_s = predict_trajectories(model, win, batch_size)
     probs = predict_template_probabilities(model, win, batch_size)
     train = load_windows(data_dir, "train", n_in, n_out, stride_s)
+    if train_recordings is not None:
+        keep = np.flatnonzero(np.isin(train.recording, list(train_recordings)))
+        if keep.size == 0:
+            raise WorldModelError(f"{data_dir}: none of the training recordings {sorted(train_recordings)} has a "
+                                  f"window; the train split holds {sorted(set(train.recording.tolist()))}")
+        train = train.subset(keep)
     traj, subsets = trajectory_metrics(pred, win, train, quant, turn_deg, stop_mps, probs)
 
     next_frame: dict = {"skipped": "frames=False"}
@@ -277,7 +285,8 @@ def evaluate_dataset(ckpt: str | Path, data_dir: str | Path, tokenizer_ckpt: str
         "checkpoint": str(ckpt), "data_dir": str(data_dir), "split": split, "windows": n,
         "recordings": sorted(set(win.recording.tolist())), "n_in": n_in, "n_out": n_out, "stride_s": stride_s,
         "waypoint_dt_s": win.waypoint_dt, "model_config": model.cfg.to_dict(), "loss_weights": list(weights),
-        "checkpoint_step": ck.get("step"), "ce": ce, "traj": traj, "subsets": subsets, "next_frame": next_frame,
+        "checkpoint_step": ck.get("step"), "baseline_train_windows": len(train),
+        "baseline_train_recordings": sorted(set(train.recording.tolist())), "ce": ce, "traj": traj, "subsets": subsets, "next_frame": next_frame,
         "speed": speed, "seconds": time.perf_counter() - t_start,
         "baselines": {"mostfreq": f"template {traj['mostfreq']['template']}, the most frequent future template of "
                                   f"the {len(train)} training windows",

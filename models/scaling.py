@@ -8,8 +8,9 @@ each model on the whole **test** split (never trained on, never used to choose a
 checkpoint; each run picks its ``best.pt`` on the whole validation split) with
 :func:`models.gpt_eval.evaluate_dataset`: trajectory DTW (m), top-1 accuracy, the
 teacher-forced trajectory and image-token cross-entropies (nats per token), beside
-constant velocity / constant turn rate / the past-token table on the same windows (these
-do not depend on the share, except the table, which is fitted on the same share).
+constant velocity / constant turn rate / the past-token table on the same windows (the
+physics baselines do not depend on the share; the table is fitted on the windows of the
+share's own drives, as the model is trained on them).
 
 The shares are nested (a seeded permutation of the recording ids, each share a prefix of
 it), so a bigger share only adds drives. ``<out>/scaling.json`` holds the rows,
@@ -62,7 +63,6 @@ def scaling_curve(data_dir: str | Path, out_dir: str | Path, fractions: tuple[fl
     ``full_budget_s``: the budget of the run on all recordings (default the recipe's
     ``max_time_s``), each share getting its share of the training frames times it."""
     from models.gpt_data import ShardWindows
-    from models.gpt_eval import evaluate_dataset
     from models.gpt_train import cpu_recipe, train_gpt
 
     data_dir, out_dir = Path(data_dir), Path(out_dir)
@@ -89,22 +89,33 @@ def scaling_curve(data_dir: str | Path, out_dir: str | Path, fractions: tuple[fl
         train_s = time.perf_counter() - t0
         if summary.get("status") == "nan":
             raise WorldModelError(f"{run}: training stopped on a non-finite loss")
-        res = evaluate_dataset(run / "finetune" / "best.pt", data_dir, None, "test", recipe.n_in, recipe.n_out,
-                               recipe.stride_s, max_windows=max_test_windows, frames=False, speed_repeats=1)
-        tr, ce = res["traj"], res["ce"]
         rows.append({"fraction": f, "recordings": len(recs), "frames": n_frames, "budget_s": budget,
                      "train_s": train_s, "steps": [summary["pretrain"].get("step"), summary["finetune"]["step"]],
-                     "test_windows": res["windows"], "dtw_m": tr["model"]["dtw_m"],
-                     "accuracy": tr["model"]["accuracy"], "traj_ce": ce["traj"], "image_ce": ce["video"],
-                     "cv_dtw_m": tr["cv"]["dtw_m"], "ctrv_dtw_m": tr["ctrv"]["dtw_m"],
-                     "past_table_dtw_m": tr["past_table"]["dtw_m"], "past_table_accuracy": tr["past_table"]["accuracy"],
-                     "run": str(run)})
+                     **score_share(run, data_dir, recs, recipe, max_test_windows), "run": str(run)})
     result = {"data_dir": str(data_dir), "split": "test", "full_budget_s": full, "seed": seed,
               "train_recordings": len(frames), "train_frames": total, "rows": rows,
               "recipe": dataclasses.asdict(dataclasses.replace(recipe, train_recordings=None))}
     (out_dir / RESULT_FILE).write_text(json.dumps(result, indent=1, default=float) + "\n")
     plot_curve(result, out_dir / FIGURE_FILE)
     return result
+
+
+def score_share(run: str | Path, data_dir: str | Path, recordings: list[str], recipe,
+                max_test_windows: int | None = None) -> dict:
+    """One share's row figures: its ``run/finetune/best.pt`` on the whole test split, beside
+    the baselines, the past-token table fitted on ``recordings`` (the share's drives) only.
+    DTW in metres, cross-entropies in nats per token."""
+    from models.gpt_eval import evaluate_dataset
+
+    res = evaluate_dataset(Path(run) / "finetune" / "best.pt", data_dir, None, "test", recipe.n_in, recipe.n_out,
+                           recipe.stride_s, max_windows=max_test_windows, frames=False, speed_repeats=1,
+                           train_recordings=recordings)
+    tr, ce = res["traj"], res["ce"]
+    return {"test_windows": res["windows"], "dtw_m": tr["model"]["dtw_m"], "accuracy": tr["model"]["accuracy"],
+            "traj_ce": ce["traj"], "image_ce": ce["video"], "cv_dtw_m": tr["cv"]["dtw_m"],
+            "ctrv_dtw_m": tr["ctrv"]["dtw_m"], "past_table_dtw_m": tr["past_table"]["dtw_m"],
+            "past_table_accuracy": tr["past_table"]["accuracy"],
+            "baseline_train_windows": res["baseline_train_windows"]}
 
 
 def plot_curve(result: dict, png: str | Path | None = None):

@@ -57,6 +57,13 @@ def test_the_curve_trains_each_share_on_its_budget_and_scores_the_test_split(tmp
         assert r["test_windows"] > 0 and r["dtw_m"] >= 0 and r["traj_ce"] > 0 and r["image_ce"] > 0
     # one epoch of each phase: the bigger share trains more steps
     assert rows[0]["steps"][1] < rows[2]["steps"][1]
+    # the past-token table is fitted on the share's own drives (all four drives are alike in length)
+    assert [r["baseline_train_windows"] for r in rows] == [rows[0]["baseline_train_windows"] * n for n in (1, 2, 4)]
+    from models.gpt_eval import evaluate_dataset
+
+    with pytest.raises(WorldModelError, match=r"none of the training recordings \['zz'\]"):
+        evaluate_dataset(out / "share-1of4" / "finetune" / "best.pt", tmp_path / "ds", None, "test", 3, 3, 0.1,
+                         frames=False, speed_repeats=1, train_recordings=["zz"])
     assert json.loads((out / "scaling.json").read_text())["rows"][2]["recordings"] == 4
     assert (out / "scaling.png").stat().st_size > 1000
     with pytest.raises(WorldModelError, match="needs a budget"):
