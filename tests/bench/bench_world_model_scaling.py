@@ -70,7 +70,7 @@ def curve_line(rows: list[dict]) -> str:
     return "; ".join(
         f"{r['recordings']} drives ({r['frames']} frames, budget {r['budget_s']:.0f} s, trained in "
         f"{r['train_s']:.0f} s, {r['steps'][0]} + {r['steps'][1]} steps): test DTW {r['dtw_m']:.1f} m (past-token "
-        f"table {r['past_table_dtw_m']:.1f}), accuracy {r['accuracy']:.3f} (table {r['past_table_accuracy']:.3f}), "
+        f"table {r['past_table_dtw_m']:.1f}), accuracy {r['accuracy']:.3f} (table {r['past_table_accuracy']:.3f}; the table fitted on {r['baseline_train_windows']} windows of these drives), "
         f"trajectory CE {r['traj_ce']:.3f}, image CE {r['image_ce']:.3f}" for r in rows)
 
 
@@ -104,7 +104,8 @@ def bench_world_model_scaling(quick: bool) -> list[Figure]:
             why = _reusable_curve(out, fractions)
             if why is None:
                 result = json.loads((out / RESULT_FILE).read_text())
-                source = f"reused {out.relative_to(REPO)} (made by this group's code)"
+                made = f": {result['note']}" if result.get("note") else ""
+                source = f"reused {out.relative_to(REPO)} (made by this group's code{made})"
             else:
                 log.info("%s: making the curve (%s)", GROUP, why)
                 if out.exists():
