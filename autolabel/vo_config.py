@@ -29,9 +29,13 @@ class VOConfig:
     # Minimum triangulation angle (degrees) and max reprojection error (pixels) of landmarks.
     min_tri_angle_deg: float = 0.6
     max_reproj_px: float = 2.0
-    # Sliding window: keyframes optimised jointly; landmarks per optimisation.
+    # Sliding window: keyframes optimised jointly; landmarks per optimisation. More landmarks
+    # hold each window's poses more firmly: on KITTI06 (10 runs, 2 % of the track ids
+    # dropped) 200 / 400 / 600 gave a mean Sim(3) ATE of 0.046 / 0.037 / 0.031 m and a worst run
+    # of 0.077 / 0.043 / 0.034 m, on three synthetic seeds a worst run of 0.87 / 0.63 / 0.58 % of
+    # the path, for about a fifth more VO time at 600.
     window: int = 6
-    max_ba_landmarks: int = 200
+    max_ba_landmarks: int = 600
     ba_iterations: int = 4
     pixel_sigma: float = 1.0
     huber_k: float = 1.345

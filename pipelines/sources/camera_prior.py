@@ -13,8 +13,12 @@ known, the focal length is observable from image motion only through the camera'
 length). Driving is mostly forward translation with a small yaw; on the first five
 seconds of KITTI 06 (nearly straight) the two-view self-calibration cost of
 Mendonça and Cipolla changes by about 2 % over focal lengths from 0.6x to 1.7x the
-true one, with its minimum at 0.7x, so no estimate from such a clip can be trusted. The prior is stated, loud
-and overridable (``hfov=``, ``height_m=``, or a calibration file), and the card says
+true one, with its minimum at 0.7x, so no estimate from such a clip can be trusted. A turn does not
+rescue two-view estimates either: a camera that yaws while it moves over the road keeps its optical
+axes in one plane, a critical motion for the focal length (Newsam, Huynh, Brooks and Pan, 1996). In a
+simulation with 10 degrees of yaw between two views and 0.3 px of noise, neither that cost nor the
+epipolar error of the essential matrix fitted at each focal length had its minimum near the true one.
+The prior is stated, loud and overridable (``hfov=``, ``height_m=``, or a calibration file), and the card says
 which recordings use it.
 
 The defaults: a 70 degree horizontal field of view is a phone's main camera filming
