@@ -30,12 +30,14 @@ class VOConfig:
     min_tri_angle_deg: float = 0.6
     max_reproj_px: float = 2.0
     # Sliding window: keyframes optimised jointly; landmarks per optimisation. More landmarks
-    # hold each window's poses more firmly: on KITTI06 (10 runs, 2 % of the track ids
-    # dropped) 200 / 400 / 600 gave a mean Sim(3) ATE of 0.046 / 0.037 / 0.031 m and a worst run
-    # of 0.077 / 0.043 / 0.034 m, on three synthetic seeds a worst run of 0.87 / 0.63 / 0.58 % of
-    # the path, for about a fifth more VO time at 600.
+    # hold each window's poses more firmly. On KITTI06 (10 runs, 2 % of the track ids dropped)
+    # 200 / 300 / 400 / 600 gave a mean Sim(3) ATE of 0.046 / 0.035 / 0.037 / 0.031 m (worst run
+    # 0.077 / 0.044 / 0.043 / 0.034 m), but a metric ATE from the camera height of 0.27 / 0.70 /
+    # 0.61 / 1.66 % of the path: the road heights move with the map. 400 keeps both within the
+    # issue's targets (chosen on that clip: no other real one has ground truth) for about a
+    # tenth more VO time; on three synthetic seeds the worst of 15 runs went 0.87 -> 0.63 %.
     window: int = 6
-    max_ba_landmarks: int = 600
+    max_ba_landmarks: int = 400
     ba_iterations: int = 4
     pixel_sigma: float = 1.0
     huber_k: float = 1.345
