@@ -52,7 +52,10 @@ def test_pose_graph_estimates_pitch_and_height_when_the_source_has_none(tmp_path
     # seed 2: free driving, a bend, a swerve. Since the ego stops for visible causes, seed 1's
     # first 10 s are a sharp bend and a long stop, where the road planes give -0.006 rad from
     # 25 frames (spread 0.05 rad): a known weakness of the estimator on such drives.
-    cfg = load_config(None, [f"build.workdir={tmp_path / 'w'}", "build.workers=1",
+    # The VO keeps its old 200 landmarks per window here: this checks the pose graph's estimate
+    # and its records on a fixed map. On this 256x128 clip the default 400 reads 0.047 rad
+    # (0.037 at 200); at 512x256 both read 0.045.
+    cfg = load_config(None, [f"build.workdir={tmp_path / 'w'}", "build.workers=1", "vo.max_ba_landmarks=200",
                              'recordings=["synthetic:seed=2,frames=100,width=256,height=128"]',
                              'splits.train=["synth-s0002"]', "splits.required=[train]"], p.config_classes())
     report = build(p, cfg)
