@@ -205,12 +205,15 @@ def truck_turn_ours(truck_turn):
     return _vo_runs(*truck_turn)
 
 
+# Few landmarks per window (the default until the KITTI06 runs showed 400 holding the poses
+# better): there the truck's points and the scale drift weigh most, so the checks that counter
+# them show their effect most clearly.
+FEW_LANDMARKS = 200
+
+
 @pytest.fixture(scope="module")
 def truck_turn_small(truck_turn):
-    """Few landmarks per window (200, the default until the KITTI06 runs showed 400 holding the
-    poses better): there the truck's points and the scale drift weigh most, so the checks
-    that counter them show their effect most clearly."""
-    return _vo_runs(*truck_turn, max_ba_landmarks=200)
+    return _vo_runs(*truck_turn, max_ba_landmarks=FEW_LANDMARKS)
 
 
 def test_vo_keeps_a_moving_truck_out_of_its_map(truck_turn, truck_turn_ours, truck_turn_small):
@@ -219,13 +222,13 @@ def test_vo_keeps_a_moving_truck_out_of_its_map(truck_turn, truck_turn_ours, tru
     # clip ends in the truck's turn, the hardest part. Default settings: measured 0.62 %
     # (0.68 % without the check).
     assert truck_turn_ours["ate_pct"] < 1.0, truck_turn_ours
-    without = _vo_runs(*truck_turn, max_ba_landmarks=200, multiview_check=False, strikes=0)["ate_pct"]
+    without = _vo_runs(*truck_turn, max_ba_landmarks=FEW_LANDMARKS, multiview_check=False, strikes=0)["ate_pct"]
     assert truck_turn_small["ate_pct"] < 0.6 * without, (truck_turn_small, without)  # measured: 2.2 % vs 4.2 %
 
 
 def test_vo_holds_its_scale_by_the_road(truck_turn, truck_turn_ours, truck_turn_small):
     """With the pitch known, the window is rescaled so the camera height over the road stays put."""
-    without = _vo_runs(*truck_turn, max_ba_landmarks=200, road_scale=False)["stray"]
+    without = _vo_runs(*truck_turn, max_ba_landmarks=FEW_LANDMARKS, road_scale=False)["stray"]
     assert truck_turn_small["stray"] < 0.85 * without, (truck_turn_small, without)  # measured: 0.07 vs 0.10
     # with the default 400 landmarks the map drifts less on its own; the hold still helps
     without = _vo_runs(*truck_turn, road_scale=False)["stray"]

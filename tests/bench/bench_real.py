@@ -44,8 +44,7 @@ log = logging.getLogger(__name__)
 SOURCES = ["models/tokenizer_train.py", "models/vqvae.py", "models/vqvae_config.py", "pipelines/sources/camvid.py",
            "pipelines/odometry.py", "pipelines/sources/video.py", "pipelines/sources/camera_prior.py",
            "pipelines/sources/kitti.py", "pipelines/sources/calib.py", "pipelines/stages", "pipelines/runner.py",
-           "pipelines/engine.py", "autolabel/tracking.py", "autolabel/vo.py", "autolabel/vo_config.py",
-           "autolabel/pose_graph.py",
+           "pipelines/engine.py", "autolabel/tracking.py", "autolabel/vo.py", "autolabel/pose_graph.py",
            "autolabel/scale.py"]
 PER_RECORDING = ("ingest", "tracks", "vo", "pose_graph", "depth", "segmentation", "trajectories", "importance")
 DRIVE_FRAMES = 71_000
