@@ -574,6 +574,9 @@ def odometry(
     recording: str = typer.Argument(..., help="Recording spec, e.g. kitti:../shared/data/kitti06"),
     out: Path = typer.Option(..., "--out", "-o", help="Output folder."),
     set_: list[str] = typer.Option([], "--set", help="tracks.KEY=VALUE or vo.KEY=VALUE, e.g. --set vo.window=8."),
+    self_calibration: bool = typer.Option(True, "--self-calibration/--no-self-calibration",
+                                          help="Without a calibration file, estimate the focal length from the "
+                                               "video (else keep the assumed field of view)."),
 ):
     """Visual odometry on every frame of a recording: poses.txt, vo.parquet, plots, metrics.
 
@@ -595,7 +598,7 @@ def odometry(
         tcfg = from_dict(TrackerConfig, data.get("tracks"), "tracks")
         vcfg = from_dict(VOConfig, data.get("vo"), "vo")
         rec = open_recording(recording, cache_dir=Path("work") / "sources")
-        summary = run_odometry(rec, out, tcfg, vcfg, progress=True)
+        summary = run_odometry(rec, out, tcfg, vcfg, progress=True, self_calibrate=self_calibration)
     except D3navError as e:
         _fail(e)
         return

@@ -10,8 +10,11 @@ line per input frame), runs the VO and writes into ``out``:
   road plane when the source gives none, ``metric.json`` says how the scale was fixed,
 - ``camera.json``: the camera the run used, keys ``fx``, ``fy``, ``cx``, ``cy``, ``width``,
   ``height`` (pixels of the input frames), ``dist``, ``source`` (``file``: the recording's
-  calibration; ``prior`` / ``spec``: assumed or stated field of view, see
-  :mod:`pipelines.sources.camera_prior`), ``calibration`` (the details), and the camera
+  calibration; ``self-calibrated``: no calibration, the focal length estimated from the
+  video's tracks, ``calibration.intrinsics`` has its standard deviation and rounds;
+  ``prior`` / ``spec``: assumed or stated field of view, see
+  :mod:`pipelines.sources.camera_prior`; a prior that could not be replaced by an estimate
+  says why in ``calibration.intrinsics.self_calibration``), ``calibration`` (the details), and the camera
   height / pitch with their sources,
 - ``vo.parquet`` (per-frame outputs, see pipelines/stages/vo.py), ``landmarks.parquet``,
 - ``tracks.png`` (tracks drawn on a frame),
@@ -55,9 +58,11 @@ def ground_truth_poses(rec) -> np.ndarray | None:
 
 
 def run_odometry(rec, out: Path, tracker: TrackerConfig = TrackerConfig(), vo: VOConfig = VOConfig(),
-                 progress: bool = False) -> dict:
+                 progress: bool = False, self_calibrate: bool = True) -> dict:
     """Track and run the VO on every frame of ``rec``; write the outputs listed in the module
-    docstring into ``out``; returns a summary (frames, seconds, counts, metrics)."""
+    docstring into ``out``; returns a summary (frames, seconds, counts, metrics). A recording
+    whose camera is the no-calibration prior has its focal length estimated from its tracks
+    first (``self_calibrate``; :func:`pipelines.sources.camera_prior.self_calibrated`)."""
     from pipelines.contracts.errors import D3navError
 
     out = Path(out)
@@ -67,7 +72,7 @@ def run_odometry(rec, out: Path, tracker: TrackerConfig = TrackerConfig(), vo: V
     tmp = out.with_name(f".tmp-{out.name}-{uuid.uuid4().hex[:8]}")
     tmp.mkdir()
     try:
-        summary = _run_odometry(rec, tmp, tracker, vo, progress)
+        summary = _run_odometry(rec, tmp, tracker, vo, progress, self_calibrate)
         out.mkdir(exist_ok=True)
         made = sorted(p.name for p in tmp.iterdir())
         for name in made:
@@ -84,7 +89,7 @@ OUTPUTS = ("poses.txt", "causal_poses.txt", "metric_poses.txt", "metric.json", "
            LANDMARKS_FILE, "tracks.png", "birdseye.png", "metrics.json")
 
 
-def _run_odometry(rec, out: Path, tracker: TrackerConfig, vo: VOConfig, progress: bool) -> dict:
+def _run_odometry(rec, out: Path, tracker: TrackerConfig, vo: VOConfig, progress: bool, self_calibrate: bool) -> dict:
     from pipelines.stages.tracks import track_recording
     from pipelines.stages.vo import vo_from_tracks, write_vo
 
@@ -99,10 +104,17 @@ def _run_odometry(rec, out: Path, tracker: TrackerConfig, vo: VOConfig, progress
     t0 = time.perf_counter()
     table = track_recording(rec, np.arange(n), tracker, bar=bar)
     t1 = time.perf_counter()
-    res = vo_from_tracks(table, n, rec.camera, vo, bar=bar, pitch_rad=rec.camera_pitch_rad)
+    camera, calibration = rec.camera, rec.calibration
+    if self_calibrate:
+        from pipelines.sources.camera_prior import self_calibrated
+
+        camera, calibration = self_calibrated(rec.id, table, camera, calibration, vo, rec.camera_pitch_rad,
+                                              timestamps_ns=rec.timestamps_ns)
+    t_cal = time.perf_counter()
+    res = vo_from_tracks(table, n, camera, vo, bar=bar, pitch_rad=rec.camera_pitch_rad)
     t2 = time.perf_counter()
     write_vo(out, res, rec.timestamps_ns)
-    fused = metric_poses(rec, res, table)
+    fused = metric_poses(rec, res, table, camera, calibration)
     metric = fused["result"].camera
     write_kitti_poses(out / "metric_poses.txt", metric)
     geometry = fused["camera_geometry"]
@@ -110,12 +122,13 @@ def _run_odometry(rec, out: Path, tracker: TrackerConfig, vo: VOConfig, progress
         "scale_source": fused["result"].counts.get("scale_source"), "camera_height_m": fused["camera_height_m"],
         "camera_pitch_rad": fused["camera_pitch_rad"], "camera_geometry": geometry,
         "road_heights": fused["road_heights"], "warnings": fused["warnings"]}, indent=1, sort_keys=True, default=float))
-    camera = camera_record(rec, fused)
+    camera = camera_record(camera, calibration, fused)
     (out / "camera.json").write_text(json.dumps(camera, indent=1, sort_keys=True, default=float))
     for w in fused["warnings"]:
         log.warning("%s: %s", rec.id, w)
     t3 = time.perf_counter()
-    summary = {"frames": n, "tracking_s": t1 - t0, "vo_s": t2 - t1, "pose_graph_s": t3 - t2, "counts": res.counts,
+    summary = {"frames": n, "tracking_s": t1 - t0, "self_calibration_s": t_cal - t1, "vo_s": t2 - t_cal,
+               "pose_graph_s": t3 - t2, "counts": res.counts,
                "scale_source": fused["result"].counts.get("scale_source"),
                "camera_source": camera["source"]}
     import cv2
@@ -154,30 +167,31 @@ def _run_odometry(rec, out: Path, tracker: TrackerConfig, vo: VOConfig, progress
     return summary
 
 
-def metric_poses(rec, res, table: dict) -> dict:
+def metric_poses(rec, res, table: dict, camera=None, calibration: dict | None = None) -> dict:
     """The pose graph (:func:`pipelines.stages.pose_graph.fuse`) on this run's VO ``res`` and
-    track ``table``, with the recording's streams and camera height / pitch: its dict
+    track ``table``, with the recording's streams and camera height / pitch (``camera`` and
+    ``calibration``: the run's when not the recording's, e.g. self-calibrated): its dict
     (``result`` with ``camera`` (N, 4, 4) metres, ``camera_geometry``, ``warnings``, ...)."""
     from autolabel.pose_graph import PoseGraphConfig
     from pipelines.stages.pose_graph import fuse
 
+    camera = rec.camera if camera is None else camera
     cam = {"camera_height_m": rec.camera_height_m, "camera_pitch_rad": rec.camera_pitch_rad,
-           "calibration": rec.calibration}
+           "calibration": rec.calibration if calibration is None else calibration}
     n = len(res.flags)
     rh = res.road_height_causal if res.road_height_causal is not None else np.full(n, np.nan)
     return fuse(np.asarray(rec.timestamps_ns, np.int64), res.poses, res.causal, res.valid, rh,
-                res.landmark_ids, res.landmarks if len(res.landmarks) else np.zeros((0, 3)), table, rec.camera,
+                res.landmark_ids, res.landmarks if len(res.landmarks) else np.zeros((0, 3)), table, camera,
                 cam, rec.gps(), rec.imu(), rec.speed(), PoseGraphConfig(), 0)
 
 
-def camera_record(rec, fused: dict) -> dict:
-    """``camera.json`` of a run (module docstring)."""
-    c = rec.camera
-    intr = (rec.calibration.get("intrinsics") or {})
+def camera_record(c, calibration: dict, fused: dict) -> dict:
+    """``camera.json`` of a run (module docstring) with camera ``c`` and its ``calibration`` record."""
+    intr = (calibration.get("intrinsics") or {})
     source = intr.get("source", "file")
     return {"fx": c.fx, "fy": c.fy, "cx": c.cx, "cy": c.cy, "width": c.width, "height": c.height,
             "dist": list(c.dist), "source": "file" if source in ("file", "source") else source,
-            "calibration": rec.calibration, "camera_height_m": fused["camera_height_m"],
+            "calibration": calibration, "camera_height_m": fused["camera_height_m"],
             "camera_pitch_rad": fused["camera_pitch_rad"], "camera_geometry": fused["camera_geometry"]}
 
 

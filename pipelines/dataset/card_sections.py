@@ -326,7 +326,7 @@ def _estimated(text: str, rec: dict, what: str) -> str:
     (height, pitch or intrinsics) rather than the source's files."""
     geo = rec.get("camera_geometry") or ""
     for source, words in (("road_plane", "estimated from the road plane"), ("prior", "assumed: no calibration"),
-                          ("spec", "given in the spec")):
+                          ("spec", "given in the spec"), ("self-calibrated", "estimated from the video")):
         if f"{what}: {source}" in geo:
             return f"{text} ({words})"
     return text

@@ -7,19 +7,18 @@ told) a camera height above the road. Every stage downstream works with it; the
 trajectory comes out in metres through the camera-height scale, the camera pitch is
 estimated from the road plane by the pose graph.
 
-Why a prior and not a focal length estimated from the video: with the principal point
-known, the focal length is observable from image motion only through the camera's
-*rotation* (a purely translating camera produces the same tracks for every focal
-length). Driving is mostly forward translation with a small yaw; on the first five
-seconds of KITTI 06 (nearly straight) the two-view self-calibration cost of
-Mendonça and Cipolla changes by about 2 % over focal lengths from 0.6x to 1.7x the
-true one, with its minimum at 0.7x, so no estimate from such a clip can be trusted. A turn does not
-rescue two-view estimates either: a camera that yaws while it moves over the road keeps its optical
-axes in one plane, a critical motion for the focal length (Newsam, Huynh, Brooks and Pan, 1996). In a
-simulation with 10 degrees of yaw between two views and 0.3 px of noise, neither that cost nor the
-epipolar error of the essential matrix fitted at each focal length had its minimum near the true one.
-The prior is stated, loud and overridable (``hfov=``, ``height_m=``, or a calibration file), and the card says
-which recordings use it.
+The prior is where an uncalibrated recording starts, not where it stays:
+:func:`self_calibrated` estimates the focal length from the recording's own tracks
+(:mod:`autolabel.self_calibration`: rounds of VO and a bundle adjustment with the focal
+length free) and keeps the prior only when the video cannot determine it (a parked car, a
+few frames, too little parallax), saying why. Two-view estimates were tried first and do not
+work on driving: on the first five seconds of KITTI 06 (nearly straight) the self-calibration
+cost of Mendonça and Cipolla changes by about 2 % over focal lengths from 0.6x to 1.7x the
+true one, and a camera that yaws while it moves over the road keeps its optical axes in one
+plane, a critical motion for two views (Newsam, Huynh, Brooks and Pan, 1996). The bundle
+adjustment over tens of keyframes is what determines it. The prior and the estimate are
+stated, loud and overridable (``hfov=``, ``height_m=``, or a calibration file), and the card
+says which recordings use which.
 
 The defaults: a 70 degree horizontal field of view is a phone's main camera filming
 16:9 landscape (about 26 mm equivalent focal length; many phone dash-cam apps use it),
@@ -77,10 +76,15 @@ def prior_words(calibration: dict) -> str:
     """One sentence for logs and cards: what was assumed, or '' when the file gave everything."""
     parts = []
     intr = calibration.get("intrinsics") or {}
-    if intr.get("source") in ("prior", "spec"):
+    if intr.get("source") == "self-calibrated":
+        parts.append(f"focal length estimated from the video, fx = {intr['fx']:.1f} +- {intr['fx_sigma_px']:.1f} px "
+                     f"({intr['hfov_deg']:.1f} deg horizontal field of view; no calibration file)")
+    elif intr.get("source") in ("prior", "spec"):
         parts.append(f"intrinsics from a {intr['hfov_deg']:g} deg horizontal field of view "
                      f"({'given in the spec' if intr['source'] == 'spec' else 'assumed, no calibration file'}; "
                      f"fx = {intr['fx']:.1f} px)")
+        if intr.get("self_calibration"):
+            parts[-1] += f"; not estimated from the video: {intr['self_calibration']['reason']}"
     ht = calibration.get("height") or {}
     if ht.get("source") in ("prior", "spec"):
         parts.append(f"camera height {ht['value']:g} m ({'given in the spec' if ht['source'] == 'spec' else 'assumed'})")
@@ -98,3 +102,63 @@ def announce(where: Path, msg: str, report, loud: bool = True) -> None:
     log.log(logging.WARNING if loud and key not in _TOLD else logging.DEBUG, "%s: %s", where, msg)
     _TOLD.add(key)
     report.notes.append(msg)
+
+
+MAX_SELF_CALIB_INTERVAL_S = 0.2  # frames further apart than this (under 5 Hz) are not self-calibrated
+
+
+def self_calibrated(rec_id: str, table: dict, camera: CameraModel, calibration: dict, vo=None,
+                    pitch_rad: float | None = None, timestamps_ns=None) -> tuple[CameraModel, dict]:
+    """The camera of a recording whose intrinsics are the prior (``calibration["intrinsics"]
+    ["source"] == "prior"``), its focal length estimated from the recording's track ``table``
+    (:mod:`autolabel.self_calibration`), and the calibration record saying how. When the
+    estimate is not determined (too short, too straight, a parked car) the prior stays, a
+    warning says why and the record keeps it (``intrinsics.self_calibration``). Other cameras
+    (a file, a stated field of view) are returned unchanged. ``timestamps_ns`` (the tracked
+    frames' times): frames more than ``MAX_SELF_CALIB_INTERVAL_S`` apart (a 1 Hz image
+    sequence such as CamVid's) are not tried: tracks across a second of driving are not
+    reliable enough, and on CamVid's drives such estimates disagreed by 50 %."""
+    from dataclasses import replace
+
+    import numpy as np
+
+    from autolabel.self_calibration import self_calibrate
+    from autolabel.vo_config import VOConfig, vo_settings
+
+    intr = dict(calibration.get("intrinsics") or {})
+    if intr.get("source") != "prior":
+        return camera, calibration
+    if timestamps_ns is not None and len(timestamps_ns) > 1:
+        dt = float(np.median(np.diff(np.asarray(timestamps_ns, np.int64)))) / 1e9
+        if dt > MAX_SELF_CALIB_INTERVAL_S:
+            why = (f"frames {dt:.2f} s apart: the focal length is estimated from video-rate frames "
+                   f"(at most {MAX_SELF_CALIB_INTERVAL_S:g} s apart) only")
+            log.warning("%s: %s; keeping the assumed %g deg field of view", rec_id, why,
+                        intr.get("hfov_deg", PRIOR_HFOV_DEG))
+            return camera, {**calibration, "intrinsics": {**intr, "self_calibration": {
+                "accepted": False, "reason": why, "prior_fx": camera.fx, "rounds": []}}}
+    frame = np.asarray(table["frame"])
+    n = int(frame.max()) + 1 if len(frame) else 0
+    bounds = np.searchsorted(frame, np.arange(n + 1))  # the table is sorted by frame
+    uv = np.stack([np.asarray(table["u"], np.float64), np.asarray(table["v"], np.float64)], axis=1)
+    ids = np.asarray(table["track_id"], np.int64)
+    seq = [(ids[a:b], uv[a:b]) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+    cfg, pitch = vo_settings(vo or VOConfig(), pitch_rad)
+    est = self_calibrate(seq, camera.K, camera.width, cfg, pitch)
+    record = {k: v for k, v in est.to_dict().items() if k != "fx"}
+    out = dict(calibration)
+    if not est.accepted:
+        log.warning("%s: the focal length could not be estimated from the video (%s); keeping the assumed "
+                    "%g deg field of view (fx = %.1f px). State yours with hfov= or a calibration file.",
+                    rec_id, est.reason, intr.get("hfov_deg", PRIOR_HFOV_DEG), camera.fx)
+        out["intrinsics"] = {**intr, "self_calibration": record}
+        return camera, out
+    hfov = math.degrees(2 * math.atan(camera.width / 2 / est.fx))
+    log.warning("%s: no calibration file: focal length estimated from the video, fx = %.1f +- %.1f px "
+                "(%.1f deg field of view; the prior was %g deg)", rec_id, est.fx, est.sigma_px, hfov,
+                intr.get("hfov_deg", PRIOR_HFOV_DEG))
+    out["intrinsics"] = {"source": "self-calibrated", "fx": est.fx, "fx_sigma_px": est.sigma_px,
+                         "hfov_deg": hfov, "prior_hfov_deg": intr.get("hfov_deg"),
+                         "how": est.reason + "; square pixels, principal point at the image centre, no distortion",
+                         "self_calibration": record}
+    return replace(camera, fx=est.fx, fy=est.fx), out

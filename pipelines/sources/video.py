@@ -48,7 +48,9 @@ phone videos.
   distortion, a 70 degree horizontal field of view (``hfov=DEG`` to state yours) and a
   1.3 m camera height (``height_m=M``); pitch from the road plane downstream. The
   recording's :attr:`calibration` records what was assumed, a warning says so and the
-  report keeps a note (the manifest and the card show both).
+  report keeps a note (the manifest and the card show both). The build's ``ingest`` stage
+  and ``d3nav odometry`` then estimate the focal length from the video when no ``hfov``
+  was stated (:func:`pipelines.sources.camera_prior.self_calibrated`).
 """
 
 from __future__ import annotations

@@ -50,6 +50,9 @@ class IngestConfig:
     horizon_frac: float = 0.45
     # Keep at most this many frames (None = all).
     max_frames: int | None = None
+    # Without a calibration (the camera prior), estimate the focal length from the first frames'
+    # tracks (autolabel/self_calibration.py); False keeps the assumed field of view.
+    self_calibration: bool = True
 
     def __post_init__(self):
         if not self.fps > 0:
@@ -64,7 +67,7 @@ class IngestConfig:
 
 class Ingest(Stage):
     name = "ingest"
-    version = "1"
+    version = "2"
     scope = "recording"
     inputs = (RAW,)
     outputs = ("frames", "streams")
@@ -94,7 +97,9 @@ class Ingest(Stage):
             grid, src_idx = grid[keep], src_idx[keep]
         if cfg.max_frames is not None:
             grid, src_idx = grid[: cfg.max_frames], src_idx[: cfg.max_frames]
-        cam = rec.camera
+        cam, calibration = rec.camera, rec.calibration
+        if cfg.self_calibration and (calibration.get("intrinsics") or {}).get("source") == "prior":
+            cam, calibration = _self_calibrated(ctx, rec, src_idx)
         plan = crop_plan(cam.width, cam.height, cam.fy, cam.cy, rec.camera_pitch_rad,
                          horizon_frac=cfg.horizon_frac)
         cam_out = cam.scaled(plan.sx, plan.sy, plan.resized_w, plan.resized_h).cropped(
@@ -130,7 +135,7 @@ class Ingest(Stage):
             "crop_plan": plan.to_dict(),
             "camera_height_m": rec.camera_height_m,
             "camera_pitch_rad": rec.camera_pitch_rad,
-            "calibration": rec.calibration,
+            "calibration": calibration,
             "fps": cfg.fps,
         }, indent=1, sort_keys=True))
 
@@ -162,3 +167,23 @@ class Ingest(Stage):
             warnings.append(f"{gaps} grid times at {cfg.fps} Hz had no source frame within tolerance")
         return StageResult(counts=counts, warnings=warnings,
                            metrics={"max_abs_time_error_ms": float(np.abs(ts[src_idx] - grid).max() / 1e6)})
+
+
+def _self_calibrated(ctx, rec, src_idx: np.ndarray):
+    """The recording's camera with its focal length estimated from the tracks of its first
+    dataset-rate frames (the frames the VO will see), and the calibration record saying how
+    (:func:`pipelines.sources.camera_prior.self_calibrated`; default tracker and VO settings)."""
+    from autolabel.self_calibration import SelfCalibConfig
+    from autolabel.tracking import TrackerConfig
+    from pipelines.sources.camera_prior import MAX_SELF_CALIB_INTERVAL_S, self_calibrated
+    from pipelines.stages.tracks import track_recording
+
+    first = src_idx[:SelfCalibConfig().max_frames]
+    ts = np.asarray(rec.timestamps_ns)[first]
+    if len(ts) > 1 and np.median(np.diff(ts)) / 1e9 > MAX_SELF_CALIB_INTERVAL_S:  # said and recorded, not tried
+        return self_calibrated(ctx.recording_id, {}, rec.camera, rec.calibration, timestamps_ns=ts)
+    table = track_recording(rec, first, TrackerConfig(),
+                            bar=lambda it, **kw: ctx.bar(it, total=kw.get("total"), desc="self-calibration"))
+    return self_calibrated(ctx.recording_id, table, rec.camera, rec.calibration, None, rec.camera_pitch_rad,
+                           timestamps_ns=ts)
+

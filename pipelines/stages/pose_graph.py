@@ -226,7 +226,8 @@ def source_geometry(camera: dict) -> dict:
     """Height, pitch and intrinsics as the source gave them (``camera``: the frames'
     ``camera.json``): ``{"height": {"value", "source"}, "pitch": ..., "intrinsics": ...}``;
     ``source`` is ``source`` (the recording's own files), ``prior`` / ``spec`` (assumed or
-    stated in the spec, :mod:`pipelines.sources.camera_prior`) or ``unknown``."""
+    stated in the spec, :mod:`pipelines.sources.camera_prior`), ``self-calibrated`` (the focal
+    length estimated from the video) or ``unknown``."""
     h, p = camera.get("camera_height_m"), camera.get("camera_pitch_rad")
     calib = camera.get("calibration") or {}
     geo = {"height": {"value": h, "source": "source" if h is not None else "unknown"},
@@ -235,7 +236,7 @@ def source_geometry(camera: dict) -> dict:
     if (calib.get("height") or {}).get("source") in ("prior", "spec"):
         geo["height"].update({k: v for k, v in calib["height"].items() if k != "value"})
     intr = calib.get("intrinsics") or {}
-    if intr.get("source") in ("prior", "spec"):
+    if intr.get("source") in ("prior", "spec", "self-calibrated"):
         geo["intrinsics"] = dict(intr)
     return geo
 

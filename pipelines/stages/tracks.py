@@ -52,7 +52,7 @@ def per_frame(table: dict[str, np.ndarray], n_frames: int):
 
 class Tracks(Stage):
     name = "tracks"
-    version = "1"
+    version = "2"
     inputs = (RAW, "frames")
     outputs = ("tracks",)
     Config = TrackerConfig
@@ -71,7 +71,9 @@ class Tracks(Stage):
                                  "frame": table["frame"].astype(np.int32),
                                  "u": table["u"].astype(np.float32), "v": table["v"].astype(np.float32)}),
                        out / TRACKS_FILE)
-        (out / CAMERA_FILE).write_text(json.dumps(rec.camera.to_dict(), indent=1, sort_keys=True))
+        # the camera of the ingest stage: the source's, or its self-calibrated focal length
+        camera = json.loads((ctx.input("frames") / CAMERA_FILE).read_text())["source_camera"]
+        (out / CAMERA_FILE).write_text(json.dumps(camera, indent=1, sort_keys=True))
         n = len(src)
         per = np.bincount(table["frame"].astype(np.int64), minlength=n) if n else np.zeros(0)
         return StageResult(counts={"frames": int(n), "tracks": int(len(np.unique(table["track_id"]))),

@@ -6,10 +6,11 @@ height alone, and what labelling a real-resolution recording costs (KITTI 06, 12
   alignment (no scale fitted), percent of the path length. The only scale is KITTI's
   published 1.65 m camera height; the pitch comes from the road plane.
 - ``real.selfcalib_fx_err_pct`` / ``real.selfcalib_ate_ratio``: KITTI 06 written as an
-  MJPG video and opened with no calibration, so the camera is the assumed one of
-  :mod:`pipelines.sources.camera_prior` (d3nav does not estimate the focal length from the
-  video; the figure names are the issue's). The focal length error of that camera, and its
-  VO Sim(3) ATE over the same video opened with the true calibration.
+  MJPG video and opened with no calibration, so ``d3nav odometry`` starts from the assumed
+  camera of :mod:`pipelines.sources.camera_prior` and estimates the focal length from the
+  video (:mod:`autolabel.self_calibration`). The error of the focal length in its
+  ``camera.json``, and its VO Sim(3) ATE over the same video opened with the true
+  calibration.
 - ``real.s_per_frame.<stage>``: one build of the per-recording stages (ingest to importance,
   default configs, one worker, the segmenter a build in this checkout would use) on KITTI 06,
   seconds per frame from the manifest's stage times; ``real.projected_71k_frames_h`` sums them over the 71k frames of a one-hour-plus drive
@@ -45,7 +46,7 @@ SOURCES = ["models/tokenizer_train.py", "models/vqvae.py", "models/vqvae_config.
            "pipelines/odometry.py", "pipelines/sources/video.py", "pipelines/sources/camera_prior.py",
            "pipelines/sources/kitti.py", "pipelines/sources/calib.py", "pipelines/stages", "pipelines/runner.py",
            "pipelines/engine.py", "autolabel/tracking.py", "autolabel/vo.py", "autolabel/pose_graph.py",
-           "autolabel/scale.py"]
+           "autolabel/scale.py", "autolabel/self_calibration.py"]
 PER_RECORDING = ("ingest", "tracks", "vo", "pose_graph", "depth", "segmentation", "trajectories", "importance")
 DRIVE_FRAMES = 71_000
 
@@ -102,7 +103,8 @@ def bench_camera(quick: bool) -> list[Figure]:
             v = VideoRecording(video, calib, rec_id="kitti06")
             cv2.setRNGSeed(0)
             run_odometry(v, tmp / name)
-            runs[name] = (v.camera.fx, evaluate(read_kitti_poses(tmp / name / "poses.txt"), gt).ate_sim3_m,
+            cam = json.loads((tmp / name / "camera.json").read_text())
+            runs[name] = ((cam["fx"], cam["source"], cam["calibration"]["intrinsics"]), evaluate(read_kitti_poses(tmp / name / "poses.txt"), gt).ate_sim3_m,
                           read_kitti_poses(tmp / name / "metric_poses.txt"))
         if s is not None:
             m = s["metrics"]["metric"]
@@ -111,7 +113,13 @@ def bench_camera(quick: bool) -> list[Figure]:
             mm = evaluate(runs["calibrated"][2], gt)
             metric_pct, path_m, scale = 100 * mm.ate_se3_m / mm.path_length_m, mm.path_length_m, "camera_height"
     fx_true = rec.camera.fx
-    fx_assumed, ate_assumed, _ = runs["assumed"]
+    (fx_assumed, fx_source, intr), ate_assumed, _ = runs["assumed"]
+    sc = intr.get("self_calibration") or {}
+    how = (f"estimated from the video: {fx_assumed:.1f} +- {intr['fx_sigma_px']:.1f} px in {len(sc['rounds'])} rounds "
+           f"of VO + bundle adjustment with the focal length free, starting from the {PRIOR_HFOV_DEG:g} deg prior "
+           f"({sc['prior_fx']:.1f} px)" if fx_source == "self-calibrated" else
+           f"not estimated ({sc.get('reason', 'self-calibration did not run')}): the {PRIOR_HFOV_DEG:g} deg prior, "
+           f"fx {fx_assumed:.1f} px")
     _, ate_cal, _ = runs["calibrated"]
     return [
         Figure("real.kitti06_metric_ate_pct", metric_pct, "%", target=1.5, target_op="<=",
@@ -120,9 +128,8 @@ def bench_camera(quick: bool) -> list[Figure]:
                     "plane"),
         Figure("real.selfcalib_fx_err_pct", 100 * abs(fx_assumed - fx_true) / fx_true, "%", target=3.0,
                target_op="<=",
-               note=f"not a self-calibration: the camera assumed without a calibration file ({PRIOR_HFOV_DEG:g} deg "
-                    f"horizontal field of view) has fx {fx_assumed:.1f} px, KITTI's is {fx_true:.1f} px; d3nav does not "
-                    "estimate the focal length from the video (a nearly straight drive does not determine it)"),
+               note=f"KITTI 06 as an MJPG video ({n} frames) opened without a calibration: fx {how}; KITTI's is "
+                    f"{fx_true:.1f} px"),
         Figure("real.selfcalib_ate_ratio", ate_assumed / ate_cal, "x", target=1.2, target_op="<=",
                note=f"VO Sim(3) ATE on KITTI 06 as an MJPG video ({n} frames) opened without a calibration "
                     f"({ate_assumed:.4f} m) over the same video with the true one ({ate_cal:.4f} m)"),

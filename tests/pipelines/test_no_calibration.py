@@ -28,6 +28,11 @@ def test_camera_json_of_an_assumed_camera_becomes_its_geometry(tmp_path):
     assert "70 deg horizontal field of view" in words and "assumed" in words and "1.3 m" in words
     stated = prior_words(prior_record(960, 100.0, True, 1.6, True))
     assert "given in the spec" in stated and "assumed" not in stated
+    # a focal length estimated from the video (pipelines.sources.camera_prior.self_calibrated)
+    est = {**calib, "intrinsics": {"source": "self-calibrated", "fx": 693.0, "fx_sigma_px": 21.4, "hfov_deg": 83.0}}
+    geo = source_geometry({"camera_height_m": 1.3, "camera_pitch_rad": None, "calibration": est})
+    assert geometry_words(geo) == "height: prior, pitch: unknown, intrinsics: self-calibrated"
+    assert "focal length estimated from the video, fx = 693.0 +- 21.4 px" in prior_words(est)
 
 
 def test_the_card_says_which_recordings_have_an_assumed_camera():

@@ -161,6 +161,10 @@ def test_uncalibrated_videos_that_cannot_give_a_trajectory_say_why(rec, tmp_path
         s = run_odometry(VideoRecording(_video(tmp_path / "drive.avi", imgs)), tmp_path / "drive")
     cam = json.loads((tmp_path / "drive" / "camera.json").read_text())
     assert cam["source"] == "prior" and cam["calibration"]["intrinsics"]["hfov_deg"] == 70.0
+    # 40 frames of a 256x128 render: the focal length is tried and not determined; the prior stays, saying why
+    sc = cam["calibration"]["intrinsics"]["self_calibration"]
+    assert not sc["accepted"] and sc["reason"] and sc["rounds"] and cam["fx"] == sc["prior_fx"]
+    assert "the focal length could not be estimated from the video" in caplog.text
     assert cam["camera_height_m"] == 1.3 and cam["camera_geometry"]["height"]["source"] == "prior"
     assert s["camera_source"] == "prior"
     assert json.loads((tmp_path / "drive" / "metric.json").read_text())["scale_source"] == s["scale_source"]

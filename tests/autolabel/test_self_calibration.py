@@ -1,0 +1,80 @@
+"""The focal length estimated from a video's own tracks (autolabel/self_calibration.py), on
+KITTI 06 with its published calibration as the ground truth, and on clips that cannot give it."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from autolabel.self_calibration import self_calibrate
+from autolabel.tracking import KLTTracker
+from autolabel.vo_config import VOConfig, vo_settings
+from pipelines.sources.camera_prior import focal_from_hfov
+from tests.conftest import SHARED_DATA
+
+
+def _tracks(frames):
+    import cv2
+
+    cv2.setRNGSeed(0)
+    tr = KLTTracker()
+    return [tr.step(img) for img in frames]
+
+
+def _prior_K(camera, hfov_deg):
+    K = camera.K.copy()
+    K[0, 0] = K[1, 1] = focal_from_hfov(camera.width, hfov_deg)
+    return K
+
+
+@pytest.mark.skipif(not (SHARED_DATA / "kitti06").exists(), reason="needs ../shared/data/kitti06")
+def test_kitti06_focal_length_from_the_video_within_3_percent():
+    """KITTI 06's 51 frames (59 m, 1.3 deg of yaw in all) from the 70 deg prior (fx 875 px,
+    24 % too long): the estimate lands within 3 % of the published 707.1 px, its standard
+    deviation says so, and it is far nearer than the prior it started from."""
+    from pipelines.sources.kitti import KittiRecording
+
+    rec = KittiRecording(SHARED_DATA / "kitti06")
+    seq = _tracks([img for _, img in rec.frames()])
+    cfg, pitch = vo_settings(VOConfig(), rec.camera_pitch_rad)
+    est = self_calibrate(seq, _prior_K(rec.camera, 70.0), rec.camera.width, cfg, pitch)
+    true = rec.camera.fx
+    assert est.accepted, est.reason
+    assert abs(est.fx - true) / true < 0.03, (est.fx, true, est.rounds)
+    assert 0 < est.sigma_px < 0.08 * est.fx and abs(est.fx - true) < 3 * est.sigma_px
+    assert abs(est.prior_fx - true) / true > 0.2 and len(est.rounds) >= 2
+    assert "bundle adjustment with the focal length free" in est.reason
+
+
+def test_a_parked_car_keeps_the_prior_and_says_why():
+    """No motion, nothing to adjust: the prior is returned, not accepted, with the reason."""
+    from pipelines.sources.spec import open_recording
+
+    rec = open_recording("synthetic:seed=3,frames=2,width=256,height=128", cache_dir=None)
+    img = next(iter(rec.frames()))[1]
+    seq = _tracks([img] * 20)
+    K = _prior_K(rec.camera, 70.0)
+    est = self_calibrate(seq, K, rec.camera.width, VOConfig(), 0.0)
+    assert not est.accepted and est.fx == K[0, 0] and math.isnan(est.sigma_px)
+    assert "too little to adjust" in est.reason and est.rounds[0]["keyframes"] < 8
+    assert np.isfinite(est.to_dict()["prior_fx"])
+
+
+def test_a_one_hertz_image_sequence_is_not_self_calibrated(caplog):
+    """Frames a second apart (CamVid's labelled drives): not tried, the prior stays, and the
+    calibration record and the log say why; a calibration from a file is never touched."""
+    import logging
+
+    from pipelines.sources.camera_prior import prior_camera, prior_record, prior_words, self_calibrated
+
+    cam, calib = prior_camera(480, 360), prior_record(480, 70.0, False, 1.3, False)
+    with caplog.at_level(logging.WARNING):
+        out_cam, out = self_calibrated("seq", {}, cam, calib, timestamps_ns=np.arange(5) * 10**9)
+    sc = out["intrinsics"]["self_calibration"]
+    assert out_cam == cam and out["intrinsics"]["source"] == "prior" and not sc["accepted"]
+    assert "frames 1.00 s apart" in sc["reason"] and "frames 1.00 s apart" in caplog.text
+    assert "not estimated from the video: frames 1.00 s apart" in prior_words(out)
+    own = {"intrinsics": {"source": "file"}}
+    assert self_calibrated("kitti", {}, cam, own) == (cam, own)
