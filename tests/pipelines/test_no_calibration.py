@@ -3,10 +3,15 @@ the assumed camera, and how the card shows it (the source side is in tests/sourc
 
 from __future__ import annotations
 
+import json
+
+import pytest
+
 from pipelines.contracts.licence import Licence
 from pipelines.dataset.card_sections import sources_section
 from pipelines.sources.camera_prior import prior_record, prior_words
 from pipelines.stages.pose_graph import geometry_words, read_camera_geometry, source_geometry
+from tests.conftest import SHARED_DATA
 
 
 def test_camera_json_of_an_assumed_camera_becomes_its_geometry(tmp_path):
@@ -51,3 +56,56 @@ def test_the_card_says_which_recordings_have_an_assumed_camera():
     assert "(assumed: no calibration)" in row and "(estimated from the road plane)" in row
     other = next(line for line in text.splitlines() if line.startswith("| `calibrated`"))
     assert "assumed" not in other and "estimated" not in other
+
+
+@pytest.mark.skipif(not (SHARED_DATA / "kitti06").exists(), reason="needs ../shared/data/kitti06")
+def test_a_build_of_an_uncalibrated_video_estimates_its_focal_length_for_every_stage(tmp_path):
+    """KITTI 06 written as a video with no calibration, built by the DAG (ingest, tracks): the
+    ingest stage estimates the focal length (within 3 % of KITTI's 707.1 px, from the 70 deg
+    prior's 875.5 px), the frames' camera.json and the tracks stage's camera carry it, the
+    128x256 intrinsics follow it, and the geometry words say so; ``ingest.self_calibration=false``
+    keeps the prior."""
+    import cv2
+
+    from pipelines.cli import _planned
+    from pipelines.config import load_config
+    from pipelines.engine import Pipeline
+    from pipelines.runner import build
+    from pipelines.sources.kitti import KittiRecording
+    from pipelines.stages.ingest import CAMERA_FILE, Ingest
+    from pipelines.stages.tracks import Tracks
+
+    kitti = KittiRecording(SHARED_DATA / "kitti06")
+    video = tmp_path / "kitti06.avi"
+    first = kitti.frame(0)
+    vw = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (first.shape[1], first.shape[0]))
+    for _, img in kitti.frames():
+        vw.write(cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    vw.release()
+
+    def built(*overrides):
+        p = Pipeline([Ingest(), Tracks()])
+        cfg = load_config(None, [f"build.workdir={tmp_path / 'w'}", "build.workers=1", *overrides],
+                          p.config_classes())
+        cfg = _planned([str(video)], cfg, tmp_path)
+        report = build(p, cfg, base_dir=tmp_path)
+        assert report.ok, [(o.task.label, o.error) for o in report.outcomes if o.status == "failed"]
+        rid = report.registry.entries[0].id
+        frames = json.loads((report.output_dir("ingest", rid) / "frames" / CAMERA_FILE).read_text())
+        tracks = json.loads((report.output_dir("tracks", rid) / "tracks" / CAMERA_FILE).read_text())
+        return frames, tracks
+
+    frames, tracks = built()
+    intr = frames["calibration"]["intrinsics"]
+    fx = frames["source_camera"]["fx"]
+    assert intr["source"] == "self-calibrated" and intr["fx"] == fx == tracks["fx"] == tracks["fy"]
+    assert abs(fx - kitti.camera.fx) / kitti.camera.fx < 0.03 and 0 < intr["fx_sigma_px"] < 0.08 * fx
+    assert intr["self_calibration"]["accepted"] and intr["prior_hfov_deg"] == 70.0
+    small = frames["camera_128x256"]
+    plan = frames["crop_plan"]
+    assert small["fx"] == pytest.approx(fx * plan["resized_w"] / plan["src_w"], rel=1e-9)
+    assert "intrinsics: self-calibrated" in geometry_words(source_geometry(frames))
+    assert "focal length estimated from the video" in prior_words(frames["calibration"])
+
+    frames, tracks = built("ingest.self_calibration=false")
+    assert frames["calibration"]["intrinsics"]["source"] == "prior" and tracks["fx"] == pytest.approx(875.45, abs=0.1)
