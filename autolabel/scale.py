@@ -82,7 +82,8 @@ def road_plane(points_cam: np.ndarray, pitch_rad: float, rng: np.random.Generato
     best_n, best_h, best_in = None, np.nan, 0
     for _ in range(iterations):
         a, b, c = P[rng.choice(len(P), 3, replace=False)]
-        n = np.cross(b - a, c - a)
+        u, w = b - a, c - a  # their cross product, written out: np.cross costs ~15 us a call here
+        n = np.array([u[1] * w[2] - u[2] * w[1], u[2] * w[0] - u[0] * w[2], u[0] * w[1] - u[1] * w[0]])
         norm = np.linalg.norm(n)
         if norm < 1e-12:
             continue

@@ -236,6 +236,15 @@ def sources_section(recs: list[dict], per_lic: dict[str, Licence], fps: float) -
                    f"horizontal field of view and, unless given, a {PRIOR_HEIGHT_M:g} m camera height; pitch from "
                    "the road plane), so their trajectories carry the error of that assumption. Give `calib=` or "
                    "`hfov=` in the spec to replace it.")
+    estimated = sorted(r["recording_id"] for r in recs
+                       if "intrinsics: self-calibrated" in (r.get("camera_geometry") or ""))
+    if estimated:
+        blocks += (f" **Focal length estimated from the video** for {', '.join(f'`{a}`' for a in estimated)}: "
+                   "no calibration file, so the ingest stage ran the VO and a bundle adjustment with the focal "
+                   "length free over the first frames (square pixels, principal point at the centre, no "
+                   "distortion assumed); the fx, fy in the table is that estimate, and each recording's "
+                   "`camera.json` (ingest) holds its standard deviation and rounds. Give `calib=` in the spec to "
+                   "replace it.")
     return ("\n".join(lines) + f"\n\nEvery recording is resampled by timestamp to {fps:g} Hz; splits are by "
             f"recording (no recording is in two splits).{blocks} The fingerprint hashes the raw files the source "
             "reads (paths, sizes and sampled content).\n\n" + table)

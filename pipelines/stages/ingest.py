@@ -165,8 +165,19 @@ class Ingest(Stage):
         warnings = list(rep["notes"])
         if gaps:
             warnings.append(f"{gaps} grid times at {cfg.fps} Hz had no source frame within tolerance")
-        return StageResult(counts=counts, warnings=warnings,
-                           metrics={"max_abs_time_error_ms": float(np.abs(ts[src_idx] - grid).max() / 1e6)})
+        metrics = {"max_abs_time_error_ms": float(np.abs(ts[src_idx] - grid).max() / 1e6)}
+        intr = calibration.get("intrinsics") or {}
+        if "self_calibration" in intr:  # the manifest keeps what was estimated, or why not
+            sc = intr["self_calibration"]
+            if intr.get("source") == "self-calibrated":
+                warnings.append(f"focal length estimated from the video: fx = {intr['fx']:.1f} +- "
+                                f"{intr['fx_sigma_px']:.1f} px ({intr['hfov_deg']:.1f} deg field of view)")
+                metrics.update(self_calibrated_fx_px=float(intr["fx"]), self_calibrated_fx_sigma_px=float(
+                    intr["fx_sigma_px"]))
+            else:
+                warnings.append(f"focal length not estimated from the video ({sc['reason']}): the assumed "
+                                f"{intr.get('hfov_deg', 70.0):g} deg field of view stays")
+        return StageResult(counts=counts, warnings=warnings, metrics=metrics)
 
 
 def _self_calibrated(ctx, rec, src_idx: np.ndarray):

@@ -67,7 +67,12 @@ def test_a_one_hertz_image_sequence_is_not_self_calibrated(caplog):
     calibration record and the log say why; a calibration from a file is never touched."""
     import logging
 
-    from pipelines.sources.camera_prior import prior_camera, prior_record, prior_words, self_calibrated
+    from pipelines.sources.camera_prior import (
+        prior_camera,
+        prior_record,
+        prior_words,
+        self_calibrated,
+    )
 
     cam, calib = prior_camera(480, 360), prior_record(480, 70.0, False, 1.3, False)
     with caplog.at_level(logging.WARNING):

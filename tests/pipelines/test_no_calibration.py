@@ -56,6 +56,13 @@ def test_the_card_says_which_recordings_have_an_assumed_camera():
     assert "(assumed: no calibration)" in row and "(estimated from the road plane)" in row
     other = next(line for line in text.splitlines() if line.startswith("| `calibrated`"))
     assert "assumed" not in other and "estimated" not in other
+    assert "Focal length estimated" not in text
+    recs.append(rec("dashcam", "height: prior, pitch: road_plane, intrinsics: self-calibrated"))
+    text = sources_section(recs, {"video": Licence("unknown")}, 10.0)
+    assert "**Focal length estimated from the video** for `dashcam`:" in text
+    assert "`dashcam`" not in text.split("**No calibration**")[1].split(".")[0]
+    row = next(line for line in text.splitlines() if line.startswith("| `dashcam`"))
+    assert "(estimated from the video)" in row
 
 
 @pytest.mark.skipif(not (SHARED_DATA / "kitti06").exists(), reason="needs ../shared/data/kitti06")
@@ -91,11 +98,13 @@ def test_a_build_of_an_uncalibrated_video_estimates_its_focal_length_for_every_s
         report = build(p, cfg, base_dir=tmp_path)
         assert report.ok, [(o.task.label, o.error) for o in report.outcomes if o.status == "failed"]
         rid = report.registry.entries[0].id
+        said = next(o.result for o in report.outcomes if o.task.stage == "ingest").warnings
         frames = json.loads((report.output_dir("ingest", rid) / "frames" / CAMERA_FILE).read_text())
         tracks = json.loads((report.output_dir("tracks", rid) / "tracks" / CAMERA_FILE).read_text())
-        return frames, tracks
+        return frames, tracks, said
 
-    frames, tracks = built()
+    frames, tracks, said = built()
+    assert any(w.startswith("focal length estimated from the video: fx = ") for w in said)  # the manifest's
     intr = frames["calibration"]["intrinsics"]
     fx = frames["source_camera"]["fx"]
     assert intr["source"] == "self-calibrated" and intr["fx"] == fx == tracks["fx"] == tracks["fy"]
@@ -107,5 +116,5 @@ def test_a_build_of_an_uncalibrated_video_estimates_its_focal_length_for_every_s
     assert "intrinsics: self-calibrated" in geometry_words(source_geometry(frames))
     assert "focal length estimated from the video" in prior_words(frames["calibration"])
 
-    frames, tracks = built("ingest.self_calibration=false")
+    frames, tracks, said = built("ingest.self_calibration=false")
     assert frames["calibration"]["intrinsics"]["source"] == "prior" and tracks["fx"] == pytest.approx(875.45, abs=0.1)
