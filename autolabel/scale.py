@@ -80,25 +80,24 @@ def road_plane(points_cam: np.ndarray, pitch_rad: float, rng: np.random.Generato
     thr = rel_threshold * max(h0, 1e-9)
     cos_tilt = np.cos(np.radians(max_tilt_deg))
     best_n, best_h, best_in = None, np.nan, 0
-    for _ in range(iterations):
-        a, b, c = P[rng.choice(len(P), 3, replace=False)]
-        u, w = b - a, c - a  # their cross product, written out: np.cross costs ~15 us a call here
-        n = np.array([u[1] * w[2] - u[2] * w[1], u[2] * w[0] - u[0] * w[2], u[0] * w[1] - u[1] * w[0]])
-        norm = np.linalg.norm(n)
-        if norm < 1e-12:
-            continue
-        n /= norm
-        if n @ up < 0:
-            n = -n
-        if n @ up < cos_tilt:
-            continue
-        d = -(n @ a)  # plane n·X + d = 0; camera height = d for points below
-        if d <= 0:
-            continue
-        inl = np.abs(P @ n + d) < thr
-        k = int(inl.sum())
-        if k > best_in:
-            best_in, best_n, best_h = k, n, d
+    # all hypotheses at once: the same draws in the same order as one at a time, so the same
+    # planes win (a loop of 100 small numpy calls cost a tenth of the VO's time)
+    idx = np.array([rng.choice(len(P), 3, replace=False) for _ in range(iterations)]).reshape(-1, 3)
+    a, b, c = P[idx[:, 0]], P[idx[:, 1]], P[idx[:, 2]]
+    u, w = b - a, c - a
+    n = np.stack([u[:, 1] * w[:, 2] - u[:, 2] * w[:, 1], u[:, 2] * w[:, 0] - u[:, 0] * w[:, 2],
+                  u[:, 0] * w[:, 1] - u[:, 1] * w[:, 0]], axis=1)
+    norm = np.sqrt((n * n).sum(1))
+    ok = norm >= 1e-12
+    n[ok] /= norm[ok, None]
+    n[n @ up < 0] *= -1
+    d = -(n * a).sum(1)  # plane n·X + d = 0; camera height = d for points below
+    ok &= (n @ up >= cos_tilt) & (d > 0)
+    if ok.any():
+        cand = np.flatnonzero(ok)
+        counts = (np.abs(P @ n[cand].T + d[cand]) < thr).sum(0)
+        j = int(np.argmax(counts))  # the first of the best, as the loop kept it
+        best_in, best_n, best_h = int(counts[j]), n[cand[j]], float(d[cand[j]])
     if best_n is None or best_in < min_inliers:
         return float("nan"), 0, None
     # refine by least squares on the inliers
