@@ -20,6 +20,11 @@ published focal length from guesses of 55, 70 and 90 degrees of field of view, w
 marginal standard deviation of about 3.5 % (measured for this module; the bench group
 ``real`` holds the figure).
 
+The standard deviation is the adjustment's own (its marginal covariance for ``f``): it
+knows the pixel noise, not the bias of the VO's map it starts from. On KITTI 06 the error
+is within it (14 px against 21); on a synthetic drive (seed 1, 150 frames, 512x256) the
+estimate was 1.6 % long, five of its standard deviations. Read it as a floor on the error.
+
 The estimate is accepted only when it is determined: the marginal standard deviation of
 ``f`` (scaled by the measured reprojection error when that exceeds the assumed pixel
 noise) under ``max_sigma_rel`` of ``f``, the rounds converged, and the field of view it
