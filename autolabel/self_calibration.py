@@ -74,7 +74,17 @@ class FocalEstimate:
     estimate_fx: float = math.nan  # the last round's f even when not accepted
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        """As plain JSON values: NaN (unknown) becomes None, which every JSON reader accepts."""
+        def plain(x):
+            if isinstance(x, float) and not math.isfinite(x):
+                return None
+            if isinstance(x, dict):
+                return {k: plain(v) for k, v in x.items()}
+            if isinstance(x, list):
+                return [plain(v) for v in x]
+            return x
+
+        return plain(asdict(self))
 
 
 def refine_focal(frames_tracks: list, res, K: np.ndarray, cfg: SelfCalibConfig = SelfCalibConfig()) -> dict:

@@ -59,7 +59,8 @@ def test_a_parked_car_keeps_the_prior_and_says_why():
     est = self_calibrate(seq, K, rec.camera.width, VOConfig(), 0.0)
     assert not est.accepted and est.fx == K[0, 0] and math.isnan(est.sigma_px)
     assert "too little to adjust" in est.reason and est.rounds[0]["keyframes"] < 8
-    assert np.isfinite(est.to_dict()["prior_fx"])
+    d = est.to_dict()
+    assert np.isfinite(d["prior_fx"]) and d["sigma_px"] is None and d["estimate_fx"] is None  # JSON, no NaN
 
 
 def test_a_one_hertz_image_sequence_is_not_self_calibrated(caplog):
