@@ -107,10 +107,11 @@ def announce(where: Path, msg: str, report, loud: bool = True) -> None:
 MAX_SELF_CALIB_INTERVAL_S = 0.2  # frames further apart than this (under 5 Hz) are not self-calibrated
 
 
-def self_calibrated(rec_id: str, table: dict, camera: CameraModel, calibration: dict, vo=None,
+def self_calibrated(rec_id: str, frames_tracks: list, camera: CameraModel, calibration: dict, vo=None,
                     pitch_rad: float | None = None, timestamps_ns=None) -> tuple[CameraModel, dict]:
     """The camera of a recording whose intrinsics are the prior (``calibration["intrinsics"]
-    ["source"] == "prior"``), its focal length estimated from the recording's track ``table``
+    ["source"] == "prior"``), its focal length estimated from the recording's tracks ``frames_tracks`` (``(ids (M,), pts (M, 2))``
+    per frame, pixels)
     (:mod:`autolabel.self_calibration`), and the calibration record saying how. When the
     estimate is not determined (too short, too straight, a parked car) the prior stays, a
     warning says why and the record keeps it (``intrinsics.self_calibration``). Other cameras
@@ -137,14 +138,8 @@ def self_calibrated(rec_id: str, table: dict, camera: CameraModel, calibration: 
                         intr.get("hfov_deg", PRIOR_HFOV_DEG))
             return camera, {**calibration, "intrinsics": {**intr, "self_calibration": {
                 "accepted": False, "reason": why, "prior_fx": camera.fx, "rounds": []}}}
-    frame = np.asarray(table["frame"])
-    n = int(frame.max()) + 1 if len(frame) else 0
-    bounds = np.searchsorted(frame, np.arange(n + 1))  # the table is sorted by frame
-    uv = np.stack([np.asarray(table["u"], np.float64), np.asarray(table["v"], np.float64)], axis=1)
-    ids = np.asarray(table["track_id"], np.int64)
-    seq = [(ids[a:b], uv[a:b]) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
     cfg, pitch = vo_settings(vo or VOConfig(), pitch_rad)
-    est = self_calibrate(seq, camera.K, camera.width, cfg, pitch)
+    est = self_calibrate(list(frames_tracks), camera.K, camera.width, cfg, pitch)
     record = {k: v for k, v in est.to_dict().items() if k != "fx"}
     out = dict(calibration)
     if not est.accepted:

@@ -185,16 +185,17 @@ def _self_calibrated(ctx, rec, src_idx: np.ndarray):
     dataset-rate frames (the frames the VO will see), and the calibration record saying how
     (:func:`pipelines.sources.camera_prior.self_calibrated`; default tracker and VO settings)."""
     from autolabel.self_calibration import SelfCalibConfig
-    from autolabel.tracking import TrackerConfig
+    from autolabel.tracking import KLTTracker, TrackerConfig
     from pipelines.sources.camera_prior import MAX_SELF_CALIB_INTERVAL_S, self_calibrated
-    from pipelines.stages.tracks import track_recording
 
     first = src_idx[:SelfCalibConfig().max_frames]
     ts = np.asarray(rec.timestamps_ns)[first]
     if len(ts) > 1 and np.median(np.diff(ts)) / 1e9 > MAX_SELF_CALIB_INTERVAL_S:  # said and recorded, not tried
-        return self_calibrated(ctx.recording_id, {}, rec.camera, rec.calibration, timestamps_ns=ts)
-    table = track_recording(rec, first, TrackerConfig(),
-                            bar=lambda it, **kw: ctx.bar(it, total=kw.get("total"), desc="self-calibration"))
-    return self_calibrated(ctx.recording_id, table, rec.camera, rec.calibration, None, rec.camera_pitch_rad,
+        return self_calibrated(ctx.recording_id, [], rec.camera, rec.calibration, timestamps_ns=ts)
+    # tracked here, as the tracks stage will track them (that stage reads this one's camera)
+    tr = KLTTracker(TrackerConfig())
+    seq = [tr.step(img) for _i, img in ctx.bar(rec.frames([int(i) for i in first]), total=len(first),
+                                               desc="self-calibration")]
+    return self_calibrated(ctx.recording_id, seq, rec.camera, rec.calibration, None, rec.camera_pitch_rad,
                            timestamps_ns=ts)
 

@@ -77,10 +77,10 @@ def test_a_one_hertz_image_sequence_is_not_self_calibrated(caplog):
 
     cam, calib = prior_camera(480, 360), prior_record(480, 70.0, False, 1.3, False)
     with caplog.at_level(logging.WARNING):
-        out_cam, out = self_calibrated("seq", {}, cam, calib, timestamps_ns=np.arange(5) * 10**9)
+        out_cam, out = self_calibrated("seq", [], cam, calib, timestamps_ns=np.arange(5) * 10**9)
     sc = out["intrinsics"]["self_calibration"]
     assert out_cam == cam and out["intrinsics"]["source"] == "prior" and not sc["accepted"]
     assert "frames 1.00 s apart" in sc["reason"] and "frames 1.00 s apart" in caplog.text
     assert "not estimated from the video: frames 1.00 s apart" in prior_words(out)
     own = {"intrinsics": {"source": "file"}}
-    assert self_calibrated("kitti", {}, cam, own) == (cam, own)
+    assert self_calibrated("kitti", [], cam, own) == (cam, own)
