@@ -107,6 +107,20 @@ def announce(where: Path, msg: str, report, loud: bool = True) -> None:
 MAX_SELF_CALIB_INTERVAL_S = 0.2  # frames further apart than this (under 5 Hz) are not self-calibrated
 
 
+def too_sparse_to_self_calibrate(timestamps_ns) -> str | None:
+    """Why frames at ``timestamps_ns`` (ns) are not self-calibrated (more than
+    ``MAX_SELF_CALIB_INTERVAL_S`` apart), or None when they are at video rate."""
+    import numpy as np
+
+    if timestamps_ns is None or len(timestamps_ns) < 2:
+        return None
+    dt = float(np.median(np.diff(np.asarray(timestamps_ns, np.int64)))) / 1e9
+    if dt <= MAX_SELF_CALIB_INTERVAL_S:
+        return None
+    return (f"frames {dt:.2f} s apart: the focal length is estimated from video-rate frames "
+            f"(at most {MAX_SELF_CALIB_INTERVAL_S:g} s apart) only")
+
+
 def self_calibrated(rec_id: str, frames_tracks: list, camera: CameraModel, calibration: dict, vo=None,
                     pitch_rad: float | None = None, timestamps_ns=None) -> tuple[CameraModel, dict]:
     """The camera of a recording whose intrinsics are the prior (``calibration["intrinsics"]
@@ -121,23 +135,18 @@ def self_calibrated(rec_id: str, frames_tracks: list, camera: CameraModel, calib
     reliable enough, and on CamVid's drives such estimates disagreed by 50 %."""
     from dataclasses import replace
 
-    import numpy as np
-
     from autolabel.self_calibration import self_calibrate
     from autolabel.vo_config import VOConfig, vo_settings
 
     intr = dict(calibration.get("intrinsics") or {})
     if intr.get("source") != "prior":
         return camera, calibration
-    if timestamps_ns is not None and len(timestamps_ns) > 1:
-        dt = float(np.median(np.diff(np.asarray(timestamps_ns, np.int64)))) / 1e9
-        if dt > MAX_SELF_CALIB_INTERVAL_S:
-            why = (f"frames {dt:.2f} s apart: the focal length is estimated from video-rate frames "
-                   f"(at most {MAX_SELF_CALIB_INTERVAL_S:g} s apart) only")
-            log.warning("%s: %s; keeping the assumed %g deg field of view", rec_id, why,
-                        intr.get("hfov_deg", PRIOR_HFOV_DEG))
-            return camera, {**calibration, "intrinsics": {**intr, "self_calibration": {
-                "accepted": False, "reason": why, "prior_fx": camera.fx, "rounds": []}}}
+    why = too_sparse_to_self_calibrate(timestamps_ns)
+    if why is not None:
+        log.warning("%s: %s; keeping the assumed %g deg field of view", rec_id, why,
+                    intr.get("hfov_deg", PRIOR_HFOV_DEG))
+        return camera, {**calibration, "intrinsics": {**intr, "self_calibration": {
+            "accepted": False, "reason": why, "prior_fx": camera.fx, "rounds": []}}}
     cfg, pitch = vo_settings(vo or VOConfig(), pitch_rad)
     est = self_calibrate(list(frames_tracks), camera.K, camera.width, cfg, pitch)
     record = {k: v for k, v in est.to_dict().items() if k != "fx"}

@@ -168,6 +168,8 @@ class Ingest(Stage):
         metrics = {"max_abs_time_error_ms": float(np.abs(ts[src_idx] - grid).max() / 1e6)}
         intr = calibration.get("intrinsics") or {}
         if "self_calibration" in intr:  # the manifest keeps what was estimated, or why not
+            from pipelines.sources.camera_prior import PRIOR_HFOV_DEG
+
             sc = intr["self_calibration"]
             if intr.get("source") == "self-calibrated":
                 warnings.append(f"focal length estimated from the video: fx = {intr['fx']:.1f} +- "
@@ -176,7 +178,7 @@ class Ingest(Stage):
                     intr["fx_sigma_px"]))
             else:
                 warnings.append(f"focal length not estimated from the video ({sc['reason']}): the assumed "
-                                f"{intr.get('hfov_deg', 70.0):g} deg field of view stays")
+                                f"{intr.get('hfov_deg', PRIOR_HFOV_DEG):g} deg field of view stays")
         return StageResult(counts=counts, warnings=warnings, metrics=metrics)
 
 
@@ -186,11 +188,11 @@ def _self_calibrated(ctx, rec, src_idx: np.ndarray):
     (:func:`pipelines.sources.camera_prior.self_calibrated`; default tracker and VO settings)."""
     from autolabel.self_calibration import SelfCalibConfig
     from autolabel.tracking import KLTTracker, TrackerConfig
-    from pipelines.sources.camera_prior import MAX_SELF_CALIB_INTERVAL_S, self_calibrated
+    from pipelines.sources.camera_prior import self_calibrated, too_sparse_to_self_calibrate
 
     first = src_idx[:SelfCalibConfig().max_frames]
     ts = np.asarray(rec.timestamps_ns)[first]
-    if len(ts) > 1 and np.median(np.diff(ts)) / 1e9 > MAX_SELF_CALIB_INTERVAL_S:  # said and recorded, not tried
+    if too_sparse_to_self_calibrate(ts):  # said and recorded by self_calibrated, no tracking
         return self_calibrated(ctx.recording_id, [], rec.camera, rec.calibration, timestamps_ns=ts)
     # tracked here, as the tracks stage will track them (that stage reads this one's camera)
     tr = KLTTracker(TrackerConfig())
