@@ -2,6 +2,7 @@
 
     python -m tests.bench.run                 # all groups, full budgets
     python -m tests.bench.run --only world    # one group (make bench BENCH=world)
+    python -m tests.bench.run --only real:camera   # one function of a group (bench_camera)
     python -m tests.bench.run --quick --out DIR   # reduced budgets (CI), elsewhere
 
 Benchmark modules are ``tests/bench/bench_<group>.py``; each registers functions with
@@ -9,7 +10,10 @@ Benchmark modules are ``tests/bench/bench_<group>.py``; each registers functions
 and keeps the others, so ``make bench BENCH=x`` updates one group's figures. Every
 record carries the commit it ran on, whether the tree was dirty (then or at the end of
 the run), the group's wall time and the group; ``make bench-status`` says which stored
-groups are stale (:mod:`tests.bench.status`). Quick runs are smoke runs: they never write
+groups are stale (:mod:`tests.bench.status`). ``GROUP:FUNCTION`` runs one function of a
+group (its name with or without ``bench_``): the group's other figures keep their records,
+each with its own commit, as for a figure whose data is absent (:func:`merge`), so a group
+whose other functions need what this checkout lacks (trained models) still records the rest. Quick runs are smoke runs: they never write
 ``tests/bench/results.json``. A group that raises, or returns a non-finite value or a
 figure it did not declare, keeps its previous records and makes the run exit 1.
 """
@@ -167,6 +171,28 @@ def merge(old: list[dict], new: list[dict]) -> list[dict]:
     return kept + new
 
 
+def select(only: list[str]) -> dict[str, list]:
+    """group -> the functions to run, from ``--only`` entries ``GROUP`` or ``GROUP:FUNCTION``
+    (all groups when empty); KeyError with the message for an unknown group or function."""
+    if not only:
+        return {g: list(REGISTRY[g]) for g in sorted(REGISTRY)}
+    out: dict[str, list] = {}
+    for entry in only:
+        g, _, fn_name = entry.partition(":")
+        if g not in REGISTRY:
+            raise KeyError(f"unknown benchmark group {g!r}; known: {sorted(REGISTRY)}")
+        fns = REGISTRY[g]
+        if fn_name:
+            names = {fn.__name__.removeprefix("bench_"): fn for fn in fns}
+            fn = names.get(fn_name.removeprefix("bench_"))
+            if fn is None:
+                raise KeyError(f"group {g!r} has no benchmark {fn_name!r}; its functions: {sorted(names)}")
+            fns = [fn]
+        have = out.setdefault(g, [])
+        have += [fn for fn in fns if fn not in have]
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--only", action="append", default=[], help="benchmark group(s) to run (comma-separated too)")
@@ -176,11 +202,12 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     discover()
     only = [g for o in args.only for g in o.split(",") if g]
-    groups = only or sorted(REGISTRY)
-    unknown = [g for g in groups if g not in REGISTRY]
-    if unknown:
-        print(f"unknown benchmark group(s) {unknown}; known: {sorted(REGISTRY)}", file=sys.stderr)
+    try:
+        selected = select(only)
+    except KeyError as e:
+        print(e.args[0], file=sys.stderr)
         return 2
+    groups = list(selected)
     if args.quick and args.out.resolve() == HERE.resolve():
         print(f"quick runs are smoke runs and never write {HERE / 'results.json'}: give --out DIR "
               "(make bench-quick writes tests/bench/_scratch)", file=sys.stderr)
@@ -204,7 +231,7 @@ def main(argv: list[str] | None = None) -> int:
         t_group = time.perf_counter()
         recs: list[dict] = []
         ok = True
-        for fn in REGISTRY[g]:
+        for fn in selected[g]:
             t0 = time.perf_counter()
             try:
                 figs = fn(args.quick)

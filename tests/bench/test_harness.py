@@ -158,6 +158,32 @@ def test_unknown_group_is_an_error(tmp_path):
     assert run.main(["--only", "nope", "--out", str(tmp_path)]) == 2
 
 
+def test_one_function_of_a_group_runs_and_the_others_keep_their_records(selftest_group, tmp_path, monkeypatch,
+                                                                         capsys):
+    from tests.bench import harness
+
+    def bench_fps(quick):
+        return [Figure("selftest.fps", 20.0, "frames/s")]
+
+    def bench_ate(quick):
+        return [Figure("selftest.ate_m", 0.4, "m", better="lower", baselines={"textbook": 0.7})]
+
+    out = tmp_path / "out"
+    assert run.main(["--quick", "--only", "selftest", "--out", str(out)]) == 0
+    first = {r["name"]: r for r in json.loads((out / "results.json").read_text())}
+    monkeypatch.setitem(harness.REGISTRY, "selftest", [bench_fps, bench_ate])
+    assert run.main(["--quick", "--only", "selftest:fps", "--out", str(out)]) == 0
+    recs = {r["name"]: r for r in json.loads((out / "results.json").read_text())}
+    assert recs["selftest.fps"]["value"] == 20.0  # ran
+    assert recs["selftest.ate_m"] == first["selftest.ate_m"]  # did not run: its old record stays
+    assert run.main(["--quick", "--only", "selftest:bench_ate", "--out", str(out)]) == 0
+    assert {r["name"]: r["value"] for r in json.loads((out / "results.json").read_text())} == {
+        "selftest.fps": 20.0, "selftest.ate_m": 0.4}
+    capsys.readouterr()
+    assert run.main(["--quick", "--only", "selftest:nope", "--out", str(out)]) == 2
+    assert "group 'selftest' has no benchmark 'nope'; its functions: ['ate', 'fps']" in capsys.readouterr().err
+
+
 def test_status_lists_missing_groups_with_their_command(mpc_results, capsys):
     assert status.main(["--results", str(mpc_results)]) == 0
     out = capsys.readouterr().out
