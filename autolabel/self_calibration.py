@@ -30,10 +30,19 @@ The estimate is accepted only when it is determined: the marginal standard devia
 noise) under ``max_sigma_rel`` of ``f``, the rounds converged, and the field of view it
 implies is one a pinhole model can stand for. Otherwise the caller keeps its prior and
 says so; :class:`FocalEstimate` records which and why.
+
+Which frames: the first window of ``max_frames`` frames in which the camera moves (at least
+half its frames with a median track displacement over ``moving_px`` from the frame before),
+looking through up to ``max_windows`` windows; failing that, the window that moved most,
+when it moved in at least ``min_moving_frames`` frames. A dash-cam recording often starts
+parked (at a light, leaving a car park): the frames of a parked car hold no parallax, and
+an estimate over them alone would keep the prior for the whole drive. The tracks may come
+lazily (an iterator), so a caller that tracks only for this pays only for the windows read.
 """
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 from dataclasses import asdict, dataclass, field
@@ -48,7 +57,10 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class SelfCalibConfig:
-    max_frames: int = 400  # frames the estimate uses (the first ones); the VO then runs on all
+    max_frames: int = 400  # frames one estimate uses (a window); the VO then runs on all
+    max_windows: int = 5  # windows of max_frames looked through for one where the camera moves
+    moving_px: float = 0.5  # a frame moves when its tracks' median displacement from the last exceeds this (px)
+    min_moving_frames: int = 20  # fewer moving frames than this in every window: not tried (2 s at 10 Hz)
     max_rounds: int = 5  # VO + bundle adjustment rounds
     tol_rel: float = 0.005  # converged when f moves by less than this fraction (or half its sigma) in a round
     max_landmarks: int = 3000  # the landmarks seen in most keyframes
@@ -72,6 +84,7 @@ class FocalEstimate:
     reason: str  # why it was accepted or not, one line
     rounds: list[dict] = field(default_factory=list)  # per round: fx_in, fx_out, sigma_px, keyframes, ...
     estimate_fx: float = math.nan  # the last round's f even when not accepted
+    window: list[int] = field(default_factory=list)  # [first, last] frame index of the tracks it used
 
     def to_dict(self) -> dict:
         """As plain JSON values: NaN (unknown) becomes None, which every JSON reader accepts."""
@@ -192,14 +205,58 @@ def refine_focal(frames_tracks: list, res, K: np.ndarray, cfg: SelfCalibConfig =
     return out
 
 
+def frame_motion_px(frames_tracks, previous=None) -> np.ndarray:
+    """The median displacement (pixels) of each frame's tracks from the frame before, (N,),
+    for ``frames_tracks`` (``(ids (M,), pts (M, 2))`` per frame); ``previous`` is the frame before
+    the first one (None: the first frame reads 0). A frame sharing fewer than 8 tracks with
+    the one before (black, a cut) reads 0."""
+    out = np.zeros(len(frames_tracks))
+    for k, (ids, pts) in enumerate(frames_tracks):
+        if previous is not None:
+            _, ia, ib = np.intersect1d(previous[0], ids, assume_unique=True, return_indices=True)
+            if len(ia) >= 8:
+                d = np.asarray(pts, np.float64)[ib] - np.asarray(previous[1], np.float64)[ia]
+                out[k] = float(np.median(np.sqrt((d * d).sum(1))))
+        previous = (ids, pts)
+    return out
+
+
+def moving_window(frames_tracks, cfg: SelfCalibConfig = SelfCalibConfig()) -> tuple[int, list, int, int]:
+    """The window of tracks the focal length is estimated from (see the module's docstring):
+    ``(first frame index, its tracks (list), frames in it that move, frames looked at)``. The
+    tracks ``frames_tracks`` are read in windows of ``max_frames`` and no further than needed."""
+    it = iter(frames_tracks)
+    best_start, best_win, best_moving = 0, [], 0
+    previous, seen = None, 0
+    for _ in range(cfg.max_windows):
+        win = list(itertools.islice(it, cfg.max_frames))
+        if not win:
+            break
+        moving = int((frame_motion_px(win, previous) > cfg.moving_px).sum())
+        if moving > best_moving or not best_win:
+            best_start, best_win, best_moving = seen, win, moving
+        seen += len(win)
+        if moving >= len(win) / 2:
+            break
+        previous = win[-1]
+    return best_start, best_win, best_moving, seen
+
+
 def self_calibrate(frames_tracks, K_prior: np.ndarray, width: int, vo: VOConfig = VOConfig(),
                    pitch_rad: float | None = None, cfg: SelfCalibConfig = SelfCalibConfig()) -> FocalEstimate:
     """Estimate the focal length (pixels) of a camera ``width`` pixels wide from its tracks
-    ``frames_tracks`` (a list of ``(ids, pts)`` per frame), starting from the prior intrinsics
-    ``K_prior`` (3x3, principal point kept); the VO runs with ``vo`` and ``pitch_rad`` (rad, positive
-    down; None unknown). Returns the estimate, or the prior with the reason it was kept."""
-    seq = list(frames_tracks)[:cfg.max_frames]
+    ``frames_tracks`` (``(ids, pts)`` per frame, a list or an iterator read no further than needed),
+    starting from the prior intrinsics ``K_prior`` (3x3, principal point kept); the VO runs with
+    ``vo`` and ``pitch_rad`` (rad, positive down; None unknown). Returns the estimate, or the
+    prior with the reason it was kept."""
     prior = float(K_prior[0, 0])
+    start, seq, moving, seen = moving_window(frames_tracks, cfg)
+    if moving < cfg.min_moving_frames:
+        return FocalEstimate(prior, prior, False, math.nan,
+                             f"too little motion: {moving} of the first {seen} frames move more than "
+                             f"{cfg.moving_px:g} px (a parked car?), {cfg.min_moving_frames} needed")
+    window = [start, start + len(seq) - 1]
+    frames = f"frames {window[0]}-{window[1]}"
     f, rounds, last = prior, [], None
     for _ in range(cfg.max_rounds):
         K = np.array(K_prior, np.float64)
@@ -212,8 +269,9 @@ def self_calibrate(frames_tracks, K_prior: np.ndarray, width: int, vo: VOConfig 
                                                             "observations", "rms_px")}})
         if not np.isfinite(last["fx"]) or last["fx"] <= 0:
             return FocalEstimate(prior, prior, False, math.nan,
-                                 f"too little to adjust (round {len(rounds)}: {last['keyframes']} keyframes, "
-                                 f"{last['landmarks']} landmarks seen {cfg.min_views}+ times)", rounds)
+                                 f"too little to adjust over {frames} (round {len(rounds)}: {last['keyframes']} "
+                                 f"keyframes, {last['landmarks']} landmarks seen {cfg.min_views}+ times)", rounds,
+                                 window=window)
         step = abs(last["fx"] - f) / f
         f = last["fx"]
         # converged when the step is small or within the estimate's own noise (a VO run again
@@ -233,6 +291,6 @@ def self_calibrate(frames_tracks, K_prior: np.ndarray, width: int, vo: VOConfig 
     elif step >= tol:
         why, ok = f"not converged in {cfg.max_rounds} rounds (last step {step:.1%})", False
     else:
-        why, ok = (f"bundle adjustment with the focal length free, {len(rounds)} rounds over the first "
-                   f"{len(seq)} frames: {f:.1f} +- {sigma:.1f} px ({hfov:.1f} deg field of view)"), True
-    return FocalEstimate(f if ok else prior, prior, ok, sigma, why, rounds, estimate_fx=f)
+        why, ok = (f"bundle adjustment with the focal length free, {len(rounds)} rounds over {frames} "
+                   f"({moving} moving): {f:.1f} +- {sigma:.1f} px ({hfov:.1f} deg field of view)"), True
+    return FocalEstimate(f if ok else prior, prior, ok, sigma, why, rounds, estimate_fx=f, window=window)

@@ -109,7 +109,7 @@ def _run_odometry(rec, out: Path, tracker: TrackerConfig, vo: VOConfig, progress
         from pipelines.sources.camera_prior import self_calibrated
         from pipelines.stages.tracks import per_frame
 
-        camera, calibration = self_calibrated(rec.id, list(per_frame(table, n)), camera, calibration, vo, rec.camera_pitch_rad,
+        camera, calibration = self_calibrated(rec.id, per_frame(table, n), camera, calibration, vo, rec.camera_pitch_rad,
                                               timestamps_ns=rec.timestamps_ns)
     t_cal = time.perf_counter()
     res = vo_from_tracks(table, n, camera, vo, bar=bar, pitch_rad=rec.camera_pitch_rad)

@@ -241,7 +241,7 @@ def sources_section(recs: list[dict], per_lic: dict[str, Licence], fps: float) -
     if estimated:
         blocks += (f" **Focal length estimated from the video** for {', '.join(f'`{a}`' for a in estimated)}: "
                    "no calibration file, so the ingest stage ran the VO and a bundle adjustment with the focal "
-                   "length free over the first frames (square pixels, principal point at the centre, no "
+                   "length free over the first window of frames in which the camera moves (square pixels, principal point at the centre, no "
                    "distortion assumed); the fx, fy in the table is that estimate, and each recording's "
                    "`camera.json` (ingest) holds its standard deviation and rounds. Give `calib=` in the spec to "
                    "replace it.")

@@ -124,9 +124,10 @@ def too_sparse_to_self_calibrate(timestamps_ns) -> str | None:
 def self_calibrated(rec_id: str, frames_tracks: list, camera: CameraModel, calibration: dict, vo=None,
                     pitch_rad: float | None = None, timestamps_ns=None) -> tuple[CameraModel, dict]:
     """The camera of a recording whose intrinsics are the prior (``calibration["intrinsics"]
-    ["source"] == "prior"``), its focal length estimated from the recording's tracks ``frames_tracks`` (``(ids (M,), pts (M, 2))``
-    per frame, pixels)
-    (:mod:`autolabel.self_calibration`), and the calibration record saying how. When the
+    ["source"] == "prior"``), its focal length estimated from the recording's tracks ``frames_tracks``
+    (``(ids (M,), pts (M, 2))`` per frame, pixels; a list or an iterator, read only as far as the
+    first window in which the camera moves) (:mod:`autolabel.self_calibration`), and the
+    calibration record saying how. When the
     estimate is not determined (too short, too straight, a parked car) the prior stays, a
     warning says why and the record keeps it (``intrinsics.self_calibration``). Other cameras
     (a file, a stated field of view) are returned unchanged. ``timestamps_ns`` (the tracked
@@ -148,7 +149,7 @@ def self_calibrated(rec_id: str, frames_tracks: list, camera: CameraModel, calib
         return camera, {**calibration, "intrinsics": {**intr, "self_calibration": {
             "accepted": False, "reason": why, "prior_fx": camera.fx, "rounds": []}}}
     cfg, pitch = vo_settings(vo or VOConfig(), pitch_rad)
-    est = self_calibrate(list(frames_tracks), camera.K, camera.width, cfg, pitch)
+    est = self_calibrate(frames_tracks, camera.K, camera.width, cfg, pitch)
     record = {k: v for k, v in est.to_dict().items() if k != "fx"}
     out = dict(calibration)
     if not est.accepted:

@@ -50,8 +50,9 @@ class IngestConfig:
     horizon_frac: float = 0.45
     # Keep at most this many frames (None = all).
     max_frames: int | None = None
-    # Without a calibration (the camera prior), estimate the focal length from the first frames'
-    # tracks (autolabel/self_calibration.py); False keeps the assumed field of view.
+    # Without a calibration (the camera prior), estimate the focal length from the tracks of the
+    # first window of frames in which the camera moves (autolabel/self_calibration.py); False
+    # keeps the assumed field of view.
     self_calibration: bool = True
 
     def __post_init__(self):
@@ -67,7 +68,7 @@ class IngestConfig:
 
 class Ingest(Stage):
     name = "ingest"
-    version = "2"
+    version = "3"  # 3: self-calibration over the first window in which the camera moves
     scope = "recording"
     inputs = (RAW,)
     outputs = ("frames", "streams")
@@ -183,21 +184,28 @@ class Ingest(Stage):
 
 
 def _self_calibrated(ctx, rec, src_idx: np.ndarray):
-    """The recording's camera with its focal length estimated from the tracks of its first
-    dataset-rate frames (the frames the VO will see), and the calibration record saying how
-    (:func:`pipelines.sources.camera_prior.self_calibrated`; default tracker and VO settings)."""
+    """The recording's camera with its focal length estimated from the tracks of its dataset-rate
+    frames (the frames the VO will see; the first window of them in which the camera moves), and
+    the calibration record saying how (:func:`pipelines.sources.camera_prior.self_calibrated`;
+    default tracker and VO settings)."""
     from autolabel.self_calibration import SelfCalibConfig
     from autolabel.tracking import KLTTracker, TrackerConfig
     from pipelines.sources.camera_prior import self_calibrated, too_sparse_to_self_calibrate
 
-    first = src_idx[:SelfCalibConfig().max_frames]
-    ts = np.asarray(rec.timestamps_ns)[first]
+    sc = SelfCalibConfig()
+    scan = [int(i) for i in src_idx[:sc.max_frames * sc.max_windows]]
+    ts = np.asarray(rec.timestamps_ns)[scan[:sc.max_frames]]
     if too_sparse_to_self_calibrate(ts):  # said and recorded by self_calibrated, no tracking
         return self_calibrated(ctx.recording_id, [], rec.camera, rec.calibration, timestamps_ns=ts)
-    # tracked here, as the tracks stage will track them (that stage reads this one's camera)
+    # tracked here, as the tracks stage will track them (that stage reads this one's camera),
+    # lazily: only as far as the first window in which the camera moves
     tr = KLTTracker(TrackerConfig())
-    seq = [tr.step(img) for _i, img in ctx.bar(rec.frames([int(i) for i in first]), total=len(first),
-                                               desc="self-calibration")]
-    return self_calibrated(ctx.recording_id, seq, rec.camera, rec.calibration, None, rec.camera_pitch_rad,
-                           timestamps_ns=ts)
+    frames = ctx.bar(rec.frames(scan), total=len(scan), desc="self-calibration")
+    try:
+        return self_calibrated(ctx.recording_id, (tr.step(img) for _i, img in frames), rec.camera,
+                               rec.calibration, None, rec.camera_pitch_rad, timestamps_ns=ts)
+    finally:
+        close = getattr(frames, "close", None)
+        if close is not None:  # a bar (or a decoder) read only part of the way ends here
+            close()
 

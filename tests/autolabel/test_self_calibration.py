@@ -29,19 +29,64 @@ def _prior_K(camera, hfov_deg):
     return K
 
 
+def _fake_tracks(steps_px):
+    """Tracks of 50 points moving ``steps_px[k]`` pixels right at frame k."""
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(0, 200, (50, 2))
+    ids = np.arange(50)
+    out = []
+    for step in steps_px:
+        pts = pts + [step, 0.0]
+        out.append((ids, pts.copy()))
+    return out
+
+
+def test_the_window_is_the_first_in_which_the_camera_moves_and_no_more_is_read():
+    """A drive that starts parked (at a light): the first window where half the frames move
+    is used, and the tracks after it are never read (they may be tracked lazily)."""
+    from autolabel.self_calibration import SelfCalibConfig, frame_motion_px, moving_window
+
+    cfg = SelfCalibConfig(max_frames=10, max_windows=4, min_moving_frames=3)
+    steps = [0.0] * 14 + [2.0] * 30  # parked for 14 frames, then moving 2 px a frame
+    assert frame_motion_px(_fake_tracks(steps))[13:16] == pytest.approx([0.0, 2.0, 2.0])
+    read = []
+
+    def lazily():
+        for k, t in enumerate(_fake_tracks(steps)):
+            read.append(k)
+            yield t
+
+    start, win, moving, seen = moving_window(lazily(), cfg)
+    # window 0 (frames 0-9) is parked, window 1 (10-19) moves in 6 of 10: taken
+    assert (start, len(win), moving, seen) == (10, 10, 6, 20) and max(read) == 19
+    # no window with half its frames moving: the one that moved most, if it moved enough
+    start, win, moving, seen = moving_window(_fake_tracks([0.0] * 37 + [2.0] * 3), cfg)
+    assert (start, moving, seen) == (30, 3, 40)
+    # a creeping car (0.3 px a frame) does not count as moving
+    assert moving_window(_fake_tracks([0.3] * 40), cfg)[2] == 0
+
+
 @pytest.mark.skipif(not (SHARED_DATA / "kitti06").exists(), reason="needs ../shared/data/kitti06")
-def test_kitti06_focal_length_from_the_video_within_3_percent():
-    """KITTI 06's 51 frames (59 m, 1.3 deg of yaw in all) from the 70 deg prior (fx 875 px,
-    24 % too long): the estimate lands within 3 % of the published 707.1 px, its standard
-    deviation says so, and it is far nearer than the prior it started from."""
+def test_kitti06_focal_length_from_the_video_within_3_percent_after_a_parked_start():
+    """KITTI 06's 51 frames (59 m, 1.3 deg of yaw in all) behind 51 copies of its first frame (a
+    car waiting at a light), in windows of 51 frames, from the 70 deg prior (fx 875 px, 24 % too
+    long): the parked window is skipped, and the estimate from the frames after it lands within
+    3 % of the published 707.1 px, its standard deviation says so, it is far nearer than the
+    prior it started from, and the record says which frames it used. (Over only KITTI 06's
+    first 40 frames the estimate was 838 +- 56 px, 18 % long: a short window is not enough.)"""
+    from autolabel.self_calibration import SelfCalibConfig
     from pipelines.sources.kitti import KittiRecording
 
     rec = KittiRecording(SHARED_DATA / "kitti06")
-    seq = _tracks([img for _, img in rec.frames()])
+    imgs = [img for _, img in rec.frames()]
+    n = len(imgs)
+    seq = _tracks([imgs[0]] * n + imgs)
     cfg, pitch = vo_settings(VOConfig(), rec.camera_pitch_rad)
-    est = self_calibrate(seq, _prior_K(rec.camera, 70.0), rec.camera.width, cfg, pitch)
+    est = self_calibrate(iter(seq), _prior_K(rec.camera, 70.0), rec.camera.width, cfg, pitch,
+                         SelfCalibConfig(max_frames=n))
     true = rec.camera.fx
     assert est.accepted, est.reason
+    assert est.window == [n, 2 * n - 1] and f"over frames {n}-{2 * n - 1}" in est.reason
     assert abs(est.fx - true) / true < 0.03, (est.fx, true, est.rounds)
     assert 0 < est.sigma_px < 0.08 * est.fx and abs(est.fx - true) < 3 * est.sigma_px
     assert abs(est.prior_fx - true) / true > 0.2 and len(est.rounds) >= 2
@@ -58,7 +103,8 @@ def test_a_parked_car_keeps_the_prior_and_says_why():
     K = _prior_K(rec.camera, 70.0)
     est = self_calibrate(seq, K, rec.camera.width, VOConfig(), 0.0)
     assert not est.accepted and est.fx == K[0, 0] and math.isnan(est.sigma_px)
-    assert "too little to adjust" in est.reason and est.rounds[0]["keyframes"] < 8
+    assert "too little motion: 0 of the first 20 frames move more than 0.5 px" in est.reason
+    assert est.rounds == []  # not tried: no VO run over frames that hold no parallax
     d = est.to_dict()
     assert np.isfinite(d["prior_fx"]) and d["sigma_px"] is None and d["estimate_fx"] is None  # JSON, no NaN
 
