@@ -565,7 +565,7 @@ class MonoVO:
         sel = np.flatnonzero(r >= 0)
         sel = sel[np.lexsort((o_j[sel], r[sel]))]  # by landmark rank, then keyframe order
         cand = lids[order].tolist()
-        o_lid, o_j, o_p = o_lid[sel], o_j[sel], o_p[sel]
+        o_lid, o_j, o_p, o_rank = o_lid[sel], o_j[sel], o_p[sel], r[sel]
         if self._gtsam is None:
             self._gtsam = (gtsam.Cal3_S2(self.K[0, 0], self.K[1, 1], 0.0, self.K[0, 2], self.K[1, 2]),
                            gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(cfg.huber_k),
@@ -588,10 +588,10 @@ class MonoVO:
             v.insert(lkey[lid], landmarks[lid])
         Factor = gtsam.GenericProjectionFactorCal3_S2
         made = [self._factors.setdefault(kf, {}) if reuse else {} for kf in kfs]
-        for lid, j, p in zip(o_lid.tolist(), o_j.tolist(), o_p, strict=True):
+        for i, (lid, j) in enumerate(zip(o_lid.tolist(), o_j.tolist(), strict=True)):
             f = made[j].get(lid)
             if f is None:
-                f = made[j][lid] = Factor(p, noise, xk[j], lkey[lid], K)
+                f = made[j][lid] = Factor(o_p[i], noise, xk[j], lkey[lid], K)
             g.add(f)
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(iterations)
@@ -602,10 +602,13 @@ class MonoVO:
             return False
         for j, kf in enumerate(kfs):
             self.poses[kf] = res.atPose3(xk[j]).matrix()
-        for lid in cand:
-            landmarks[lid] = np.asarray(res.atPoint3(lkey[lid]))
+        # all points at once (gtsam returns them by key, so by landmark id), in ``cand``'s order
+        by_id = np.asarray(gtsam.utilities.extractPoint3(res), np.float64).reshape(-1, 3)
+        X_cand = by_id[np.argsort(np.argsort(lids[order]))]
+        for lid, x in zip(cand, X_cand, strict=True):
+            landmarks[lid] = x
         # drop landmarks that no longer fit (all observations checked at once)
-        X_obs = np.array([landmarks[lid] for lid in o_lid.tolist()], np.float64).reshape(-1, 3)
+        X_obs = X_cand[o_rank]
         bad = np.zeros(len(o_lid), bool)
         for j, kf in enumerate(kfs):
             s = o_j == j
