@@ -10,6 +10,7 @@ import pytest
 
 from autolabel.geometry import evaluate, read_kitti_poses, to44, write_kitti_poses
 from pipelines.contracts.errors import CorruptFileError, D3navError, MissingFileError, PoseError
+from tests.conftest import SHARED_DATA
 
 SPEC = "synthetic:seed=3,frames=40,width=256,height=128"
 
@@ -188,3 +189,53 @@ def test_uncalibrated_videos_that_cannot_give_a_trajectory_say_why(rec, tmp_path
     black = [np.zeros_like(imgs[0])] * 10 + imgs[10:]
     s = run_odometry(VideoRecording(_video(tmp_path / "black.avi", black)), tmp_path / "black")
     assert s["counts"]["frames_no_features"] == 10 and s["counts"]["frames_ok"] > 0
+
+
+def _rolling_shutter(frames, readout: float, exposure: float, steps: int = 4):
+    """``frames`` (RGB uint8) as a rolling-shutter camera with motion blur would see them: row y
+    of frame k is exposed from ``readout * y / H`` to that plus ``exposure`` frame intervals later
+    (the shutter sweeps top to bottom), i.e. frame k warped by that fraction of the dense
+    optical flow to frame k + 1 and averaged over ``steps`` instants of its exposure."""
+    import cv2
+
+    h, w = frames[0].shape[:2]
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    out = []
+    for k, a in enumerate(frames):
+        b = frames[min(k + 1, len(frames) - 1)]
+        flow = cv2.calcOpticalFlowFarneback(cv2.cvtColor(a, cv2.COLOR_RGB2GRAY), cv2.cvtColor(b, cv2.COLOR_RGB2GRAY),
+                                            None, 0.5, 4, 21, 3, 5, 1.1, 0)
+        acc = np.zeros(a.shape, np.float32)
+        for s in range(steps):
+            t = readout * yy / h + exposure * s / (steps - 1)
+            acc += cv2.remap(a, xx - t * flow[..., 0], yy - t * flow[..., 1], cv2.INTER_LINEAR,
+                             borderMode=cv2.BORDER_REPLICATE)
+        out.append(np.clip(acc / steps, 0, 255).astype(np.uint8))
+    return out
+
+
+@pytest.mark.skipif(not (SHARED_DATA / "kitti06").exists(), reason="needs ../shared/data/kitti06")
+def test_a_rolling_shutter_smear_still_self_calibrates_and_goes_through(tmp_path):
+    """KITTI 06 as a dash-cam with a rolling shutter would film it (the readout takes 0.3 of a
+    10 Hz frame interval, 30 ms, with 15 ms of motion blur) and no calibration: the focal length
+    is still estimated within 3 % (measured -1.6 %), and the run gives a pose for every frame.
+    The VO itself models a global shutter, so its ATE grows (0.18 m against 0.03 m on the clean
+    video, about 0.3 % of the 59 m path). Not covered: at a readout of 0.6 of the interval the
+    estimate was 23 % short and still accepted (README: rolling shutter is not modelled)."""
+    import cv2
+
+    from pipelines.odometry import run_odometry
+    from pipelines.sources.kitti import KittiRecording
+    from pipelines.sources.video import VideoRecording
+
+    kitti = KittiRecording(SHARED_DATA / "kitti06")
+    imgs = _rolling_shutter([img for _, img in kitti.frames()], readout=0.3, exposure=0.15)
+    cv2.setRNGSeed(0)
+    run_odometry(VideoRecording(_video(tmp_path / "rolling.avi", imgs), rec_id="kitti06"), tmp_path / "out")
+    cam = json.loads((tmp_path / "out" / "camera.json").read_text())
+    assert cam["source"] == "self-calibrated", cam["calibration"]["intrinsics"]
+    assert abs(cam["fx"] - kitti.camera.fx) / kitti.camera.fx < 0.03, cam["fx"]
+    poses = read_kitti_poses(tmp_path / "out" / "poses.txt")
+    assert len(poses) == len(imgs) and np.isfinite(poses).all()
+    m = evaluate(poses, to44(kitti.poses()))
+    assert m.ate_sim3_m < 0.01 * m.path_length_m, m
