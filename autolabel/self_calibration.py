@@ -42,9 +42,13 @@ lazily (an iterator), so a caller that tracks only for this pays only for the wi
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import logging
 import math
+import os
+import sys
+import tempfile
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -100,11 +104,45 @@ class FocalEstimate:
         return plain(asdict(self))
 
 
+@contextlib.contextmanager
+def _console_to_log(what: str):
+    """Catch what C++ code writes to the process's standard output (file descriptor 1) while
+    the block runs: gtsam's ``GeneralSFMFactor`` prints one line for every point that falls
+    behind a camera during an adjustment (a thousand lines on one synthetic window), which would
+    flood a terminal, a progress bar or a build log. Those lines become one debug record with
+    their count; anything else written meanwhile goes back to standard output."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    with tempfile.TemporaryFile() as tmp:
+        os.dup2(tmp.fileno(), 1)
+        try:
+            yield
+        finally:
+            sys.stdout.flush()
+            os.dup2(saved, 1)
+            os.close(saved)
+            tmp.seek(0)
+            text = tmp.read().decode(errors="replace")
+    lines = text.splitlines()
+    behind = sum("CheiralityException" in ln for ln in lines)
+    if behind:
+        log.debug("%s: %d observations fell behind their camera during the adjustment", what, behind)
+    other = "\n".join(ln for ln in lines if "CheiralityException" not in ln)
+    if other:
+        sys.stdout.write(other + "\n")
+        sys.stdout.flush()
+
+
 def refine_focal(frames_tracks: list, res, K: np.ndarray, cfg: SelfCalibConfig = SelfCalibConfig()) -> dict:
     """Bundle-adjust the keyframes of VO result ``res`` (run with intrinsics ``K``, 3x3 pixels)
     with the focal length free; ``frames_tracks`` the ``(ids (M,), pts (M, 2))`` per frame the
     VO ran on. Returns ``{"fx", "sigma_px", "keyframes", "landmarks", "observations",
     "rms_px"}`` (``fx`` nan when there is too little to adjust)."""
+    with _console_to_log("self-calibration"):
+        return _refine_focal(frames_tracks, res, K, cfg)
+
+
+def _refine_focal(frames_tracks: list, res, K: np.ndarray, cfg: SelfCalibConfig) -> dict:
     import gtsam
 
     f0, cx, cy = float(K[0, 0]), float(K[0, 2]), float(K[1, 2])

@@ -130,3 +130,32 @@ def test_a_one_hertz_image_sequence_is_not_self_calibrated(caplog):
     assert "not estimated from the video: frames 1.00 s apart" in prior_words(out)
     own = {"intrinsics": {"source": "file"}}
     assert self_calibrated("kitti", [], cam, own) == (cam, own)
+
+
+def test_gtsam_console_lines_become_one_log_record(capfd, caplog):
+    """gtsam's GeneralSFMFactor prints a line to the C++ standard output for each point behind
+    a camera: inside the adjustment those lines are caught and counted in the log; anything else
+    written meanwhile still reaches standard output."""
+    import logging
+
+    import gtsam
+
+    from autolabel.self_calibration import _console_to_log
+
+    f = gtsam.GeneralSFMFactor2Cal3f(np.array([1.0, 2.0]), gtsam.noiseModel.Isotropic.Sigma(2, 1.0),
+                                     gtsam.symbol("x", 0), gtsam.symbol("l", 0), gtsam.symbol("k", 0))
+    v = gtsam.Values()
+    v.insert(gtsam.symbol("x", 0), gtsam.Pose3())
+    v.insert(gtsam.symbol("l", 0), np.array([0.0, 0.0, -5.0]))  # behind the camera
+    v.insert(gtsam.symbol("k", 0), gtsam.Cal3f(500.0, 100.0, 100.0))
+    capfd.readouterr()
+    f.error(v)
+    assert "CheiralityException" in capfd.readouterr().out  # what gtsam does on its own
+    with caplog.at_level(logging.DEBUG, logger="autolabel.self_calibration"):
+        with _console_to_log("test"):
+            f.error(v)
+            f.error(v)
+            print("kept")
+    out = capfd.readouterr().out
+    assert "CheiralityException" not in out and "kept" in out
+    assert "test: 2 observations fell behind their camera" in caplog.text
