@@ -6,7 +6,7 @@ This module estimates it the way a structure-from-motion tool does: run the VO w
 guess, then bundle-adjust its keyframe poses and landmarks over all their observations
 with ``f`` as one more shared unknown (gtsam's ``Cal3f`` under ``GeneralSFMFactor2``);
 run the VO again with the new ``f`` (its keyframes, triangulations and outlier tests
-depend on it) and repeat until ``f`` moves by less than ``tol_rel`` or half its standard
+depend on it) and repeat until ``f`` moves by less than ``tol_rel`` or its standard
 deviation.
 
 Why many views and not two: two-view costs (Mendonça–Cipolla, the epipolar error of the
@@ -38,6 +38,10 @@ when it moved in at least ``min_moving_frames`` frames. A dash-cam recording oft
 parked (at a light, leaving a car park): the frames of a parked car hold no parallax, and
 an estimate over them alone would keep the prior for the whole drive. The tracks may come
 lazily (an iterator), so a caller that tracks only for this pays only for the windows read.
+A window of at least ``2 * coarse_frames`` frames is first estimated over its first
+``coarse_frames`` (a few cheap rounds) and then, from there, over all of it: from the prior
+a round over many keyframes moves ``f`` only part of the way, and five rounds did not
+converge over 400 synthetic frames.
 """
 
 from __future__ import annotations
@@ -65,8 +69,9 @@ class SelfCalibConfig:
     max_windows: int = 5  # windows of max_frames looked through for one where the camera moves
     moving_px: float = 0.5  # a frame moves when its tracks' median displacement from the last exceeds this (px)
     min_moving_frames: int = 20  # fewer moving frames than this in every window: not tried (2 s at 10 Hz)
+    coarse_frames: int = 100  # a window of at least twice this starts from an estimate over its first ones
     max_rounds: int = 5  # VO + bundle adjustment rounds
-    tol_rel: float = 0.005  # converged when f moves by less than this fraction (or half its sigma) in a round
+    tol_rel: float = 0.005  # converged when f moves by less than this fraction (or its sigma) in a round
     max_landmarks: int = 3000  # the landmarks seen in most keyframes
     min_views: int = 3  # keyframes a landmark must be seen in
     min_keyframes: int = 8
@@ -280,6 +285,40 @@ def moving_window(frames_tracks, cfg: SelfCalibConfig = SelfCalibConfig()) -> tu
     return best_start, best_win, best_moving, seen
 
 
+def _tolerance(last: dict, f: float, cfg: SelfCalibConfig) -> float:
+    # converged when the step is small or within the estimate's own noise: a VO run again with
+    # a slightly different f picks other keyframes and landmarks, so rounds scatter by up to
+    # about sigma (KITTI 06's 51 frames with a rolling shutter, OpenCV 5.1: still 1.5 % apart
+    # after five rounds with sigma 3 %, so the sigma / 2 this once asked for kept the prior)
+    return max(cfg.tol_rel, last["sigma_px"] / f) if np.isfinite(last["sigma_px"]) else cfg.tol_rel
+
+
+def _rounds(seq: list, K_prior: np.ndarray, f: float, vo: VOConfig, pitch_rad, cfg: SelfCalibConfig,
+            stage: str) -> tuple[float, list[dict], dict, float]:
+    """Rounds of VO with focal length ``f`` (px) and the adjustment over tracks ``seq``, until
+    converged or ``max_rounds``: ``(f, the rounds, the last adjustment, the last relative step)``;
+    ``f`` nan when there was too little to adjust."""
+    rounds, last, step = [], None, math.inf
+    for _ in range(cfg.max_rounds):
+        K = np.array(K_prior, np.float64)
+        K[0, 0] = K[1, 1] = f
+        res = run_vo(seq, K, cfg=vo, pitch_rad=pitch_rad)
+        last = refine_focal(seq, res, K, cfg)
+        log.info("self-calibration %s round %d (%d frames): fx %.1f -> %.1f +- %.1f px (%d keyframes, %d landmarks)",
+                 stage, len(rounds) + 1, len(seq), f, last["fx"], last["sigma_px"], last["keyframes"],
+                 last["landmarks"])
+        rounds.append({"stage": stage, "frames": len(seq), "fx_in": f,
+                       **{k: last[k] for k in ("fx", "sigma_px", "keyframes", "landmarks", "observations",
+                                               "rms_px")}})
+        if not np.isfinite(last["fx"]) or last["fx"] <= 0:
+            return math.nan, rounds, last, step
+        step = abs(last["fx"] - f) / f
+        f = last["fx"]
+        if step < _tolerance(last, f, cfg):
+            break
+    return f, rounds, last, step
+
+
 def self_calibrate(frames_tracks, K_prior: np.ndarray, width: int, vo: VOConfig = VOConfig(),
                    pitch_rad: float | None = None, cfg: SelfCalibConfig = SelfCalibConfig()) -> FocalEstimate:
     """Estimate the focal length (pixels) of a camera ``width`` pixels wide from its tracks
@@ -295,28 +334,27 @@ def self_calibrate(frames_tracks, K_prior: np.ndarray, width: int, vo: VOConfig 
                              f"{cfg.moving_px:g} px (a parked car?), {cfg.min_moving_frames} needed")
     window = [start, start + len(seq) - 1]
     frames = f"frames {window[0]}-{window[1]}"
-    f, rounds, last = prior, [], None
-    for _ in range(cfg.max_rounds):
-        K = np.array(K_prior, np.float64)
-        K[0, 0] = K[1, 1] = f
-        res = run_vo(seq, K, cfg=vo, pitch_rad=pitch_rad)
-        last = refine_focal(seq, res, K, cfg)
-        log.info("self-calibration round %d: fx %.1f -> %.1f +- %.1f px (%d keyframes, %d landmarks)",
-                 len(rounds) + 1, f, last["fx"], last["sigma_px"], last["keyframes"], last["landmarks"])
-        rounds.append({"fx_in": f, **{k: last[k] for k in ("fx", "sigma_px", "keyframes", "landmarks",
-                                                            "observations", "rms_px")}})
-        if not np.isfinite(last["fx"]) or last["fx"] <= 0:
-            return FocalEstimate(prior, prior, False, math.nan,
-                                 f"too little to adjust over {frames} (round {len(rounds)}: {last['keyframes']} "
-                                 f"keyframes, {last['landmarks']} landmarks seen {cfg.min_views}+ times)", rounds,
-                                 window=window)
-        step = abs(last["fx"] - f) / f
-        f = last["fx"]
-        # converged when the step is small or within the estimate's own noise (a VO run again
-        # with a slightly different f picks other keyframes: rounds scatter by about sigma / 2)
-        tol = max(cfg.tol_rel, 0.5 * last["sigma_px"] / f) if np.isfinite(last["sigma_px"]) else cfg.tol_rel
-        if step < tol:
-            break
+    f, rounds = prior, []
+    # a long window first from its first coarse_frames: each round moves f only part of the way
+    # (the VO's map, built with the wrong f, absorbs much of the error), and more so the more
+    # keyframes hold the map (synthetic seed 2, 400 frames: 366 -> 350 -> 311 -> 282 -> 261 ->
+    # 255 px in five rounds, so not converged); the short window gets near in a few cheap rounds
+    # and the whole window then starts there
+    if len(seq) >= 2 * cfg.coarse_frames:
+        fc, coarse, _, _ = _rounds(seq[:cfg.coarse_frames], K_prior, f, vo, pitch_rad, cfg, "coarse")
+        rounds += coarse
+        hfov_c = math.degrees(2 * math.atan(width / 2 / fc)) if np.isfinite(fc) and fc > 0 else math.nan
+        if cfg.hfov_range_deg[0] <= hfov_c <= cfg.hfov_range_deg[1]:
+            f = fc
+    n_coarse = len(rounds)
+    f, fine, last, step = _rounds(seq, K_prior, f, vo, pitch_rad, cfg, "window")
+    rounds += fine
+    if not np.isfinite(f):
+        return FocalEstimate(prior, prior, False, math.nan,
+                             f"too little to adjust over {frames} (round {len(rounds)}: {last['keyframes']} "
+                             f"keyframes, {last['landmarks']} landmarks seen {cfg.min_views}+ times)", rounds,
+                             window=window)
+    tol = _tolerance(last, f, cfg)
     sigma = last["sigma_px"]
     hfov = math.degrees(2 * math.atan(width / 2 / f))
     if not (cfg.hfov_range_deg[0] <= hfov <= cfg.hfov_range_deg[1]):
@@ -327,8 +365,9 @@ def self_calibrate(frames_tracks, K_prior: np.ndarray, width: int, vo: VOConfig 
         why, ok = (f"undetermined: standard deviation {sigma:.1f} px is over {cfg.max_sigma_rel:.0%} of "
                    f"{f:.1f} px (too little rotation or parallax)"), False
     elif step >= tol:
-        why, ok = f"not converged in {cfg.max_rounds} rounds (last step {step:.1%})", False
+        why, ok = f"not converged in {cfg.max_rounds} rounds over {frames} (last step {step:.1%})", False
     else:
-        why, ok = (f"bundle adjustment with the focal length free, {len(rounds)} rounds over {frames} "
+        first = f" after {n_coarse} over its first {cfg.coarse_frames}" if n_coarse else ""
+        why, ok = (f"bundle adjustment with the focal length free, {len(fine)} rounds over {frames}{first} "
                    f"({moving} moving): {f:.1f} +- {sigma:.1f} px ({hfov:.1f} deg field of view)"), True
     return FocalEstimate(f if ok else prior, prior, ok, sigma, why, rounds, estimate_fx=f, window=window)
