@@ -45,10 +45,24 @@ def discover() -> None:
         importlib.import_module(f"tests.bench.{mod}")
 
 
-def machine() -> str:
-    import os
+# the packages whose version moves a figure (OpenCV's tracking alone moves the KITTI 06
+# self-calibration by 3 %), so a record says what it was measured with
+PACKAGES = ("opencv-python-headless", "gtsam", "numpy", "scipy", "torch")
 
-    return f"{platform.machine()} {os.cpu_count()} cpu {platform.system()} py{platform.python_version()}"
+
+def machine() -> str:
+    """Where a record was measured: CPU, OS, Python and the versions of :data:`PACKAGES`."""
+    import os
+    from importlib import metadata
+
+    def version(name: str) -> str:
+        try:
+            return metadata.version(name)
+        except metadata.PackageNotFoundError:
+            return "absent"
+
+    pkgs = " ".join(f"{p}=={version(p)}" for p in PACKAGES)
+    return f"{platform.machine()} {os.cpu_count()} cpu {platform.system()} py{platform.python_version()} {pkgs}"
 
 
 def fmt(x) -> str:

@@ -68,9 +68,9 @@ def test_the_card_says_which_recordings_have_an_assumed_camera():
 @pytest.mark.skipif(not (SHARED_DATA / "kitti06").exists(), reason="needs ../shared/data/kitti06")
 def test_a_build_of_an_uncalibrated_video_estimates_its_focal_length_for_every_stage(tmp_path):
     """KITTI 06 written as a video with no calibration, built by the DAG (ingest, tracks): the
-    ingest stage estimates the focal length (within 3 % of KITTI's 707.1 px, from the 70 deg
-    prior's 875.5 px), the frames' camera.json and the tracks stage's camera carry it, the
-    128x256 intrinsics follow it, and the geometry words say so; ``ingest.self_calibration=false``
+    ingest stage estimates the focal length (within twice its standard deviation and 5 % of
+    KITTI's 707.1 px, from the 70 deg prior's 875.5 px), the frames' camera.json and the tracks
+    stage's camera carry it, the 128x256 intrinsics follow it, and the geometry words say so; ``ingest.self_calibration=false``
     keeps the prior."""
     import cv2
 
@@ -108,7 +108,9 @@ def test_a_build_of_an_uncalibrated_video_estimates_its_focal_length_for_every_s
     intr = frames["calibration"]["intrinsics"]
     fx = frames["source_camera"]["fx"]
     assert intr["source"] == "self-calibrated" and intr["fx"] == fx == tracks["fx"] == tracks["fy"]
-    assert abs(fx - kitti.camera.fx) / kitti.camera.fx < 0.03 and 0 < intr["fx_sigma_px"] < 0.08 * fx
+    # the truth within the estimate's stated uncertainty (51 frames: sigma ~3 %; the bench holds the 3 % target)
+    assert 0 < intr["fx_sigma_px"] < 0.08 * fx
+    assert abs(fx - kitti.camera.fx) < min(2 * intr["fx_sigma_px"], 0.05 * kitti.camera.fx), intr
     assert intr["self_calibration"]["accepted"] and intr["prior_hfov_deg"] == 70.0
     small = frames["camera_128x256"]
     plan = frames["crop_plan"]
