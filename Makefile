@@ -8,10 +8,11 @@ ARGS ?=
 BENCH ?=
 TORCH_PINS := torch==2.14.1 torchvision==0.29.1
 
-.PHONY: help install system-deps test test-slow dataset publish report train-gpt eval-gpt drive segmenter segmenter-synthetic world-model scaling-curve paper-tables bench bench-quick bench-status lint format clean distclean
+.PHONY: help install lock system-deps test test-slow dataset publish report train-gpt eval-gpt drive segmenter segmenter-synthetic world-model scaling-curve paper-tables bench bench-quick bench-status lint format clean distclean
 
 help:
 	@echo "make install      create $(VENV) from scratch (quick when nothing changed)"
+	@echo "make lock         rewrite constraints.txt from $(VENV) (the versions the bench records use)"
 	@echo "make dataset      build the dataset (CONFIG=$(CONFIG), extra flags in ARGS=...)"
 	@echo "make test         run the tests"
 	@echo "make publish      publish the dataset (TO=hf://datasets/OWNER/NAME or a folder)"
@@ -46,12 +47,20 @@ system-deps:
 	    echo "warning: chromium not installed; the report screenshot test will skip"; \
 	fi
 
-$(STAMP): pyproject.toml
+# constraints.txt: the exact versions the bench records were measured with (see its header)
+$(STAMP): pyproject.toml constraints.txt
 	@test -x $(PY) || python3 -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet $(TORCH_PINS)
-	$(PY) -m pip install --quiet -e '.[dev]'
+	$(PY) -m pip install --quiet -c constraints.txt $(TORCH_PINS)
+	$(PY) -m pip install --quiet -c constraints.txt -e '.[dev]'
 	@touch $@
+
+# rewrite constraints.txt from what $(VENV) holds now (after an upgrade; then rerun the bench)
+lock: install
+	@{ sed -n '/^#/p' constraints.txt; $(PY) -m pip freeze --exclude-editable | grep -v '^d3nav' | \
+	  sed 's/$$/ ; python_version == "3.11" and platform_machine == "x86_64" and sys_platform == "linux"/'; } > constraints.txt.new
+	@mv constraints.txt.new constraints.txt
+	@echo "wrote constraints.txt; rerun the benchmarks (make bench) so the records match it"
 
 test: install
 	$(PY) -m pytest -q
