@@ -57,6 +57,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from autolabel.two_view import common_tracks
 from autolabel.vo import run_vo
 from autolabel.vo_config import VOConfig
 
@@ -256,9 +257,9 @@ def frame_motion_px(frames_tracks, previous=None) -> np.ndarray:
     out = np.zeros(len(frames_tracks))
     for k, (ids, pts) in enumerate(frames_tracks):
         if previous is not None:
-            _, ia, ib = np.intersect1d(previous[0], ids, assume_unique=True, return_indices=True)
-            if len(ia) >= 8:
-                d = np.asarray(pts, np.float64)[ib] - np.asarray(previous[1], np.float64)[ia]
+            common, p0, p1 = common_tracks(previous[0], previous[1], ids, pts)
+            if len(common) >= 8:
+                d = np.asarray(p1, np.float64) - np.asarray(p0, np.float64)
                 out[k] = float(np.median(np.sqrt((d * d).sum(1))))
         previous = (ids, pts)
     return out
@@ -283,6 +284,12 @@ def moving_window(frames_tracks, cfg: SelfCalibConfig = SelfCalibConfig()) -> tu
             break
         previous = win[-1]
     return best_start, best_win, best_moving, seen
+
+
+def field_of_view_deg(width: int, f: float) -> float:
+    """Horizontal field of view (degrees) of a pinhole camera ``width`` pixels wide with focal
+    length ``f`` (pixels); nan for a focal length that is not a positive number."""
+    return math.degrees(2 * math.atan(width / 2 / f)) if np.isfinite(f) and f > 0 else math.nan
 
 
 def _tolerance(last: dict, f: float, cfg: SelfCalibConfig) -> float:
@@ -343,8 +350,7 @@ def self_calibrate(frames_tracks, K_prior: np.ndarray, width: int, vo: VOConfig 
     if len(seq) >= 2 * cfg.coarse_frames:
         fc, coarse, _, _ = _rounds(seq[:cfg.coarse_frames], K_prior, f, vo, pitch_rad, cfg, "coarse")
         rounds += coarse
-        hfov_c = math.degrees(2 * math.atan(width / 2 / fc)) if np.isfinite(fc) and fc > 0 else math.nan
-        if cfg.hfov_range_deg[0] <= hfov_c <= cfg.hfov_range_deg[1]:
+        if cfg.hfov_range_deg[0] <= field_of_view_deg(width, fc) <= cfg.hfov_range_deg[1]:
             f = fc
     n_coarse = len(rounds)
     f, fine, last, step = _rounds(seq, K_prior, f, vo, pitch_rad, cfg, "window")
@@ -356,7 +362,7 @@ def self_calibrate(frames_tracks, K_prior: np.ndarray, width: int, vo: VOConfig 
                              window=window)
     tol = _tolerance(last, f, cfg)
     sigma = last["sigma_px"]
-    hfov = math.degrees(2 * math.atan(width / 2 / f))
+    hfov = field_of_view_deg(width, f)
     if not (cfg.hfov_range_deg[0] <= hfov <= cfg.hfov_range_deg[1]):
         why, ok = f"the estimate ({hfov:.1f} deg field of view) is outside {cfg.hfov_range_deg}", False
     elif not np.isfinite(sigma):

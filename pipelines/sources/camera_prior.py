@@ -136,7 +136,7 @@ def self_calibrated(rec_id: str, frames_tracks: list, camera: CameraModel, calib
     reliable enough, and on CamVid's drives such estimates disagreed by 50 %."""
     from dataclasses import replace
 
-    from autolabel.self_calibration import self_calibrate
+    from autolabel.self_calibration import field_of_view_deg, self_calibrate
     from autolabel.vo_config import VOConfig, vo_settings
 
     intr = dict(calibration.get("intrinsics") or {})
@@ -158,7 +158,7 @@ def self_calibrated(rec_id: str, frames_tracks: list, camera: CameraModel, calib
                     rec_id, est.reason, intr.get("hfov_deg", PRIOR_HFOV_DEG), camera.fx)
         out["intrinsics"] = {**intr, "self_calibration": record}
         return camera, out
-    hfov = math.degrees(2 * math.atan(camera.width / 2 / est.fx))
+    hfov = field_of_view_deg(camera.width, est.fx)
     log.warning("%s: no calibration file: focal length estimated from the video, fx = %.1f +- %.1f px "
                 "(%.1f deg field of view; the prior was %g deg)", rec_id, est.fx, est.sigma_px, hfov,
                 intr.get("hfov_deg", PRIOR_HFOV_DEG))

@@ -45,7 +45,7 @@ def discover() -> None:
         importlib.import_module(f"tests.bench.{mod}")
 
 
-# the packages whose version moves a figure (OpenCV's tracking alone moves the KITTI 06
+# the packages whose version moves a figure (the OpenCV build alone moves the KITTI 06
 # self-calibration by 3 %), so a record says what it was measured with
 PACKAGES = ("opencv-python-headless", "gtsam", "numpy", "scipy", "torch")
 
