@@ -45,6 +45,18 @@ Positions (our choice, documented): every token gets
 All of these are computed from the token ids themselves (:func:`layout_positions`),
 so a prefix being generated gets the same positions as a training window.
 
+The trajectory prior (``traj_prior``): the logits of the future-trajectory token get a
+fixed (K, K) table added, row = the last input frame's past template, holding the
+training windows' log p(future | past) with unigram back-off (a count table; the
+fine-tuning fits it and chooses its back-off on the validation windows before the first
+step). The network then learns the correction to the table that the frames justify (a
+pedestrian ahead, a bend) instead of the table itself: with ~15 training windows per
+template the count table is hard to beat from scratch (on the world-model build it read
+top-1 0.145 on the test drives where the model trained without it read 0.131), and an
+untrained correction starts the fine-tuning at the table's answer. It is the trained
+output bias of a classifier initialised to the log class frequencies, conditioned on
+one token; the layout and the losses are unchanged.
+
 Named sizes follow the layer counts of the D³Nav paper's Table 1 (XS, S, M, L, XL =
 6, 12, 24, 36, 48 layers); widths and heads are ours, the GPT-2 family's for the
 shared depths (S = GPT-2 small, M = medium, L = large, XL = XL) and 384 x 6 heads for
@@ -97,7 +109,7 @@ SIZES: dict[str, dict[str, int]] = {
 
 # Fields that change the shapes of the weights: a checkpoint must match them to resume.
 ARCH_FIELDS = ("image_vocab", "traj_vocab", "tokens_per_frame", "grid_h", "grid_w", "block_size",
-               "max_frames", "n_layer", "n_head", "n_embd", "bias", "history_frames", "traj_history")
+               "max_frames", "n_layer", "n_head", "n_embd", "bias", "history_frames", "traj_history", "traj_prior")
 
 
 @dataclass
@@ -121,6 +133,10 @@ class GPTConfig:
     # the future-trajectory slot's history: the past-trajectory tokens of the last history_frames
     # input frames handed to the position that predicts it (module doc); False = none (checkpoints before 2026-12-24)
     traj_history: bool = False
+    # a fixed (K, K) table of log p(future template | the last input frame's past template) added to
+    # the future-trajectory logits (module doc, "The trajectory prior"); set by the fine-tuning from
+    # the training windows. False = none (checkpoints before 2026-12-25)
+    traj_prior: bool = False
 
     def __post_init__(self):
         if self.grid_h * self.grid_w != self.tokens_per_frame:
@@ -342,6 +358,10 @@ class GPT(nn.Module):
         self.ln_f = nn.LayerNorm(d, bias=cfg.bias)
         self.lm_head = nn.Linear(d, cfg.vocab_size, bias=False)
         self.lm_head.weight = self.wte.weight  # weight tying
+        # the trajectory prior (module doc): a buffer, not a parameter, so that neither the optimiser nor the
+        # weight decay moves it; present in both phases' models so a pre-trained checkpoint loads as it is
+        k = cfg.traj_vocab
+        self.register_buffer("traj_prior_logp", torch.zeros(k, k) if cfg.traj_prior and k else None)
         self.apply(self._init_weights)
         for name, p in self.named_parameters():  # GPT-2: scaled init of the residual projections
             if name.endswith("c_proj.weight"):
@@ -403,7 +423,39 @@ class GPT(nn.Module):
             x = block(x, cache, i)
         if cache is not None:
             cache.tokens = full
-        return self.lm_head(self.ln_f(x))
+        logits = self.lm_head(self.ln_f(x))
+        if self.traj_prior_logp is not None and self.cfg.traj_slots:
+            self._add_traj_prior(logits, full)
+        return logits
+
+    def set_traj_prior(self, logp: torch.Tensor) -> None:
+        """Set the trajectory prior: ``logp`` (K, K) float, row ``p`` = log-probabilities of the
+        future templates after past template ``p`` (:func:`models.gpt_train.fit_trajectory_prior`)."""
+        if self.traj_prior_logp is None:
+            raise WorldModelError("this model has no trajectory prior (GPTConfig.traj_prior is False)")
+        logp = torch.as_tensor(logp, dtype=torch.float32)
+        if logp.shape != self.traj_prior_logp.shape or not bool(torch.isfinite(logp).all()):
+            raise WorldModelError(f"trajectory prior of shape {tuple(logp.shape)} (finite values needed); the model "
+                                  f"has K={self.cfg.traj_vocab} templates, so ({self.cfg.traj_vocab}, "
+                                  f"{self.cfg.traj_vocab})")
+        self.traj_prior_logp.copy_(logp.to(self.traj_prior_logp.device))
+
+    def _add_traj_prior(self, logits: torch.Tensor, full: torch.Tensor) -> None:
+        """In place: at every BOS_TRAJ among the last L positions of ``full`` (those ``logits``
+        (B, L, V) belong to), add the prior row of the past-trajectory token of the frame block
+        before it to the trajectory ids' logits. In place is safe for autograd: the head's
+        backward does not read its own output."""
+        v, n = self.cfg.vocab, logits.shape[1]
+        at = full[:, -n:] == v.bos_traj
+        if not bool(at.any()):
+            return
+        ar = torch.arange(full.shape[1], device=full.device).expand_as(full)
+        last_bf = torch.where(full == v.bos_frame, ar, torch.full_like(ar, -1)).cummax(1).values[:, -n:]
+        past = torch.gather(full, 1, (last_bf + 1).clamp(min=0, max=full.shape[1] - 1)) - v.traj_offset
+        ok = at & (last_bf >= 0) & (past >= 0) & (past < v.traj_vocab)
+        b, i = ok.nonzero(as_tuple=True)
+        lo = v.traj_offset
+        logits[b, i, lo:lo + v.traj_vocab] += self.traj_prior_logp[past[b, i]].to(logits.dtype)
 
     def configure_optimizer(self, weight_decay: float, lr: float, betas: tuple[float, float], device_type: str):
         """AdamW; weight decay on matrices only (not on norms, biases or embedding tables

@@ -400,6 +400,19 @@ class ShardWindows(torch.utils.data.IterableDataset):
                 frames.setdefault(str(r), []).append(fi[rid == r])
         return {r: np.sort(np.concatenate(parts)) for r, parts in frames.items()}
 
+    def trajectory_pairs(self) -> tuple[np.ndarray, np.ndarray]:
+        """(past (W,), future (W,)) int64 template indices in [0, K) of every window a pass
+        yields (``full`` layout), in order: the last input frame's past and future templates
+        (what the future-trajectory token is predicted from and is)."""
+        past, fut = [], []
+        for rid, cols in self._recordings():
+            for idx in self.window_rows(rid, cols["frame_index"]):
+                p, f = cols["traj_past_token"][idx], int(cols["traj_future_token"][idx[self.n_in - 1]])
+                if p.min() >= 0 and f >= 0:  # the windows __iter__ yields (it names the bad ones)
+                    past.append(int(p[self.n_in - 1]))
+                    fut.append(f)
+        return np.asarray(past, np.int64), np.asarray(fut, np.int64)
+
     def __iter__(self) -> Iterator[tuple[np.ndarray, np.ndarray]]:
         skipped = 0
         for rid, cols in self._recordings():

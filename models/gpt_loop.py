@@ -223,7 +223,7 @@ def lr_at(step: int, cfg: TrainConfig) -> float:
 def train(model_cfg: GPTConfig, cfg: TrainConfig, train_source, val_source, out_dir: str | Path,
           init_from: str | Path | None = None, resume: bool = True,
           callback: Callable[[int, GPT, dict], None] | None = None, data_id: str | None = None,
-          eval_reserve_s: float = 0.0, traj_templates=None) -> TrainResult:
+          eval_reserve_s: float = 0.0, traj_templates=None, traj_prior=None) -> TrainResult:
     """Train one phase; ``out_dir`` receives ``last.pt`` and ``best.pt``.
 
     ``train_source`` / ``val_source``: window sources of :mod:`models.gpt_data` whose
@@ -236,6 +236,9 @@ def train(model_cfg: GPTConfig, cfg: TrainConfig, train_source, val_source, out_
     ``traj_templates``: (K, N, 2) metres, the dataset's trajectory templates; needed when
     ``cfg.traj_smoothing`` > 0 and the model has trajectory slots (the soft targets of
     :func:`models.gpt.template_soft_targets`; the held-out loss stays one-hot).
+    ``traj_prior``: (K, K) log-probabilities, the trajectory prior of a model with
+    ``traj_prior`` and trajectory slots (:func:`models.gpt_train.fit_trajectory_prior`); set
+    when the phase starts (after ``init_from``), not on resume (the checkpoint holds it).
 
     ``cfg.max_time_s`` ends the phase before the budget is spent: training stops once the
     time left is less than one held-out evaluation (``eval_reserve_s``, the planner's
@@ -310,6 +313,11 @@ def train(model_cfg: GPTConfig, cfg: TrainConfig, train_source, val_source, out_
         check_arch(model_cfg, ck["model_config"], Path(init_from))
         model.load_state_dict(ck["model"])
         log.info("initialised from %s (step %s)", init_from, ck.get("step"))
+    if step == 0 and model.traj_prior_logp is not None and model_cfg.traj_slots:
+        if traj_prior is None:
+            raise WorldModelError("the model has a trajectory prior (traj_prior=True) but none was given: fit it "
+                                  "on the training windows (models.gpt_train.fit_trajectory_prior)")
+        model.set_traj_prior(traj_prior)
 
     raw = model
     if ddp:

@@ -27,10 +27,11 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import torch
 import torch.distributed as dist
 
-from models.commavq import CommaVQRecipe, run_commavq
+from models.commavq import CommaVQRecipe, CountTable, run_commavq, unigram
 from models.gpt import GPT, GPTConfig, WorldModelError, grid_of
 from models.gpt_checkpoint import load_checkpoint, load_model
 from models.gpt_data import (
@@ -75,6 +76,9 @@ class GPTTrainConfig:
     dropout_attn: float | None = None  # the paper's D_A (None = dropout)
     history_frames: int = 3  # GPTConfig.history_frames
     traj_history: bool = True  # GPTConfig.traj_history (the future-trajectory slot's history)
+    # GPTConfig.traj_prior: the future-trajectory logits start from the training windows' count table
+    # "future template given the last input frame's past template" (fit_trajectory_prior)
+    traj_prior: bool = False
     train_split: str = "train"
     val_split: str = "validation"
     # train on only these recordings of the train split (None = all of them; a data-scaling run's share)
@@ -148,6 +152,7 @@ class PhaseInputs:
                                         tokens_per_frame=self.info.tokens_per_frame, grid_h=grid_h, grid_w=grid_w,
                                         block_size=cfg.block_size, max_frames=max(16, cfg.n_in + cfg.n_out),
                                         history_frames=cfg.history_frames, traj_history=cfg.traj_history,
+                                        traj_prior=cfg.traj_prior,
                                         **cfg.dropouts())
         self._windows: dict = {}
 
@@ -329,9 +334,15 @@ def train_gpt(data_dir: str | Path, out_dir: str | Path, cfg: GPTTrainConfig | N
             summary["cut_short"].append(f"finetune: only {left:.0f} s of the budget were left, it runs for its "
                                         f"minimum of {plan.phases[1].minimum_s:.0f} s (one step, one evaluation)")
     train_src, val = inputs.sources("finetune")
+    prior = None
+    if cfg.traj_prior and not (out_dir / "finetune" / "last.pt").is_file():  # a resumed phase has it in last.pt
+        prior, summary["traj_prior"] = fit_trajectory_prior(train_src, val, info.vocab.traj_vocab)
+        log.info("trajectory prior: the count table of %d training windows, back-off %g (validation CE %s)",
+                 summary["traj_prior"]["train_windows"], summary["traj_prior"]["alpha"],
+                 summary["traj_prior"]["val_ce"])
     r2 = train(inputs.model_config("finetune"), phase_cfg("finetune", budget2), train_src, val, out_dir / "finetune",
                init_from=init_from, data_id=data_id, eval_reserve_s=reserve(1),
-               traj_templates=inputs.templates() if cfg.finetune.traj_smoothing > 0 else None)
+               traj_templates=inputs.templates() if cfg.finetune.traj_smoothing > 0 else None, traj_prior=prior)
     summary["finetune"] = dataclasses.asdict(r2)
     summary["status"] = r2.status
     if r2.status == "time_budget":
@@ -340,6 +351,39 @@ def train_gpt(data_dir: str | Path, out_dir: str | Path, cfg: GPTTrainConfig | N
         summary["heldout"] = _heldout(r2, val, cfg.finetune)
     summary["elapsed_s"] = time.perf_counter() - t0
     return summary
+
+
+# back-off weights of the trajectory prior's count table tried on the validation windows
+PRIOR_ALPHAS = (0.3, 1.0, 3.0, 10.0, 30.0, 100.0)
+
+
+def fit_trajectory_prior(train_src: ShardWindows, val_src: ShardWindows | None, k: int,
+                         alphas: tuple[float, ...] = PRIOR_ALPHAS) -> tuple[torch.Tensor, dict]:
+    """The trajectory prior of :class:`models.gpt.GPT` (``traj_prior``): (K, K) float32,
+    row ``p`` = log p(future template | past template ``p``), the count table of the
+    training windows' (last input frame's past template, future template) pairs with
+    back-off to the future templates' add-one unigram (:class:`models.commavq.CountTable`), its back-off weight the one of
+    ``alphas`` with the least cross-entropy on the validation windows (the largest when
+    there is no validation split: the smoothest table). Also returns what was chosen and why
+    (``alpha``, ``val_ce`` {alpha: nats}, ``train_windows``, ``val_windows``)."""
+    past, fut = train_src.trajectory_pairs()
+    if past.size == 0:
+        raise DatasetError(f"{train_src.info.root}: the {train_src.split} split has no window with valid trajectory "
+                           f"tokens to fit the trajectory prior on")
+    table = CountTable(k).fit_pairs(past, fut)
+    table.uni = unigram(fut, k)  # back off to the future templates' frequencies (not the pooled pair tokens')
+    scores: dict[float, float] = {}
+    vp, vf = val_src.trajectory_pairs() if val_src is not None else (np.zeros(0, np.int64),) * 2
+    for a in alphas:
+        table.alpha = a
+        if vp.size:
+            scores[a] = float(-np.log(table.prob(vp, vf)).mean())
+    table.alpha = min(scores, key=scores.get) if scores else max(alphas)
+    n = table.counts.sum(1, keepdims=True)
+    logp = np.log((table.counts + table.alpha * table.uni[None]) / (n + table.alpha))
+    return torch.from_numpy(logp.astype(np.float32)), {
+        "alpha": table.alpha, "val_ce": {str(a): round(v, 4) for a, v in scores.items()},
+        "train_windows": int(past.size), "val_windows": int(vp.size)}
 
 
 def _heldout(result, val, tc: TrainConfig) -> dict:
@@ -397,6 +441,11 @@ def cpu_recipe(quick: bool = False) -> GPTTrainConfig:
     embedding and residual dropout 0.1) on top of noise 0.25 gave the best overall figures
     (DTW 18.5 m, accuracy 0.095, image CE 5.75 against 5.86) but stops at 17.6 m, worse than
     constant velocity; it is not in the recipe, and noise 0.5 with it was not tried.
+    The future-trajectory logits start from the training windows' past-template count table
+    (``traj_prior``, :func:`fit_trajectory_prior`): with the recipe above and no prior the model
+    read top-1 0.131 on the test drives where that table alone reads 0.145, and on the windows
+    in which the ego stands still it predicted driving on (DTW 43 m against constant velocity's
+    0.3 m), so the network now learns the correction to the table (``models.gpt`` module doc).
     Pre-training's held-out evaluations read 8 batches (256 windows) of the validation split,
     fine-tuning's the whole split (it chooses the model that is evaluated).
     ``quick``: size ``tiny``, a few fixed steps (benchmark smoke runs). The same recipe as a
@@ -413,7 +462,7 @@ def cpu_recipe(quick: bool = False) -> GPTTrainConfig:
                                                    eval_interval=4, checkpoint_interval=4, eval_batches=1, **common))
     lr = SIZE_LR["cpu"]
     return GPTTrainConfig(size="cpu", n_in=3, n_out=3, stride_s=0.5, dropout=0.0, history_frames=3, max_time_s=1800,
-                          epochs=(2.5, 4.0), finetune_share=0.75,
+                          traj_prior=True, epochs=(2.5, 4.0), finetune_share=0.75,
                           pretrain=TrainConfig(max_steps=150, lr=lr, warmup_steps=10, loss_weights=(0.3, 0.7, 0.0),
                                                eval_interval=50, checkpoint_interval=50, eval_batches=8, **common),
                           finetune=TrainConfig(max_steps=150, lr=lr / 2, warmup_steps=10, loss_weights=(0.1, 0.3, 0.6),

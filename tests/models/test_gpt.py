@@ -199,6 +199,56 @@ def test_future_trajectory_slot_sees_the_input_frames_past_tokens():
     assert "traj_history" in GPTConfig.__dataclass_fields__ and cfg.arch_diff(tiny_cfg()) == {"traj_history": (True, False)}
 
 
+def test_traj_prior_adds_the_last_input_frames_row_to_the_future_slot_only():
+    """The trajectory prior reaches the logits of the future-trajectory slot (predicted at
+    BOS_TRAJ) alone, as the row of the last input frame's past template; with the cache the
+    same; a prior that dominates makes the greedy template the table's; bad priors refused."""
+    cfg = tiny_cfg(traj_prior=True)
+    v = cfg.vocab
+    seqs = [full_window(np.random.default_rng(i), v, 3, 3) for i in range(2)]
+    x = torch.from_numpy(np.stack(seqs))
+    torch.manual_seed(0)
+    model = GPT(cfg).eval()
+    plain = GPT(tiny_cfg()).eval()
+    plain.load_state_dict({k: t for k, t in model.state_dict().items() if k != "traj_prior_logp"})
+    table = torch.randn(K, K, generator=torch.Generator().manual_seed(1))
+    model.set_traj_prior(table)
+    bt = 3 * cfg.frame_block
+    with torch.no_grad():
+        a, p = model(x), plain(x)
+    past = (x[:, 2 * cfg.frame_block + 1] - v.traj_offset).tolist()  # the third input frame's past template
+    lo = v.traj_offset
+    diff = a - p
+    assert torch.allclose(diff[:, bt, lo:lo + K], table[past], atol=1e-5)
+    diff[:, bt, lo:lo + K] = 0
+    assert diff.abs().max() < 1e-6  # nothing else moved
+    with torch.no_grad():
+        cache = KVCache(cfg.n_layer)
+        parts = [model(x[:, :bt], cache)] + [model(x[:, i:i + 1], cache) for i in range(bt, x.shape[1])]
+    assert torch.allclose(torch.cat(parts, 1), a, atol=1e-5)
+    # a prior far stronger than the untrained network: greedy decoding reads the table
+    strong = torch.full((K, K), -50.0)
+    strong[torch.arange(K), (torch.arange(K) + 1) % K] = 0.0  # past p -> future p + 1
+    model.set_traj_prior(strong)
+    got = sample_trajectory(model, x[:, :bt])
+    assert got.tolist() == [(q + 1) % K for q in past]
+    assert torch.equal(load_state_roundtrip(model)["traj_prior_logp"], strong)
+    with pytest.raises(WorldModelError, match=r"shape \(3, 3\).*\(4, 4\)"):
+        model.set_traj_prior(torch.zeros(3, 3))
+    with pytest.raises(WorldModelError, match="no trajectory prior"):
+        plain.set_traj_prior(table)
+    assert cfg.arch_diff(tiny_cfg()) == {"traj_prior": (True, False)}
+
+
+def load_state_roundtrip(model: GPT) -> dict:
+    import io
+
+    buf = io.BytesIO()
+    torch.save(model.state_dict(), buf)
+    buf.seek(0)
+    return torch.load(buf)
+
+
 def test_causal_masking():
     cfg = tiny_cfg()
     torch.manual_seed(0)
@@ -546,6 +596,48 @@ def test_two_phases_on_a_dataset_and_vocab_mismatch(tmp_path):
     write_dataset(tmp_path / "ds2", {"a": ("train", 10)}, k=6)
     with pytest.raises(VocabMismatchError, match=r"V_img=16, K=6, T=8 \(vocab 26\).*K=4, T=8 \(vocab 24\)"):
         train_gpt(tmp_path / "ds2", tmp_path / "run", _dataset_cfg())
+
+
+def test_trajectory_prior_is_the_training_windows_count_table(tmp_path):
+    """fit_trajectory_prior by hand (counts, back-off to the future unigram, the back-off
+    weight of least validation CE), and train_gpt sets it at the fine-tuning's start: the
+    checkpoint holds exactly that table after training (a buffer, never trained), and a run
+    without it given is refused."""
+    from models.gpt_train import PRIOR_ALPHAS, fit_trajectory_prior
+
+    write_dataset(tmp_path / "ds", {"a": ("train", 12), "b": ("validation", 10)})
+    tr = ShardWindows(tmp_path / "ds", "train", 3, 3, 0.1)
+    va = ShardWindows(tmp_path / "ds", "validation", 3, 3, 0.1)
+    past, fut = tr.trajectory_pairs()
+    seqs = [t for t, _ in tr]
+    assert len(past) == len(seqs) == 12 - 5
+    v = tr.vocab
+    b = 2 + T
+    assert [int(s[2 * b + 1]) - v.traj_offset for s in seqs] == past.tolist()  # the third frame's past slot
+    assert [int(s[3 * b + 1]) - v.traj_offset for s in seqs] == fut.tolist()  # the future slot
+    logp, info = fit_trajectory_prior(tr, va, K)
+    a = info["alpha"]
+    counts = np.zeros((K, K))
+    np.add.at(counts, (past, fut), 1)
+    u = (np.bincount(fut, minlength=K) + 1.0) / (len(fut) + K)
+    want = np.log((counts + a * u) / (counts.sum(1, keepdims=True) + a))
+    assert np.allclose(logp.numpy(), want, atol=1e-6) and np.allclose(np.exp(want).sum(1), 1.0)
+    vp, vf = va.trajectory_pairs()
+    ces = {x: -np.mean(np.log(((counts + x * u) / (counts.sum(1, keepdims=True) + x))[vp, vf])) for x in PRIOR_ALPHAS}
+    assert a == min(ces, key=ces.get) and info["val_windows"] == len(vp) == 10 - 5
+    assert fit_trajectory_prior(tr, None, K)[1]["alpha"] == max(PRIOR_ALPHAS)  # no validation: the smoothest
+
+    import dataclasses
+
+    cfg = dataclasses.replace(_dataset_cfg(), traj_prior=True)
+    out = train_gpt(tmp_path / "ds", tmp_path / "run", cfg)
+    assert out["status"] == "done" and out["traj_prior"]["alpha"] == a
+    ck = load_checkpoint(tmp_path / "run" / "finetune" / "last.pt")
+    assert ck["model_config"]["traj_prior"] and torch.allclose(ck["model"]["traj_prior_logp"], logp)
+    assert not load_checkpoint(tmp_path / "run" / "pretrain" / "last.pt")["model"]["traj_prior_logp"].any()
+    mcfg = GPTConfig.from_dict(ck["model_config"])
+    with pytest.raises(WorldModelError, match="trajectory prior .* none was given"):
+        train(mcfg, _dataset_cfg().finetune, tr, None, tmp_path / "fresh")
 
 
 def test_ddp_gloo_two_processes(tmp_path):
