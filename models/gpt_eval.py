@@ -210,11 +210,12 @@ def evaluate_dataset(ckpt: str | Path, data_dir: str | Path, tokenizer_ckpt: str
 
     ``tokenizer_ckpt``: the VQ-VAE the dataset was encoded with (verified by sha256
     against ``meta/info.json``); None skips the next-frame metrics, as ``frames=False``
-    does (:func:`pipelines.manifest.dataset_tokenizer` finds the build's own). ``figure``: write a Figure-4 grid PNG of ``figure_windows``
-    windows there (needs the tokenizer). The baselines are fitted on the ``train`` split's
-    windows (only those of ``train_recordings`` when given: a model trained on some of the
-    drives is compared with baselines fitted on the same drives). Returns a JSON-ready dict: ``ce`` (nats), ``traj`` (F1 etc. and path metrics
-    in metres per method), ``subsets`` (DTW per method on the turning / stopping windows),
+    does (:func:`pipelines.manifest.dataset_tokenizer` finds the build's own). ``figure``:
+    write a Figure-4 grid PNG of ``figure_windows`` windows there (needs the tokenizer). The
+    baselines are fitted on the ``train`` split's windows (only those of ``train_recordings``
+    when given: a model trained on some of the drives is compared with baselines fitted on
+    the same drives). Returns a JSON-ready dict: ``ce`` (nats), ``traj`` (F1 etc. and path
+    metrics in metres per method), ``subsets`` (DTW per method on the turning / stopping windows),
     ``next_frame`` (PSNR dB, RMSE, token accuracy, model vs copy-last), ``speed`` (per second;
     batch 1 timed with ``speed_threads`` torch threads, the batched figures with ``threads``).
     """
@@ -286,7 +287,8 @@ def evaluate_dataset(ckpt: str | Path, data_dir: str | Path, tokenizer_ckpt: str
         "recordings": sorted(set(win.recording.tolist())), "n_in": n_in, "n_out": n_out, "stride_s": stride_s,
         "waypoint_dt_s": win.waypoint_dt, "model_config": model.cfg.to_dict(), "loss_weights": list(weights),
         "checkpoint_step": ck.get("step"), "baseline_train_windows": len(train),
-        "baseline_train_recordings": sorted(set(train.recording.tolist())), "ce": ce, "traj": traj, "subsets": subsets, "next_frame": next_frame,
+        "baseline_train_recordings": sorted(set(train.recording.tolist())), "ce": ce, "traj": traj,
+        "subsets": subsets, "next_frame": next_frame,
         "speed": speed, "seconds": time.perf_counter() - t_start,
         "baselines": {"mostfreq": f"template {traj['mostfreq']['template']}, the most frequent future template of "
                                   f"the {len(train)} training windows",

@@ -362,8 +362,8 @@ def fit_trajectory_prior(train_src: ShardWindows, val_src: ShardWindows | None, 
     """The trajectory prior of :class:`models.gpt.GPT` (``traj_prior``): (K, K) float32,
     row ``p`` = log p(future template | past template ``p``), the count table of the
     training windows' (last input frame's past template, future template) pairs with
-    back-off to the future templates' add-one unigram (:class:`models.commavq.CountTable`), its back-off weight the one of
-    ``alphas`` with the least cross-entropy on the validation windows (the largest when
+    back-off to the future templates' add-one unigram (:class:`models.commavq.CountTable`),
+    its back-off weight the one of ``alphas`` with the least cross-entropy on the validation windows (the largest when
     there is no validation split: the smoothest table). Also returns what was chosen and why
     (``alpha``, ``val_ce`` {alpha: nats}, ``train_windows``, ``val_windows``)."""
     past, fut = train_src.trajectory_pairs()

@@ -104,6 +104,19 @@ def splits_differ(data: Path) -> str | None:
     return "; ".join(out) or None
 
 
+def world_model_data(group: str) -> Path | None:
+    """``work/world-model/dataset`` when it is built (None, with a warning naming ``group``, when
+    not); a RuntimeError when its splits are not the config's (a stale build measures nothing)."""
+    if not (WM_DATA / "meta" / "info.json").is_file():
+        log.warning("%s benchmark skipped: %s is absent (make world-model)", group, WM_DATA)
+        return None
+    stale = splits_differ(WM_DATA)
+    if stale:
+        raise RuntimeError(f"{WM_DATA} was built with other splits than pipelines/configs/world-model.yaml "
+                           f"({stale}): rebuild it (make world-model) before measuring")
+    return WM_DATA
+
+
 @register(GROUP, figures=["world_model.traj_dtw_m", "world_model.traj_dtw_best_physics_m",
                           "world_model.traj_accuracy", "world_model.traj_accuracy_past_table",
                           "world_model.image_ce", "world_model.image_ce_count_table", "world_model.train_s"],
@@ -125,14 +138,9 @@ def bench_world_model(quick: bool) -> list[Figure]:
 
         data = quick_dataset()
     else:
-        data = WM_DATA
-        if not (data / "meta" / "info.json").is_file():
-            log.warning("world_model benchmark skipped: %s is absent (make world-model)", data)
+        data = world_model_data(GROUP)
+        if data is None:
             return []
-        stale = splits_differ(data)
-        if stale:
-            raise RuntimeError(f"{data} was built with other splits than pipelines/configs/world-model.yaml "
-                               f"({stale}): rebuild it (make world-model) before measuring")
     torch.set_num_threads(2)
     recipe = cpu_recipe(quick)
     ckpt = WM_RUN / "finetune" / "best.pt"

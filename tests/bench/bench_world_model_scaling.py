@@ -35,7 +35,7 @@ import torch
 
 from tests.bench.bench_gpt import CODE_TAG
 from tests.bench.bench_world_model import GROUP as WM_GROUP
-from tests.bench.bench_world_model import WM_DATA, splits_differ
+from tests.bench.bench_world_model import world_model_data
 from tests.bench.harness import GROUPS, Figure, register
 
 REPO = Path(__file__).resolve().parents[2]
@@ -93,14 +93,9 @@ def bench_world_model_scaling(quick: bool) -> list[Figure]:
             result = scaling_curve(data, out, fractions, recipe, budget, max_test_windows=12)
             source = "QUICK: the tiny recipe on one drive, a smoke run"
         else:
-            data, out, fractions, budget = WM_DATA, CURVE_DIR, FRACTIONS, FULL_BUDGET_S
-            if not (data / "meta" / "info.json").is_file():
-                log.warning("world_model_scaling benchmark skipped: %s is absent (make world-model)", data)
+            data, out, fractions, budget = world_model_data(GROUP), CURVE_DIR, FRACTIONS, FULL_BUDGET_S
+            if data is None:
                 return []
-            stale = splits_differ(data)
-            if stale:
-                raise RuntimeError(f"{data} was built with other splits than pipelines/configs/world-model.yaml "
-                                   f"({stale}): rebuild it (make world-model) before measuring")
             why = _reusable_curve(out, fractions)
             if why is None:
                 result = json.loads((out / RESULT_FILE).read_text())
