@@ -510,8 +510,7 @@ def template_soft_targets(templates, share: float, sigma_m: float) -> torch.Tens
 
 def weighted_loss(logits: torch.Tensor, targets: torch.Tensor, components: torch.Tensor,
                   weights: torch.Tensor, traj_targets: torch.Tensor | None = None,
-                  traj_offset: int = 0, token_weights: torch.Tensor | None = None
-                  ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+                  traj_offset: int = 0) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """Convex combination of the per-component mean cross-entropies.
 
     ``logits``: (B, L, V); ``targets``: (B, L) next tokens; ``components``: (B, L)
@@ -521,11 +520,8 @@ def weighted_loss(logits: torch.Tensor, targets: torch.Tensor, components: torch
     ``traj_targets``: (K, K) soft targets of the trajectory tokens
     (:func:`template_soft_targets`; ids ``traj_offset + k``): the traj component's loss is
     then the cross-entropy against row ``k`` of the true template ``k`` (None = one-hot).
-    ``token_weights``: (B, L) float, each target's weight inside its component's mean (None =
-    all 1: the plain mean), e.g. the future-trajectory token weighted up against the
-    past-trajectory slots that share its component.
     Returns (loss, {component: (sum of CE, count)} as float64 tensors of shape (2,)); the
-    reported sums are always the plain (one-hot, unweighted) cross-entropy, so they stay comparable.
+    reported sums are always the plain (one-hot) cross-entropy, so they stay comparable.
     """
     flat = logits.float().flatten(0, 1)
     ce = F.cross_entropy(flat, targets.flatten(), reduction="none")
@@ -548,11 +544,7 @@ def weighted_loss(logits: torch.Tensor, targets: torch.Tensor, components: torch
         s = (ce * m).sum()
         parts[name] = torch.stack([s.detach().double(), cnt.double()])
         if cnt > 0 and weights[i] > 0:
-            if token_weights is None:
-                total = total + weights[i] * (fit * m).sum() / cnt
-            else:
-                tw = token_weights.flatten().to(fit.dtype) * m
-                total = total + weights[i] * (fit * tw).sum() / tw.sum()
+            total = total + weights[i] * (fit * m).sum() / cnt
             wsum = wsum + weights[i]
     if wsum == 0:  # nothing to learn from in this batch: a zero loss that still has a graph
         return logits.sum() * 0.0, parts

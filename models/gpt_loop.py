@@ -83,11 +83,6 @@ class TrainConfig:
     # Share of the input image tokens replaced by random codes in each training window (the
     # targets stay clean; :func:`corrupt_image_inputs`): 0 = none.
     image_noise: float = 0.0
-    # Weight of the future-trajectory token (the answer, predicted at BOS_TRAJ) against each
-    # past-trajectory slot inside the traj component's mean: with 3 + 3 frames a window has 6
-    # past slots and 1 future token, so at 1 (plain mean) the future token gets 1/7 of the
-    # trajectory weight; 6 gives it half. Only the training loss; evaluations report plain CE.
-    traj_future_weight: float = 1.0
 
     @classmethod
     def from_dict(cls, d: dict) -> TrainConfig:
@@ -274,9 +269,7 @@ def train(model_cfg: GPTConfig, cfg: TrainConfig, train_source, val_source, out_
         if soft.shape[0] != model_cfg.traj_vocab:
             raise VocabMismatchError(f"{soft.shape[0]} trajectory templates for a model with K={model_cfg.traj_vocab}")
         soft = soft.to(dev)
-    traj_offset, bos_traj = model_cfg.vocab.traj_offset, model_cfg.vocab.bos_traj
-    if not cfg.traj_future_weight > 0:
-        raise WorldModelError(f"traj_future_weight {cfg.traj_future_weight} must be > 0")
+    traj_offset = model_cfg.vocab.traj_offset
     src_vocab = getattr(train_source, "vocab", None)
     if src_vocab is not None and (src_vocab.image_vocab, src_vocab.traj_vocab) != (model_cfg.image_vocab,
                                                                                    model_cfg.traj_vocab):
@@ -405,10 +398,7 @@ def train(model_cfg: GPTConfig, cfg: TrainConfig, train_source, val_source, out_
                     inp = corrupt_image_inputs(inp, c[:, :-1], cfg.image_noise, model_cfg.image_vocab)
                 with autocast():
                     logits = model(inp)
-                tw = None
-                if cfg.traj_future_weight != 1.0:  # BOS_TRAJ is never noised: it marks the future token's target
-                    tw = torch.where(x[:, :-1] == bos_traj, cfg.traj_future_weight, 1.0)
-                loss, _ = weighted_loss(logits, x[:, 1:], c[:, 1:], weights.to(dev), soft, traj_offset, tw)
+                loss, _ = weighted_loss(logits, x[:, 1:], c[:, 1:], weights.to(dev), soft, traj_offset)
                 scaler.scale(loss / cfg.grad_accum).backward()
             loss_acc += loss.detach() / cfg.grad_accum
             tokens_seen += x.numel() * world

@@ -446,12 +446,6 @@ def cpu_recipe(quick: bool = False) -> GPTTrainConfig:
     read top-1 0.131 on the test drives where that table alone reads 0.145, and on the windows
     in which the ego stands still it predicted driving on (DTW 43 m against constant velocity's
     0.3 m), so the network now learns the correction to the table (``models.gpt`` module doc).
-    With the prior alone (test drives, a fresh rebuild) top-1 stayed 0.131 against the table's
-    0.156 and the stop ratio went 1.94 → 1.02. On the validation drives the model's CE of the
-    future template read 4.18 nats against the table's 4.40: the trajectory loss had gone mostly
-    to the six past-trajectory slots of a window (its traj CE of 2.69 is theirs), the future
-    token got 1/7 of it. ``traj_future_weight`` 6 gives the future token half of the trajectory
-    weight.
     Pre-training's held-out evaluations read 8 batches (256 windows) of the validation split,
     fine-tuning's the whole split (it chooses the model that is evaluated).
     ``quick``: size ``tiny``, a few fixed steps (benchmark smoke runs). The same recipe as a
@@ -472,8 +466,7 @@ def cpu_recipe(quick: bool = False) -> GPTTrainConfig:
                           pretrain=TrainConfig(max_steps=150, lr=lr, warmup_steps=10, loss_weights=(0.3, 0.7, 0.0),
                                                eval_interval=50, checkpoint_interval=50, eval_batches=8, **common),
                           finetune=TrainConfig(max_steps=150, lr=lr / 2, warmup_steps=10, loss_weights=(0.1, 0.3, 0.6),
-                                               eval_interval=25, checkpoint_interval=25, image_noise=0.5,
-                                               traj_future_weight=6.0, **common))
+                                               eval_interval=25, checkpoint_interval=25, image_noise=0.5, **common))
 
 
 def gpu_recipe(size: str = "XS") -> GPTTrainConfig:

@@ -325,32 +325,6 @@ def test_loss_weights_convex_and_pad_ignored():
     assert torch.allclose(weighted_loss(logits, tgt, comp3, w)[0], want3)
 
 
-def test_token_weights_weight_the_future_token_inside_the_traj_component(tmp_path):
-    """Per-target weights make a component's mean a weighted mean (the future-trajectory token
-    against the past slots); the reported sums stay the plain CE; training with
-    traj_future_weight runs and rejects a non-positive weight."""
-    torch.manual_seed(0)
-    logits = torch.randn(1, 5, 10)
-    tgt = torch.tensor([[1, 2, 3, 4, 5]])
-    comp = torch.tensor([[IMAGE, TRAJ, TRAJ, TRAJ, NONE]])  # two past slots and the future token (position 3)
-    w = normalise_weights((0.5, 0.0, 0.5))
-    ce = torch.nn.functional.cross_entropy(logits[0], tgt[0], reduction="none")
-    tw = torch.tensor([[1.0, 1.0, 1.0, 2.0, 1.0]])
-    loss, parts = weighted_loss(logits, tgt, comp, w, token_weights=tw)
-    assert torch.allclose(loss, 0.5 * ce[0] + 0.5 * (ce[1] + ce[2] + 2 * ce[3]) / 4)
-    plain, plain_parts = weighted_loss(logits, tgt, comp, w)
-    assert torch.allclose(plain, 0.5 * ce[0] + 0.5 * ce[1:4].mean())
-    assert all(torch.equal(parts[k], plain_parts[k]) for k in parts)
-    assert torch.allclose(weighted_loss(logits, tgt, comp, w, token_weights=torch.ones(1, 5))[0], plain)
-    tr = [full_window(np.random.default_rng(i), tiny_cfg().vocab, 3, 3, block=80) for i in range(4)]
-    src = [(t, np.zeros_like(t, dtype=np.int8) + TRAJ) for t in tr]
-    res = train(tiny_cfg(), tcfg(max_steps=2, loss_weights=(0.1, 0.3, 0.6), traj_future_weight=6.0), src, None,
-                tmp_path / "a")
-    assert res.status == "done" and res.step == 2 and (tmp_path / "a" / "last.pt").is_file()
-    with pytest.raises(WorldModelError, match="traj_future_weight 0"):
-        train(tiny_cfg(), tcfg(max_steps=1, traj_future_weight=0.0), src, None, tmp_path / "b")
-
-
 def test_template_soft_targets_follow_the_template_geometry():
     # four templates on a line, 0, 1, 2 and 10 m from the first (every waypoint shifted alike)
     base = np.zeros((3, 2))
