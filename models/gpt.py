@@ -201,7 +201,8 @@ def layout_positions(idx: torch.Tensor, cfg: GPTConfig) -> dict[str, torch.Tenso
     ``idx``: (B, L) token ids of windows that start at a frame block (or with stray
     tokens before the first BOS_FRAME, which get role OTHER). Returns (B, L) tensors:
     ``frame`` (block index, 0 before the first block), ``kind`` (KIND_*), ``row``,
-    ``col`` (0 outside image slots); ``prev`` (B, L, history_frames): the tokens of the
+    ``col`` (0 outside image slots), ``block_start`` (position of the latest BOS_FRAME at or
+    before each position, -1 before the first); ``prev`` (B, L, history_frames): the tokens of the
     slot that position i predicts (the slot of i + 1) in the 1st, 2nd, ... earlier frame
     block (with ``cfg.traj_history``, at BOS_TRAJ: the past-trajectory tokens of the last,
     second-last, ... frame block), with ``prev_ok`` (bool, same shape) false where there is none.
@@ -257,7 +258,8 @@ def layout_positions(idx: torch.Tensor, cfg: GPTConfig) -> dict[str, torch.Tenso
         prev_t, ok_t = torch.stack(prev, -1), torch.stack(prev_ok, -1)
     else:
         prev_t, ok_t = idx.new_zeros(b, n, 0), torch.zeros(b, n, 0, dtype=torch.bool, device=idx.device)
-    return dict(frame=frame, kind=kind, row=cell // cfg.grid_w, col=cell % cfg.grid_w, prev=prev_t, prev_ok=ok_t)
+    return dict(frame=frame, kind=kind, row=cell // cfg.grid_w, col=cell % cfg.grid_w, block_start=last_bf,
+                prev=prev_t, prev_ok=ok_t)
 
 
 # ---------------------------------------------------------------- the transformer
@@ -391,11 +393,14 @@ class GPT(nn.Module):
         c = self.cfg
         return 6.0 * self.num_params() + 12.0 * c.n_layer * c.n_embd * context
 
-    def embed(self, idx: torch.Tensor, full: torch.Tensor | None = None) -> torch.Tensor:
+    def embed(self, idx: torch.Tensor, full: torch.Tensor | None = None,
+              pos: dict[str, torch.Tensor] | None = None) -> torch.Tensor:
         """Input embeddings (B, L, d) of ``idx``, the last L tokens of ``full`` (the whole
-        prefix, needed for layout positions when decoding with a cache)."""
+        prefix, needed for layout positions when decoding with a cache); ``pos``: the layout
+        of those L positions when the caller has it (:func:`layout_positions`, sliced)."""
         full = idx if full is None else full
-        pos = {k: t[:, -idx.shape[1]:] for k, t in layout_positions(full, self.cfg).items()}
+        if pos is None:
+            pos = {k: t[:, -idx.shape[1]:] for k, t in layout_positions(full, self.cfg).items()}
         if int(pos["frame"].max()) >= self.cfg.max_frames:
             raise ContextTooLongError(f"window has {int(pos['frame'].max()) + 1} frames, model max_frames={self.cfg.max_frames}")
         x = self.wte(idx) + self.wfe(pos["frame"]) + self.wke(pos["kind"])
@@ -418,14 +423,15 @@ class GPT(nn.Module):
         if int(idx.max()) >= self.cfg.vocab_size or int(idx.min()) < 0:
             raise WorldModelError(f"token ids in [{int(idx.min())}, {int(idx.max())}] outside the model's vocabulary [0, {self.cfg.vocab_size})")
         full = idx if past == 0 else torch.cat([cache.tokens, idx], dim=1)
-        x = self.embed(idx, full)
+        pos = {k: t[:, -idx.shape[1]:] for k, t in layout_positions(full, self.cfg).items()}
+        x = self.embed(idx, full, pos)
         for i, block in enumerate(self.h):
             x = block(x, cache, i)
         if cache is not None:
             cache.tokens = full
         logits = self.lm_head(self.ln_f(x))
         if self.traj_prior_logp is not None and self.cfg.traj_slots:
-            self._add_traj_prior(logits, full)
+            self._add_traj_prior(logits, full, pos["block_start"])
         return logits
 
     def set_traj_prior(self, logp: torch.Tensor) -> None:
@@ -440,17 +446,16 @@ class GPT(nn.Module):
                                   f"{self.cfg.traj_vocab})")
         self.traj_prior_logp.copy_(logp.to(self.traj_prior_logp.device))
 
-    def _add_traj_prior(self, logits: torch.Tensor, full: torch.Tensor) -> None:
+    def _add_traj_prior(self, logits: torch.Tensor, full: torch.Tensor, last_bf: torch.Tensor) -> None:
         """In place: at every BOS_TRAJ among the last L positions of ``full`` (those ``logits``
         (B, L, V) belong to), add the prior row of the past-trajectory token of the frame block
-        before it to the trajectory ids' logits. In place is safe for autograd: the head's
+        before it to the trajectory ids' logits. ``last_bf`` (B, L): the layout's
+        ``block_start`` of those positions. In place is safe for autograd: the head's
         backward does not read its own output."""
         v, n = self.cfg.vocab, logits.shape[1]
         at = full[:, -n:] == v.bos_traj
         if not bool(at.any()):
             return
-        ar = torch.arange(full.shape[1], device=full.device).expand_as(full)
-        last_bf = torch.where(full == v.bos_frame, ar, torch.full_like(ar, -1)).cummax(1).values[:, -n:]
         past = torch.gather(full, 1, (last_bf + 1).clamp(min=0, max=full.shape[1] - 1)) - v.traj_offset
         ok = at & (last_bf >= 0) & (past >= 0) & (past < v.traj_vocab)
         b, i = ok.nonzero(as_tuple=True)

@@ -407,10 +407,10 @@ class ShardWindows(torch.utils.data.IterableDataset):
         past, fut = [], []
         for rid, cols in self._recordings():
             for idx in self.window_rows(rid, cols["frame_index"]):
-                p, f = cols["traj_past_token"][idx], int(cols["traj_future_token"][idx[self.n_in - 1]])
-                if p.min() >= 0 and f >= 0:  # the windows __iter__ yields (it names the bad ones)
-                    past.append(int(p[self.n_in - 1]))
-                    fut.append(f)
+                tokens = self._trajectory_tokens(rid, cols, idx)
+                if tokens is not None:
+                    past.append(int(tokens[0][self.n_in - 1]))
+                    fut.append(tokens[1])
         return np.asarray(past, np.int64), np.asarray(fut, np.int64)
 
     def __iter__(self) -> Iterator[tuple[np.ndarray, np.ndarray]]:
@@ -432,14 +432,21 @@ class ShardWindows(torch.utils.data.IterableDataset):
                                f"[0, V_img={self.vocab.image_vocab})")
         if self.layout == "frames":
             return frames_sequence(self.vocab, img, self.n_in)
+        tokens = self._trajectory_tokens(rid, cols, idx)
+        return None if tokens is None else full_sequence(self.vocab, img, *tokens, self.n_in, self.block_size)
+
+    def _trajectory_tokens(self, rid: str, cols: dict[str, np.ndarray], idx: np.ndarray):
+        """(past template of every frame (len(idx),), future template of the last input frame)
+        of the window at rows ``idx``; None where one is -1 (no valid path there), which only
+        a dataset without ``meta/windows.parquet`` may hold: a listed window must be whole."""
         past = cols["traj_past_token"][idx]
         fut = int(cols["traj_future_token"][idx[self.n_in - 1]])
-        if past.min() < 0 or fut < 0:
-            if self.runs is not None:
-                raise DatasetError(f"meta/windows.parquet lists frame {int(cols['frame_index'][idx[0]])} of recording "
-                                   f"{rid!r} as valid, but a trajectory token of the window is -1")
-            return None
-        return full_sequence(self.vocab, img, past, fut, self.n_in, self.block_size)
+        if past.min() >= 0 and fut >= 0:
+            return past, fut
+        if self.runs is not None:
+            raise DatasetError(f"meta/windows.parquet lists frame {int(cols['frame_index'][idx[0]])} of recording "
+                               f"{rid!r} as valid, but a trajectory token of the window is -1")
+        return None
 
 
 # ---------------------------------------------------------------- batching

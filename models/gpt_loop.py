@@ -6,7 +6,8 @@ clipping, bf16 (fp16 + loss scaling on CUDA without bf16) autocast on CUDA, fp32
 CPU, checkpoints (:mod:`models.gpt_checkpoint`) holding the model config, the train
 config, the weights, the optimizer, the step and the data sampler's position, so a
 resumed run continues exactly as the uninterrupted one would have. Held-out evaluation
-every ``eval_interval`` steps keeps ``best.pt``; ``patience`` stops early. A non-finite
+every ``eval_interval`` steps keeps ``best.pt`` (by the figure ``select_by`` names);
+``patience`` stops early. A non-finite
 loss or gradient stops the run without writing: ``last.pt`` stays the last good state
 and the result says so. Under ``torchrun`` (``WORLD_SIZE`` > 1) it runs DDP (NCCL on
 CUDA, gloo on CPU), each rank on its own share of the windows; rank 0 evaluates and
@@ -27,6 +28,7 @@ from pathlib import Path
 
 import torch
 import torch.distributed as dist
+import torch.nn.functional as F
 
 from models.gpt import (
     COMPONENTS,
@@ -45,6 +47,9 @@ log = logging.getLogger(__name__)
 # A phase under a wall-clock budget keeps this many times its longest held-out evaluation
 # in hand for the last one (evaluation time varies a little with the machine's load).
 EVAL_MARGIN = 1.25
+
+# The held-out figures that can choose best.pt (TrainConfig.select_by; keys of evaluate()).
+SELECT_BY = ("loss", "future_traj")
 
 
 # ---------------------------------------------------------------- configs
@@ -68,6 +73,12 @@ class TrainConfig:
     eval_batch_size: int = 32
     checkpoint_interval: int = 200  # steps between last.pt writes (also written at each eval and at the end)
     patience: int | None = None  # evaluations without improvement before stopping early (None = never)
+    # The held-out figure that keeps best.pt and counts patience (SELECT_BY): "loss" (the
+    # training objective) or "future_traj" (CE of the future-trajectory token alone; windows
+    # without one, as in the frames-only pre-training, fall back to "loss"). Why: in the loss
+    # the future token is 1 of the 7 trajectory targets of a window; the 6 past slots are
+    # nearly fixed by the frames, so the loss can fall while the future prediction does not.
+    select_by: str = "loss"
     max_time_s: float | None = None  # wall-clock budget of one invocation (a resume continues)
     seed: int = 0  # data order and dropout are functions of (seed, step, rank)
     device: str = "auto"  # auto = cuda:LOCAL_RANK when CUDA is present, else cpu
@@ -96,7 +107,7 @@ class TrainConfig:
 class TrainResult:
     status: str  # "done" | "early_stopped" | "time_budget" | "nan"
     step: int
-    best_val: float | None
+    best_val: float | None  # the held-out figure TrainConfig.select_by names, at best_step
     best_step: int | None
     message: str
     elapsed_s: float
@@ -140,18 +151,31 @@ def evaluate(model: torch.nn.Module, source, weights, batch_size: int = 32, max_
 
     Returns ``{"image", "video", "traj"}`` mean CE in nats (None when absent), ``loss``
     (the training objective), ``ce`` (mean over all scored tokens), ``ppl`` = exp(ce),
-    and the token count per component (``n_image`` ...).
+    and the token count per component (``n_image`` ...). The future-trajectory token (the
+    target after each BOS_TRAJ; one per ``full`` window, also inside ``traj``) on its own:
+    ``future_traj`` (its CE over the whole vocabulary, as in the loss), ``future_traj_acc``
+    (top-1 among the K trajectory ids, as decoding chooses) and ``n_future_traj``.
     """
     was = model.training
     model.eval()
     w = normalise_weights(weights)
     sums = torch.zeros(3, 2, dtype=torch.float64)
+    fut = torch.zeros(3, dtype=torch.float64)  # future-trajectory CE sum, correct top-1, count
+    mcfg = getattr(model, "cfg", None)
+    v = mcfg.vocab if getattr(mcfg, "traj_slots", 0) else None
     for x, c in iterate_batches(source, batch_size, max_batches):
         x, c = x.to(device), c.to(device)
         with autocast():
             logits = model(x[:, :-1])
         _, parts = weighted_loss(logits, x[:, 1:], c[:, 1:].long(), w.to(device))
         sums += torch.stack([parts[k].cpu() for k in COMPONENTS])
+        if v is not None:
+            at = x[:, :-1] == v.bos_traj
+            if bool(at.any()):
+                lf, tgt = logits[at].float(), x[:, 1:][at]
+                top = lf[:, v.traj_offset:v.traj_offset + v.traj_vocab].argmax(-1) + v.traj_offset
+                fut += torch.tensor([float(F.cross_entropy(lf, tgt, reduction="sum")),
+                                     float((top == tgt).sum()), float(at.sum())], dtype=torch.float64)
     model.train(was)
     out: dict = {}
     present = sums[:, 1] > 0
@@ -164,6 +188,10 @@ def evaluate(model: torch.nn.Module, source, weights, batch_size: int = 32, max_
     n = float(sums[:, 1].sum())
     out["ce"] = float(sums[:, 0].sum() / n) if n else None
     out["ppl"] = math.exp(out["ce"]) if out["ce"] is not None else None
+    n_fut = int(fut[2])
+    out["future_traj"] = float(fut[0] / n_fut) if n_fut else None
+    out["future_traj_acc"] = float(fut[1] / n_fut) if n_fut else None
+    out["n_future_traj"] = n_fut
     return out
 
 
@@ -247,6 +275,8 @@ def train(model_cfg: GPTConfig, cfg: TrainConfig, train_source, val_source, out_
     ``best.pt`` exists and has been evaluated.
     """
     out_dir = Path(out_dir)
+    if cfg.select_by not in SELECT_BY:
+        raise WorldModelError(f"select_by={cfg.select_by!r}: best.pt is chosen by one of {', '.join(SELECT_BY)}")
     rank, local_rank, world = _dist()
     ddp = world > 1
     dev, dt = device_dtype(cfg, local_rank)
@@ -294,6 +324,11 @@ def train(model_cfg: GPTConfig, cfg: TrainConfig, train_source, val_source, out_
         if data_id is not None and ck.get("data_id") not in (None, data_id):
             raise WorldModelError(f"{last_path} was trained on dataset {ck['data_id']}, not on this one ({data_id}): "
                                   f"train into a new --out folder (or remove {out_dir}) to start over")
+        was_select = ck.get("train_config", {}).get("select_by", "loss")
+        if was_select != cfg.select_by:
+            raise WorldModelError(f"{last_path} kept best.pt by select_by={was_select!r}, this config asks for "
+                                  f"{cfg.select_by!r}: the best figures are not comparable; keep {was_select!r} to "
+                                  f"resume, or train into a new --out folder")
         if data_id is not None and ck.get("data_id") is None:
             log.warning("%s does not record the dataset it was trained on; resuming without checking", last_path)
         model.load_state_dict(ck["model"])
@@ -362,14 +397,19 @@ def train(model_cfg: GPTConfig, cfg: TrainConfig, train_source, val_source, out_
         t_ev = time.perf_counter()
         ev = evaluate(raw, val_source, weights, cfg.eval_batch_size, cfg.eval_batches, dev, autocast) if is_main else {}
         val = bcast(ev.get("loss", float("nan")) if is_main else 0.0)
+        picked = ev.get(cfg.select_by)
+        score = bcast((picked if picked is not None else ev.get("loss", float("nan"))) if is_main else 0.0)
         history.append({"step": step, "train_loss": train_loss, **ev})
-        if best_val is None or val < best_val:
-            best_val, best_step, since_best = val, step, 0
+        if best_val is None or score < best_val:
+            best_val, best_step, since_best = score, step, 0
             write(best_path)
         else:
             since_best += 1
         eval_s[0] = max(eval_s[0], time.perf_counter() - t_ev)
-        log.info("step %d: train %.4f, held-out %.4f (best %.4f at %d)", step, train_loss, val, best_val, best_step)
+        fut = (f", future trajectory CE {ev['future_traj']:.4f} top-1 {ev['future_traj_acc']:.3f}"
+               if is_main and ev.get("future_traj") is not None else "")
+        log.info("step %d: train %.4f, held-out %.4f%s (best %s %.4f at %d)", step, train_loss, val, fut,
+                 cfg.select_by if picked is not None or not is_main else "loss", best_val, best_step)
         return val
 
     bar = None

@@ -360,30 +360,38 @@ PRIOR_ALPHAS = (0.3, 1.0, 3.0, 10.0, 30.0, 100.0)
 def fit_trajectory_prior(train_src: ShardWindows, val_src: ShardWindows | None, k: int,
                          alphas: tuple[float, ...] = PRIOR_ALPHAS) -> tuple[torch.Tensor, dict]:
     """The trajectory prior of :class:`models.gpt.GPT` (``traj_prior``): (K, K) float32,
-    row ``p`` = log p(future template | past template ``p``), the count table of the
-    training windows' (last input frame's past template, future template) pairs with
-    back-off to the future templates' add-one unigram (:class:`models.commavq.CountTable`),
-    its back-off weight the one of ``alphas`` with the least cross-entropy on the validation windows (the largest when
-    there is no validation split: the smoothest table). Also returns what was chosen and why
-    (``alpha``, ``val_ce`` {alpha: nats}, ``train_windows``, ``val_windows``)."""
+    :func:`past_template_table` of the (last input frame's past template, future template)
+    pairs of the training windows, its back-off weight chosen on the validation windows."""
     past, fut = train_src.trajectory_pairs()
     if past.size == 0:
         raise DatasetError(f"{train_src.info.root}: the {train_src.split} split has no window with valid trajectory "
                            f"tokens to fit the trajectory prior on")
+    vp, vf = val_src.trajectory_pairs() if val_src is not None else (np.zeros(0, np.int64),) * 2
+    logp, info = past_template_table(past, fut, vp, vf, k, alphas)
+    return torch.from_numpy(logp.astype(np.float32)), info
+
+
+def past_template_table(past: np.ndarray, fut: np.ndarray, val_past: np.ndarray, val_fut: np.ndarray, k: int,
+                        alphas: tuple[float, ...] = PRIOR_ALPHAS) -> tuple[np.ndarray, dict]:
+    """(K, K) float64, row ``p`` = log p(future template | past template ``p``): the count
+    table of the (past, future) template pairs ``past``, ``fut`` (W,) int in [0, K) with
+    back-off to the future templates' add-one unigram (:class:`models.commavq.CountTable`),
+    its back-off weight the one of ``alphas`` with the least cross-entropy on the pairs
+    ``val_past``, ``val_fut`` (the largest when there are none: the smoothest table). Also
+    returns what was chosen and why (``alpha``, ``val_ce`` {alpha: nats}, ``train_windows``,
+    ``val_windows``)."""
     table = CountTable(k).fit_pairs(past, fut)
     table.uni = unigram(fut, k)  # back off to the future templates' frequencies (not the pooled pair tokens')
     scores: dict[float, float] = {}
-    vp, vf = val_src.trajectory_pairs() if val_src is not None else (np.zeros(0, np.int64),) * 2
     for a in alphas:
         table.alpha = a
-        if vp.size:
-            scores[a] = float(-np.log(table.prob(vp, vf)).mean())
+        if np.size(val_past):
+            scores[a] = float(-np.log(table.prob(val_past, val_fut)).mean())
     table.alpha = min(scores, key=scores.get) if scores else max(alphas)
     n = table.counts.sum(1, keepdims=True)
     logp = np.log((table.counts + table.alpha * table.uni[None]) / (n + table.alpha))
-    return torch.from_numpy(logp.astype(np.float32)), {
-        "alpha": table.alpha, "val_ce": {str(a): round(v, 4) for a, v in scores.items()},
-        "train_windows": int(past.size), "val_windows": int(vp.size)}
+    return logp, {"alpha": table.alpha, "val_ce": {str(a): round(v, 4) for a, v in scores.items()},
+                  "train_windows": int(np.size(past)), "val_windows": int(np.size(val_past))}
 
 
 def _heldout(result, val, tc: TrainConfig) -> dict:
@@ -447,7 +455,11 @@ def cpu_recipe(quick: bool = False) -> GPTTrainConfig:
     in which the ego stands still it predicted driving on (DTW 43 m against constant velocity's
     0.3 m), so the network now learns the correction to the table (``models.gpt`` module doc).
     Pre-training's held-out evaluations read 8 batches (256 windows) of the validation split,
-    fine-tuning's the whole split (it chooses the model that is evaluated).
+    fine-tuning's the whole split (it chooses the model that is evaluated). Fine-tuning keeps
+    the ``best.pt`` whose future-trajectory token has the least validation CE (``select_by``
+    ``future_traj``), not the least total loss: in that loss the future token is 1 of 7
+    trajectory targets, and on the validation drives the run chosen by the loss (step 636)
+    read future CE 4.184 nats and top-1 0.076 where its last step (950) read 4.169 and 0.099.
     ``quick``: size ``tiny``, a few fixed steps (benchmark smoke runs). The same recipe as a
     file: ``d3nav train-gpt --data work/dataset --out work/gpt-synth --config recipe.json``
     with these fields (every run writes its own ``<out>/recipe.json``).
@@ -459,14 +471,16 @@ def cpu_recipe(quick: bool = False) -> GPTTrainConfig:
                               pretrain=TrainConfig(max_steps=3, lr=2e-3, warmup_steps=1, loss_weights=(0.3, 0.7, 0.0),
                                                    eval_interval=3, checkpoint_interval=3, eval_batches=1, **common),
                               finetune=TrainConfig(max_steps=8, lr=2e-3, warmup_steps=2, loss_weights=(0.1, 0.3, 0.6),
-                                                   eval_interval=4, checkpoint_interval=4, eval_batches=1, **common))
+                                                   eval_interval=4, checkpoint_interval=4, eval_batches=1,
+                                                   select_by="future_traj", **common))
     lr = SIZE_LR["cpu"]
     return GPTTrainConfig(size="cpu", n_in=3, n_out=3, stride_s=0.5, dropout=0.0, history_frames=3, max_time_s=1800,
                           traj_prior=True, epochs=(2.5, 4.0), finetune_share=0.75,
                           pretrain=TrainConfig(max_steps=150, lr=lr, warmup_steps=10, loss_weights=(0.3, 0.7, 0.0),
                                                eval_interval=50, checkpoint_interval=50, eval_batches=8, **common),
                           finetune=TrainConfig(max_steps=150, lr=lr / 2, warmup_steps=10, loss_weights=(0.1, 0.3, 0.6),
-                                               eval_interval=25, checkpoint_interval=25, image_noise=0.5, **common))
+                                               eval_interval=25, checkpoint_interval=25, image_noise=0.5,
+                                               select_by="future_traj", **common))
 
 
 def gpu_recipe(size: str = "XS") -> GPTTrainConfig:

@@ -28,6 +28,9 @@ windows in the same run (:func:`models.gpt_eval.evaluate_dataset`):
   previous frame's token at the same position" fitted on the training windows, back-off
   weight chosen on the validation windows (:func:`models.commavq.windows_count_table_ce`),
   scored on exactly those tokens;
+- ``world_model.traj_future_ce``: teacher-forced CE (nats) of the future-trajectory token
+  alone, against the past-token count table's on the same windows (the trajectory CE of
+  the training log is mostly the six past-trajectory slots, which the frames nearly fix);
 - ``world_model.train_s``: wall time of the training command (target <= 60 min on a CPU);
 - ``world_model.build_fresh_s``: wall time of the newest build of the dataset in which no
   stage came from the cache (from its manifest; target <= 90 min). Absent when every
@@ -119,7 +122,8 @@ def world_model_data(group: str) -> Path | None:
 
 @register(GROUP, figures=["world_model.traj_dtw_m", "world_model.traj_dtw_best_physics_m",
                           "world_model.traj_accuracy", "world_model.traj_accuracy_past_table",
-                          "world_model.image_ce", "world_model.image_ce_count_table", "world_model.train_s"],
+                          "world_model.image_ce", "world_model.image_ce_count_table", "world_model.traj_future_ce",
+                          "world_model.train_s"],
           # only with a stop for a visible cause in the test split / a build recorded without the cache
           optional=["world_model.stop_dtw_ratio_vs_cv", "world_model.build_fresh_s"],
           sources=[*GPT_SOURCES, "models/gpt_plan.py", "models/gpt_eval.py", "models/eval_windows.py",
@@ -130,7 +134,7 @@ def bench_world_model(quick: bool) -> list[Figure]:
     from models.eval_windows import load_windows
     from models.gpt_data import read_info
     from models.gpt_eval import evaluate_dataset
-    from models.gpt_train import cpu_recipe, train_gpt
+    from models.gpt_train import cpu_recipe, past_template_table, train_gpt
     from pipelines.manifest import dataset_tokenizer
 
     if quick:
@@ -173,6 +177,13 @@ def bench_world_model(quick: bool) -> list[Figure]:
             for sp in ("train", "validation", "test")}
     table = windows_count_table_ce(wins["train"].image_tokens, wins["validation"].image_tokens,
                                    wins["test"].image_tokens, recipe.n_in, read_info(data).vocab.image_vocab)
+    # the future template's CE: the model's (teacher-forced, whole vocabulary) and the past-token
+    # count table's (back-off weight chosen on the validation windows) on the same test windows
+    last = recipe.n_in - 1
+    fut_table, fut_info = past_template_table(
+        wins["train"].past_tokens[:, last], wins["train"].future_token, wins["validation"].past_tokens[:, last],
+        wins["validation"].future_token, read_info(data).vocab.traj_vocab)
+    fut_table_ce = float(-fut_table[wins["test"].past_tokens[:, last], wins["test"].future_token].mean())
     mc = res["model_config"]
     head = (f"test drives {', '.join(res['recordings'])} ({res['windows']} windows of {recipe.n_in}+{recipe.n_out} "
             f"frames {recipe.stride_s} s apart); model '{recipe.size}' ({mc['n_layer']} layers x {mc['n_embd']}), "
@@ -232,6 +243,13 @@ def bench_world_model(quick: bool) -> list[Figure]:
                note=f"token given the window's previous frame's token at the same position, fitted on every "
                     f"frame pair of the training windows, back-off alpha {table['alpha']:g} chosen on the validation "
                     f"windows, scored on the test windows' output frames ({table['n_tokens']} tokens)"),
+        Figure("world_model.traj_future_ce", ce["future_traj"], "nats", better="lower",
+               baselines={"past-token count table": fut_table_ce},
+               note=f"{head}; teacher-forced CE of the future-trajectory token alone ({ce['n_future_traj']} windows; "
+                    f"over the whole vocabulary, so not below the CE over the K templates; top-1 among the "
+                    f"templates {ce['future_traj_acc']:.3f}); the table: 'future template given the last input "
+                    f"frame's past template' fitted on the training windows, back-off alpha {fut_info['alpha']:g} "
+                    f"chosen on the validation windows ({len(wins['test'])} test windows)"),
         Figure("world_model.train_s", train_s, "s", target=3600.0, target_op="<=", better="lower",
                note=f"wall time of `{command}` (make world-model's training) on this machine, plan probe "
                     f"included; {source}"),

@@ -448,6 +448,7 @@ def test_windows_with_invalid_trajectory_tokens_are_skipped_or_refused(tmp_path)
     assert len(list(ShardWindows(clean, "train", 3, 3, stride_s=0.1))) == 7
     items = list(ShardWindows(a, "train", 3, 3, stride_s=0.1))
     assert len(items) == 1
+    assert [len(x) for x in ShardWindows(a, "train", 3, 3, stride_s=0.1).trajectory_pairs()] == [1, 1]  # the same rule
     img, _, _ = parse_sequence(Vocab(V_IMG, K), items[0][0], 3, 3, T)
     assert np.array_equal(img, rows["r"]["image_tokens"][6:12])
     # listed as valid by meta/windows.parquet: refused, naming the recording and the frame
@@ -455,6 +456,8 @@ def test_windows_with_invalid_trajectory_tokens_are_skipped_or_refused(tmp_path)
     write_dataset(b, {"r": ("train", 12)}, windows=[("train", "r", 0, 12)], edit=_invalid(5, "traj_past_token", -1))
     with pytest.raises(DatasetError, match=r"frame 0 of recording 'r' as valid, but a trajectory token"):
         list(ShardWindows(b, "train", 3, 3, stride_s=0.1))
+    with pytest.raises(DatasetError, match=r"frame 0 of recording 'r' as valid, but a trajectory token"):
+        ShardWindows(b, "train", 3, 3, stride_s=0.1).trajectory_pairs()
 
 
 def test_image_tokens_outside_the_vocabulary_are_refused(tmp_path):
@@ -739,6 +742,68 @@ def test_evaluate_reports_components_and_perplexity():
     assert ev["image"] is None and ev["traj"] is None and ev["n_video"] == 10 * T
     assert math.isclose(ev["ppl"], math.exp(ev["ce"])) and math.isclose(ev["ce"], ev["video"])
     assert abs(ev["ce"] - math.log(V_IMG + 4)) < 0.5  # untrained: close to uniform over the vocabulary
+
+
+def test_evaluate_scores_the_future_trajectory_token_alone(tmp_path):
+    """``future_traj`` is the CE of the target after BOS_TRAJ (by hand from the logits, one per
+    window), ``future_traj_acc`` its top-1 among the K trajectory ids; a frames-only model has none."""
+    write_dataset(tmp_path, {"b": ("validation", 12)})
+    va = ShardWindows(tmp_path, "validation", 3, 3, 0.1)
+    torch.manual_seed(0)
+    model = GPT(tiny_cfg(block_size=64))
+    ev = evaluate(model, va, (0.1, 0.3, 0.6), batch_size=3)
+    v = va.vocab
+    ces, hits = [], []
+    with torch.no_grad():
+        for x, _ in va:
+            x = torch.as_tensor(x)[None]
+            logits = model(x[:, :-1])[0]
+            (i,) = (x[0, :-1] == v.bos_traj).nonzero(as_tuple=True)
+            tgt = int(x[0, i + 1])
+            ces.append(float(torch.nn.functional.cross_entropy(logits[i], x[0, i + 1])))
+            hits.append(int(logits[i, v.traj_offset:v.traj_offset + K].argmax()) + v.traj_offset == tgt)
+    assert ev["n_future_traj"] == len(ces) == 12 - 5 and ev["n_traj"] == 7 * len(ces)
+    assert math.isclose(ev["future_traj"], float(np.mean(ces)), rel_tol=1e-5)
+    assert ev["future_traj_acc"] == float(np.mean(hits))
+    frames = evaluate(GPT(_frames_cfg()), _array_sources()[1], (0.3, 0.7, 0.0), batch_size=4)
+    assert frames["future_traj"] is None and frames["future_traj_acc"] is None and frames["n_future_traj"] == 0
+
+
+def test_best_checkpoint_is_chosen_by_the_named_figure(tmp_path, monkeypatch):
+    """``select_by`` names the held-out figure that keeps best.pt: best_step is the argmin of
+    that figure over the evaluations; a frames-only phase falls back to the loss; an unknown
+    figure, or resuming under another one, is refused."""
+    write_dataset(tmp_path / "ds", {"a": ("train", 16), "b": ("validation", 12)})
+    tr = ShardWindows(tmp_path / "ds", "train", 3, 3, 0.1)
+    va = ShardWindows(tmp_path / "ds", "validation", 3, 3, 0.1)
+    mcfg = tiny_cfg(block_size=64)
+    common = dict(max_steps=8, eval_interval=1, lr=1e-2, loss_weights=(0.1, 0.3, 0.6))
+    for key in ("loss", "future_traj"):
+        res = train(mcfg, tcfg(select_by=key, **common), tr, va, tmp_path / key)
+        figures = [h[key] for h in res.history]
+        assert res.best_val == min(figures) and res.best_step == res.history[int(np.argmin(figures))]["step"]
+        assert load_checkpoint(tmp_path / key / "best.pt")["step"] == res.best_step
+    # scripted held-out figures that disagree: the loss falls throughout, the future CE is
+    # least at the second evaluation
+    import models.gpt_loop as loop
+
+    script = iter([(5.0, 3.0), (4.0, 1.0), (3.0, 2.0), (2.0, 4.0)])
+
+    def scripted(*args, **kw):
+        loss, fut = next(script)
+        return {"loss": loss, "future_traj": fut, "future_traj_acc": 0.5}
+
+    monkeypatch.setattr(loop, "evaluate", scripted)
+    res = train(mcfg, tcfg(select_by="future_traj", **{**common, "max_steps": 4}), tr, va, tmp_path / "scripted")
+    assert (res.best_step, res.best_val) == (2, 1.0)
+    assert load_checkpoint(tmp_path / "scripted" / "best.pt")["step"] == 2
+    monkeypatch.undo()
+    frames = train(_frames_cfg(), tcfg(select_by="future_traj"), *_array_sources(), tmp_path / "frames")
+    assert frames.best_val == min(h["loss"] for h in frames.history)
+    with pytest.raises(WorldModelError, match=r"select_by='dtw': best.pt is chosen by one of loss, future_traj"):
+        train(mcfg, tcfg(select_by="dtw"), tr, va, tmp_path / "bad")
+    with pytest.raises(WorldModelError, match=r"kept best.pt by select_by='loss', this config asks for 'future_traj'"):
+        train(mcfg, tcfg(select_by="future_traj", **{**common, "max_steps": 9}), tr, va, tmp_path / "loss")
 
 
 def test_corrupt_shards_and_checkpoints_are_named(tmp_path):
