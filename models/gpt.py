@@ -55,10 +55,7 @@ template the count table is hard to beat from scratch (on the world-model build 
 top-1 0.145 on the test drives where the model trained without it read 0.131), and an
 untrained correction starts the fine-tuning at the table's answer. It is the trained
 output bias of a classifier initialised to the log class frequencies, conditioned on
-one token; the layout and the losses are unchanged. ``traj_correction_scale`` weighs the
-network's part against the table when decoding: trained at 1, it can be set afterwards to
-the weight the validation windows decode best with (``models.gpt_train.fit_correction_scale``),
-0 meaning the table alone.
+one token; the layout and the losses are unchanged.
 
 Named sizes follow the layer counts of the D³Nav paper's Table 1 (XS, S, M, L, XL =
 6, 12, 24, 36, 48 layers); widths and heads are ours, the GPT-2 family's for the
@@ -140,9 +137,6 @@ class GPTConfig:
     # the future-trajectory logits (module doc, "The trajectory prior"); set by the fine-tuning from
     # the training windows. False = none (checkpoints before 2026-12-25)
     traj_prior: bool = False
-    # the weight of the network's own future-trajectory logits beside the prior (module doc): 1 while
-    # training; the fine-tuning may set the one its best.pt decodes best with on the validation windows
-    traj_correction_scale: float = 1.0
 
     def __post_init__(self):
         if self.grid_h * self.grid_w != self.tokens_per_frame:
@@ -455,35 +449,18 @@ class GPT(nn.Module):
     def _add_traj_prior(self, logits: torch.Tensor, full: torch.Tensor, last_bf: torch.Tensor) -> None:
         """In place: at every BOS_TRAJ among the last L positions of ``full`` (those ``logits``
         (B, L, V) belong to), add the prior row of the past-trajectory token of the frame block
-        before it to the trajectory ids' logits, after scaling those logits by
-        ``cfg.traj_correction_scale`` (1 = unscaled; 0 = the prior alone decides). ``last_bf``
-        (B, L): the layout's ``block_start`` of those positions. In place is safe for autograd:
-        the head's backward does not read its own output."""
-        b, i, past = self.traj_prior_rows(full, last_bf, logits.shape[1])
-        if b.numel() == 0:
-            return
-        v, s = self.cfg.vocab, float(self.cfg.traj_correction_scale)
-        lo, hi = v.traj_offset, v.traj_offset + v.traj_vocab
-        prior = self.traj_prior_logp[past].to(logits.dtype)
-        if s == 1.0:
-            logits[b, i, lo:hi] += prior
-        else:
-            logits[b, i, lo:hi] = logits[b, i, lo:hi] * s + prior
-
-    def traj_prior_rows(self, full: torch.Tensor, last_bf: torch.Tensor, n: int):
-        """Where the trajectory prior applies among the last ``n`` positions of ``full`` (B, L'):
-        ``(b, i, past)`` (M,) int64 each, batch row, position among those ``n`` and the row of
-        the prior (the past template of the frame block before the BOS_TRAJ at that position).
-        ``last_bf`` (B, n): the layout's ``block_start`` of those positions."""
-        v = self.cfg.vocab
+        before it to the trajectory ids' logits. ``last_bf`` (B, L): the layout's
+        ``block_start`` of those positions. In place is safe for autograd: the head's
+        backward does not read its own output."""
+        v, n = self.cfg.vocab, logits.shape[1]
         at = full[:, -n:] == v.bos_traj
         if not bool(at.any()):
-            empty = torch.zeros(0, dtype=torch.long, device=full.device)
-            return empty, empty, empty
+            return
         past = torch.gather(full, 1, (last_bf + 1).clamp(min=0, max=full.shape[1] - 1)) - v.traj_offset
         ok = at & (last_bf >= 0) & (past >= 0) & (past < v.traj_vocab)
         b, i = ok.nonzero(as_tuple=True)
-        return b, i, past[b, i]
+        lo = v.traj_offset
+        logits[b, i, lo:lo + v.traj_vocab] += self.traj_prior_logp[past[b, i]].to(logits.dtype)
 
     def configure_optimizer(self, weight_decay: float, lr: float, betas: tuple[float, float], device_type: str):
         """AdamW; weight decay on matrices only (not on norms, biases or embedding tables

@@ -21,7 +21,6 @@ import argparse
 import dataclasses
 import json
 import logging
-import math
 import os
 import sys
 import time
@@ -33,14 +32,13 @@ import torch
 import torch.distributed as dist
 
 from models.commavq import CommaVQRecipe, CountTable, run_commavq, unigram
-from models.gpt import GPT, GPTConfig, WorldModelError, grid_of, layout_positions
-from models.gpt_checkpoint import load_checkpoint, load_model, save_checkpoint
+from models.gpt import GPT, GPTConfig, WorldModelError, grid_of
+from models.gpt_checkpoint import load_checkpoint, load_model
 from models.gpt_data import (
     DatasetError,
     ShardWindows,
     check_vocab,
     dataset_quantizer,
-    iterate_batches,
     layout_len,
     read_info,
 )
@@ -81,10 +79,6 @@ class GPTTrainConfig:
     # GPTConfig.traj_prior: the future-trajectory logits start from the training windows' count table
     # "future template given the last input frame's past template" (fit_trajectory_prior)
     traj_prior: bool = False
-    # after the fine-tuning, set its best.pt's GPTConfig.traj_correction_scale (the network's weight
-    # beside the prior) to the one of CORRECTION_SCALES that decodes the validation windows best
-    # (fit_correction_scale); only with traj_prior and a validation split
-    traj_correction_fit: bool = False
     train_split: str = "train"
     val_split: str = "validation"
     # train on only these recordings of the train split (None = all of them; a data-scaling run's share)
@@ -353,12 +347,8 @@ def train_gpt(data_dir: str | Path, out_dir: str | Path, cfg: GPTTrainConfig | N
     summary["status"] = r2.status
     if r2.status == "time_budget":
         summary["cut_short"].append(f"finetune: {r2.message}")
-    rescaled = False
-    if val is not None and r2.best_checkpoint and cfg.traj_prior and cfg.traj_correction_fit:
-        summary["traj_correction"] = set_correction_scale(Path(r2.best_checkpoint), val, cfg.finetune.eval_batch_size)
-        rescaled = summary["traj_correction"]["scale"] != 1.0
     if val is not None and r2.best_checkpoint:
-        summary["heldout"] = _heldout(r2, val, cfg.finetune, rescore=rescaled)
+        summary["heldout"] = _heldout(r2, val, cfg.finetune)
     summary["elapsed_s"] = time.perf_counter() - t0
     return summary
 
@@ -404,87 +394,10 @@ def past_template_table(past: np.ndarray, fut: np.ndarray, val_past: np.ndarray,
                   "train_windows": int(np.size(past)), "val_windows": int(np.size(val_past))}
 
 
-# weights of the network's future-trajectory logits beside the prior tried on the validation windows
-CORRECTION_SCALES = (0.0, 0.125, 0.25, 0.375, 0.5, 0.625, 0.75, 0.875, 1.0, 1.25, 1.5)
-
-
-def fit_correction_scale(model: GPT, val_src, batch_size: int = 32,
-                         scales: tuple[float, ...] = CORRECTION_SCALES) -> tuple[float, dict]:
-    """The ``GPTConfig.traj_correction_scale`` of ``scales`` whose greedy future template is
-    right most often on the windows of ``val_src`` (a model with ``traj_prior``), ties going
-    to the lower cross-entropy of the future token (nats, over the whole vocabulary, as
-    :func:`models.gpt_loop.evaluate` reports it). One forward pass: the network's logits and
-    the prior's row are taken apart at each BOS_TRAJ and recombined per scale. Returns the
-    scale and ``{"scale", "windows", "val": {scale: {"acc", "ce"}}}``. The model is left as
-    it was (its own scale included).
-
-    Why: the fine-tuning's network improves on the count table's probabilities (validation CE)
-    yet its argmax can be worse than the table's (on the world-model build, top-1 0.097
-    against 0.116 on the validation drives); a weight below 1 keeps the table's answer where
-    the network is unsure. 0 is the table alone and is reported as such."""
-    if model.traj_prior_logp is None or not model.cfg.traj_slots:
-        raise WorldModelError("fit_correction_scale needs a model with a trajectory prior (GPTConfig.traj_prior)")
-    v = model.cfg.vocab
-    lo, hi = v.traj_offset, v.traj_offset + v.traj_vocab
-    was, own = model.training, model.cfg.traj_correction_scale
-    model.eval()
-    model.cfg.traj_correction_scale = 1.0
-    nets, priors, rests, tgts = [], [], [], []
-    try:
-        with torch.no_grad():
-            for x, _ in iterate_batches(val_src, batch_size, None):
-                inp = x[:, :-1]
-                logits = model(inp)
-                b, i, past = model.traj_prior_rows(inp, layout_positions(inp, model.cfg)["block_start"], inp.shape[1])
-                lf = logits[b, i].float()
-                prior = model.traj_prior_logp[past].float()
-                nets.append(lf[:, lo:hi] - prior)
-                priors.append(prior)
-                rests.append(torch.cat([lf[:, :lo], lf[:, hi:]], 1))
-                tgts.append(x[b, i + 1])
-    finally:
-        model.cfg.traj_correction_scale = own
-        model.train(was)
-    if not tgts or sum(len(t) for t in tgts) == 0:
-        raise DatasetError(f"{val_src.info.root}: the {val_src.split} split has no window with a future-trajectory "
-                           f"token to fit the correction scale on")
-    net, prior, rest, tgt = (torch.cat(a) for a in (nets, priors, rests, tgts))
-    in_traj = (tgt >= lo) & (tgt < hi)
-    scores: dict[float, dict] = {}
-    for sc in scales:
-        traj = net * sc + prior
-        lse = torch.logsumexp(torch.cat([traj, rest], 1), 1)
-        tgt_logit = torch.where(in_traj, traj.gather(1, (tgt - lo).clamp(0, hi - lo - 1)[:, None])[:, 0],
-                                torch.full_like(lse, -math.inf))
-        scores[sc] = {"acc": float(((traj.argmax(1) + lo) == tgt).float().mean()),
-                      "ce": float((lse - tgt_logit).mean())}
-    best = max(scores, key=lambda sc: (scores[sc]["acc"], -scores[sc]["ce"], -abs(sc - 1.0)))
-    return best, {"scale": best, "windows": int(len(tgt)),
-                  "val": {str(sc): {k: round(x, 4) for k, x in d.items()} for sc, d in scores.items()}}
-
-
-def set_correction_scale(ckpt: Path, val_src, batch_size: int = 32) -> dict:
-    """Fit :func:`fit_correction_scale` for the model of ``ckpt`` on ``val_src`` and store the
-    scale in that checkpoint's model config (rewritten atomically; a re-run fits again from
-    the network's logits, so it gives the same scale). Returns the fit's record."""
-    ck = load_checkpoint(ckpt)
-    model = GPT(GPTConfig.from_dict(ck["model_config"]))
-    model.load_state_dict(ck["model"])
-    scale, info = fit_correction_scale(model, val_src, batch_size)
-    ck["model_config"]["traj_correction_scale"] = scale
-    save_checkpoint(ckpt, ck)
-    at1, chosen = info["val"].get("1.0", {}), info["val"][str(scale)]
-    log.info("future-trajectory decoding: the network's logits weighted %g beside the prior (validation top-1 %.4f, "
-             "CE %.4f nats; at 1: %s, %s; at 0, the table alone: %s) -> %s", scale, chosen["acc"], chosen["ce"],
-             at1.get("acc"), at1.get("ce"), info["val"].get("0.0", {}).get("acc"), ckpt)
-    return info
-
-
-def _heldout(result, val, tc: TrainConfig, rescore: bool = False) -> dict:
+def _heldout(result, val, tc: TrainConfig) -> dict:
     """The held-out metrics of the phase's best.pt: the loop's own evaluation of it when that
-    covered the whole split (no second pass over it) and the checkpoint was not changed after
-    it (``rescore``: its correction scale was set), else a full evaluation."""
-    if tc.eval_batches is None and not rescore:
+    covered the whole split (no second pass over it), else a full evaluation."""
+    if tc.eval_batches is None:
         for h in result.history:
             if h.get("step") == result.best_step:
                 return {k: v for k, v in h.items() if k not in ("step", "train_loss")}
@@ -547,10 +460,6 @@ def cpu_recipe(quick: bool = False) -> GPTTrainConfig:
     ``future_traj``), not the least total loss: in that loss the future token is 1 of 7
     trajectory targets, and on the validation drives the run chosen by the loss (step 636)
     read future CE 4.184 nats and top-1 0.076 where its last step (950) read 4.169 and 0.099.
-    After the fine-tuning, best.pt's network is weighted against the prior by the scale of
-    best validation top-1 (``traj_correction_fit``, :func:`fit_correction_scale`): the chosen
-    model's CE beat the table's (4.17 against 4.40 nats) while its top-1 did not (0.097
-    against 0.116), i.e. its corrections move the argmax too often.
     ``quick``: size ``tiny``, a few fixed steps (benchmark smoke runs). The same recipe as a
     file: ``d3nav train-gpt --data work/dataset --out work/gpt-synth --config recipe.json``
     with these fields (every run writes its own ``<out>/recipe.json``).
@@ -566,7 +475,7 @@ def cpu_recipe(quick: bool = False) -> GPTTrainConfig:
                                                    select_by="future_traj", **common))
     lr = SIZE_LR["cpu"]
     return GPTTrainConfig(size="cpu", n_in=3, n_out=3, stride_s=0.5, dropout=0.0, history_frames=3, max_time_s=1800,
-                          traj_prior=True, traj_correction_fit=True, epochs=(2.5, 4.0), finetune_share=0.75,
+                          traj_prior=True, epochs=(2.5, 4.0), finetune_share=0.75,
                           pretrain=TrainConfig(max_steps=150, lr=lr, warmup_steps=10, loss_weights=(0.3, 0.7, 0.0),
                                                eval_interval=50, checkpoint_interval=50, eval_batches=8, **common),
                           finetune=TrainConfig(max_steps=150, lr=lr / 2, warmup_steps=10, loss_weights=(0.1, 0.3, 0.6),

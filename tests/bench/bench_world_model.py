@@ -107,15 +107,6 @@ def splits_differ(data: Path) -> str | None:
     return "; ".join(out) or None
 
 
-def scale_note(mc: dict) -> str:
-    """The model's decoding weight of its network beside the trajectory prior, when it has one."""
-    if not mc.get("traj_prior"):
-        return ""
-    sc = mc.get("traj_correction_scale", 1.0)
-    return (f"; future-template logits = count-table prior + {sc:g} x network, the weight chosen on the validation "
-            f"windows{' (0: the table alone decides)' if sc == 0 else ''}")
-
-
 def world_model_data(group: str) -> Path | None:
     """``work/world-model/dataset`` when it is built (None, with a warning naming ``group``, when
     not); a RuntimeError when its splits are not the config's (a stale build measures nothing)."""
@@ -195,8 +186,8 @@ def bench_world_model(quick: bool) -> list[Figure]:
     fut_table_ce = float(-fut_table[wins["test"].past_tokens[:, last], wins["test"].future_token].mean())
     mc = res["model_config"]
     head = (f"test drives {', '.join(res['recordings'])} ({res['windows']} windows of {recipe.n_in}+{recipe.n_out} "
-            f"frames {recipe.stride_s} s apart); model '{recipe.size}' ({mc['n_layer']} layers x {mc['n_embd']}"
-            f"{scale_note(mc)}), {source}{'; QUICK mode: a smoke run' if quick else ''}")
+            f"frames {recipe.stride_s} s apart); model '{recipe.size}' ({mc['n_layer']} layers x {mc['n_embd']}), "
+            f"{source}{'; QUICK mode: a smoke run' if quick else ''}")
 
     def subset_line(name: str) -> str:
         s = sub.get(name)

@@ -30,7 +30,7 @@ from models.gpt import (
     template_soft_targets,
     weighted_loss,
 )
-from models.gpt_checkpoint import load_checkpoint, load_model
+from models.gpt_checkpoint import load_checkpoint
 from models.gpt_data import (
     IMAGE,
     NONE,
@@ -238,35 +238,6 @@ def test_traj_prior_adds_the_last_input_frames_row_to_the_future_slot_only():
     with pytest.raises(WorldModelError, match="no trajectory prior"):
         plain.set_traj_prior(table)
     assert cfg.arch_diff(tiny_cfg()) == {"traj_prior": (True, False)}
-
-
-def test_correction_scale_weighs_the_network_against_the_prior():
-    """GPTConfig.traj_correction_scale s: the future slot's trajectory logits become
-    s * (network) + prior row; s = 0 is the table alone; nothing else moves; not an
-    architecture field (a checkpoint with another scale loads into the same shapes)."""
-    cfg = tiny_cfg(traj_prior=True)
-    v = cfg.vocab
-    x = torch.from_numpy(np.stack([full_window(np.random.default_rng(i), v, 3, 3) for i in range(2)]))
-    torch.manual_seed(0)
-    model = GPT(cfg).eval()
-    table = torch.randn(K, K, generator=torch.Generator().manual_seed(1))
-    model.set_traj_prior(table)
-    bt, lo = 3 * cfg.frame_block, v.traj_offset
-    past = (x[:, 2 * cfg.frame_block + 1] - lo).tolist()
-    with torch.no_grad():
-        one = model(x)
-        model.cfg.traj_correction_scale = 0.25
-        quarter = model(x)
-        model.cfg.traj_correction_scale = 0.0
-        zero = model(x)
-    net = one[:, bt, lo:lo + K] - table[past]
-    assert torch.allclose(quarter[:, bt, lo:lo + K], 0.25 * net + table[past], atol=1e-5)
-    assert torch.allclose(zero[:, bt, lo:lo + K], table[past], atol=1e-6)
-    for other in (quarter, zero):
-        d = other - one
-        d[:, bt, lo:lo + K] = 0
-        assert d.abs().max() < 1e-6
-    assert cfg.arch_diff(tiny_cfg(traj_prior=True, traj_correction_scale=0.5)) == {}
 
 
 def load_state_roundtrip(model: GPT) -> dict:
@@ -670,40 +641,6 @@ def test_trajectory_prior_is_the_training_windows_count_table(tmp_path):
     mcfg = GPTConfig.from_dict(ck["model_config"])
     with pytest.raises(WorldModelError, match="trajectory prior .* none was given"):
         train(mcfg, _dataset_cfg().finetune, tr, None, tmp_path / "fresh")
-
-
-def test_correction_scale_is_chosen_on_validation_and_stored_in_best_pt(tmp_path):
-    """train_gpt with traj_correction_fit: best.pt carries the scale of the best validation
-    top-1 (ties: lower CE) among CORRECTION_SCALES, and its recorded figures are what
-    evaluate() measures on that checkpoint; last.pt keeps 1 (it is what a resume trains);
-    the fit does not depend on the model's current scale and leaves it as it was."""
-    import dataclasses
-
-    from models.gpt_train import CORRECTION_SCALES, fit_correction_scale
-
-    write_dataset(tmp_path / "ds", {"a": ("train", 14), "b": ("validation", 12)})
-    cfg = dataclasses.replace(_dataset_cfg(steps=4), traj_prior=True, traj_correction_fit=True)
-    out = train_gpt(tmp_path / "ds", tmp_path / "run", cfg)
-    fit = out["traj_correction"]
-    curve = {float(k): d for k, d in fit["val"].items()}
-    assert sorted(curve) == sorted(CORRECTION_SCALES) and fit["windows"] == 12 - 5
-    best = max(d["acc"] for d in curve.values())
-    assert curve[fit["scale"]]["acc"] == best
-    assert curve[fit["scale"]]["ce"] == min(d["ce"] for d in curve.values() if d["acc"] == best)
-    ck = load_checkpoint(tmp_path / "run" / "finetune" / "best.pt")
-    assert ck["model_config"]["traj_correction_scale"] == fit["scale"]
-    assert load_checkpoint(tmp_path / "run" / "finetune" / "last.pt")["model_config"]["traj_correction_scale"] == 1.0
-    va = ShardWindows(tmp_path / "ds", "validation", 3, 3, 0.1)
-    model = load_model(tmp_path / "run" / "finetune" / "best.pt")
-    ev = evaluate(model, va, (0.1, 0.3, 0.6), 4)
-    assert ev["future_traj_acc"] == pytest.approx(curve[fit["scale"]]["acc"], abs=1e-4)
-    assert ev["future_traj"] == pytest.approx(curve[fit["scale"]]["ce"], abs=1e-3)
-    assert out["heldout"]["future_traj"] == pytest.approx(ev["future_traj"], abs=1e-6)
-    model.cfg.traj_correction_scale = 0.3
-    again, info = fit_correction_scale(model, va, 4)
-    assert again == fit["scale"] and info["val"] == fit["val"] and model.cfg.traj_correction_scale == 0.3
-    with pytest.raises(WorldModelError, match="trajectory prior"):
-        fit_correction_scale(GPT(tiny_cfg()), va, 4)
 
 
 def test_ddp_gloo_two_processes(tmp_path):
