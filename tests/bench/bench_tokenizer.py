@@ -7,9 +7,13 @@ Setup (full budget; quick mode in brackets):
   [1-2 x 40], held-out seeds 7-8 x 300 frames [7 x 40]; renders and stage outputs are
   cached under ``work/bench/tokenizer``;
 - two tokenizers with the same budget (the default ``TrainConfig``: 600 steps of 8
-  frames, the ``cpu`` preset [20 steps]), seed 0, one torch thread: one trained with the
+  frames, the ``cpu`` preset [20 steps]), one torch thread: one trained with the
   importance-weighted loss (maps from the recordings' own labels, as the build does),
-  one with the plain loss;
+  one with the plain loss; each pair trained with seeds 0, 1 and 2 [seed 0 only],
+  because at this budget the masked RMSE moves by about 1-4 % from seed to seed, as much
+  as the effect it measures (at edf673b the per-seed ratios read 1.001, 0.990 and
+  0.992). The headline ratio is over the seeds' mean masked RMSEs; the other figures are
+  the seed-0 pair's (the default ``TrainConfig.seed``);
 - evaluation on every held-out frame. The masked RMSE uses importance maps computed
   from the synthetic **ground truth** (10-class semantic masks, true depth), the same
   maps for both models; intensities in [0, 1];
@@ -49,8 +53,9 @@ def _workdir() -> Path:
 
 def _plan(quick: bool) -> dict:
     if quick:
-        return {"train": (1, 2), "held": (7,), "train_frames": 40, "held_frames": 40, "steps": 20}
-    return {"train": (1, 2, 3, 4, 5, 6), "held": (7, 8), "train_frames": 300, "held_frames": 300, "steps": 600}
+        return {"train": (1, 2), "held": (7,), "train_frames": 40, "held_frames": 40, "steps": 20, "seeds": (0,)}
+    return {"train": (1, 2, 3, 4, 5, 6), "held": (7, 8), "train_frames": 300, "held_frames": 300, "steps": 600,
+            "seeds": (0, 1, 2)}
 
 
 def _stage_outputs(plan: dict) -> dict[str, dict]:
@@ -154,7 +159,7 @@ def _real_frames(kind: str) -> tuple[np.ndarray, np.ndarray | None] | None:
     return np.stack(frames), (np.stack(maps) if len(maps) == len(frames) else None)
 
 
-def _train(name: str, data: dict, train_ids: list[str], importance: bool, steps: int):
+def _train(name: str, data: dict, train_ids: list[str], importance: bool, steps: int, seed: int = 0):
     import torch
 
     from models.tokenizer_train import TrainConfig, train_tokenizer
@@ -163,7 +168,7 @@ def _train(name: str, data: dict, train_ids: list[str], importance: bool, steps:
     from tests.bench.provenance import code_fingerprint
 
     torch.set_num_threads(1)
-    cfg = TrainConfig(steps=steps, importance_weighting=importance, eval_frames=64)
+    cfg = TrainConfig(steps=steps, importance_weighting=importance, eval_frames=64, seed=seed)
     fdirs = [data[r]["frames"] for r in train_ids]
     idirs = [data[r]["importance"] for r in train_ids]
     # one folder per (inputs, budget, code): changed data, config or code trains afresh, a re-run resumes
@@ -227,9 +232,20 @@ def bench_tokenizer(quick: bool) -> list[Figure]:
                     [_gt_importance(data[r]["spec"], data[r]["frames"]) for r in held_ids])
     frames, maps = held.get(np.arange(len(held)))
     tag = "quick" if quick else "full"
-    im = _train(f"importance-{tag}", data, train_ids, True, plan["steps"])
-    plain = _train(f"plain-{tag}", data, train_ids, False, plan["steps"])
-    m_im, m_plain = _metrics(im, frames, maps), _metrics(plain, frames, maps)
+    pairs = []  # (seed, importance-weighted metrics, plain metrics)
+    for seed in plan["seeds"]:
+        suffix = "" if seed == 0 else f"-s{seed}"
+        im_s = _train(f"importance-{tag}{suffix}", data, train_ids, True, plan["steps"], seed)
+        plain_s = _train(f"plain-{tag}{suffix}", data, train_ids, False, plan["steps"], seed)
+        pairs.append((seed, _metrics(im_s, frames, maps), _metrics(plain_s, frames, maps)))
+        if seed == 0:
+            im = im_s  # the other figures are the default seed's model
+    _, m_im, m_plain = pairs[0]
+    masked_im = float(np.mean([a["masked_rmse"] for _, a, _ in pairs]))
+    masked_plain = float(np.mean([b["masked_rmse"] for _, _, b in pairs]))
+    per_seed = [a["masked_rmse"] / b["masked_rmse"] for _, a, b in pairs]
+    seeds_note = ", ".join(f"seed {s}: {a['masked_rmse']:.4f} vs {b['masked_rmse']:.4f} ({r:.3f})"
+                           for (s, a, b), r in zip(pairs, per_seed, strict=True))
     base = _baseline_metrics(frames, maps, im.cfg.grid)
     log.info("held-out: importance %s | plain %s | downsample %s", m_im, m_plain, base)
     fps, gflop, mm = _encode_speed(im, frames)
@@ -237,10 +253,12 @@ def bench_tokenizer(quick: bool) -> list[Figure]:
     if quick:
         budget += "; quick mode: the targets are for the full budget (600 steps)"
     figs = [
-        Figure("tokenizer.masked_rmse_ratio_im_vs_plain", m_im["masked_rmse"] / m_plain["masked_rmse"], "ratio",
+        Figure("tokenizer.masked_rmse_ratio_im_vs_plain", masked_im / masked_plain, "ratio",
                target=1.0, target_op="<",
-               note=f"held-out masked RMSE (ground-truth importance) {m_im['masked_rmse']:.4f} importance-weighted vs "
-                    f"{m_plain['masked_rmse']:.4f} plain at equal budget ({budget}); full-frame RMSE cost: "
+               note=f"held-out masked RMSE (ground-truth importance), mean of {len(pairs)} seed(s): {masked_im:.4f} "
+                    f"importance-weighted vs {masked_plain:.4f} plain at equal budget ({budget}); per seed "
+                    f"{seeds_note}: importance-weighted lower in {sum(r < 1 for r in per_seed)} of {len(pairs)}, "
+                    f"per-seed ratios {min(per_seed):.3f}-{max(per_seed):.3f}; seed 0's full-frame RMSE cost: "
                     f"{m_im['rmse']:.4f} vs {m_plain['rmse']:.4f} (ratio {m_im['rmse'] / m_plain['rmse']:.3f}); "
                     f"PSNR {m_im['psnr']:.2f} vs {m_plain['psnr']:.2f} dB"),
         Figure("tokenizer.full_rmse_ratio_im_vs_plain", m_im["rmse"] / m_plain["rmse"], "ratio",
