@@ -77,8 +77,13 @@ def prior_words(calibration: dict) -> str:
     parts = []
     intr = calibration.get("intrinsics") or {}
     if intr.get("source") == "self-calibrated":
+        # the +- is the adjustment's own: it knows the pixel noise, not the VO map's bias, which
+        # measured far larger on synthetic (seed 1: 2.5 % off at sigma 0.3 %) and on KITTI 06's
+        # windows (README): the card must not read it as a confidence interval
         parts.append(f"focal length estimated from the video, fx = {intr['fx']:.1f} +- {intr['fx_sigma_px']:.1f} px "
-                     f"({intr['hfov_deg']:.1f} deg horizontal field of view; no calibration file)")
+                     f"({intr['hfov_deg']:.1f} deg horizontal field of view; no calibration file; the +- counts "
+                     f"pixel noise only, not the bias of the odometry's map, which reached 2.5-3.8 % on 5-30 s "
+                     f"test clips and 18 % on a 4 s one)")
     elif intr.get("source") in ("prior", "spec"):
         parts.append(f"intrinsics from a {intr['hfov_deg']:g} deg horizontal field of view "
                      f"({'given in the spec' if intr['source'] == 'spec' else 'assumed, no calibration file'}; "

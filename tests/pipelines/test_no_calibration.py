@@ -38,6 +38,7 @@ def test_camera_json_of_an_assumed_camera_becomes_its_geometry(tmp_path):
     geo = source_geometry({"camera_height_m": 1.3, "camera_pitch_rad": None, "calibration": est})
     assert geometry_words(geo) == "height: prior, pitch: unknown, intrinsics: self-calibrated"
     assert "focal length estimated from the video, fx = 693.0 +- 21.4 px" in prior_words(est)
+    assert "pixel noise only" in prior_words(est)  # the +- is not a confidence interval (module comment)
 
 
 def test_the_card_says_which_recordings_have_an_assumed_camera():
