@@ -55,7 +55,12 @@ template the count table is hard to beat from scratch (on the world-model build 
 top-1 0.145 on the test drives where the model trained without it read 0.131), and an
 untrained correction starts the fine-tuning at the table's answer. It is the trained
 output bias of a classifier initialised to the log class frequencies, conditioned on
-one token; the layout and the losses are unchanged.
+one token; the layout and the losses are unchanged. In training the table can be
+cross-fitted (``forward``'s ``prior_fold``, :meth:`GPT.set_traj_prior_folds`): each
+training window gets the row of a table fitted without its own drive, because the full
+table has counted the window itself and its near-copies from the same drive, so on the
+training windows it is right far more often than on a new drive, and a correction learnt
+on top of it learns to trust it that much. Evaluation and inference use the full table.
 
 Named sizes follow the layer counts of the D³Nav paper's Table 1 (XS, S, M, L, XL =
 6, 12, 24, 36, 48 layers); widths and heads are ours, the GPT-2 family's for the
@@ -364,6 +369,7 @@ class GPT(nn.Module):
         # weight decay moves it; present in both phases' models so a pre-trained checkpoint loads as it is
         k = cfg.traj_vocab
         self.register_buffer("traj_prior_logp", torch.zeros(k, k) if cfg.traj_prior and k else None)
+        self.traj_prior_folds: torch.Tensor | None = None  # training's cross-fitted tables (set_traj_prior_folds)
         self.apply(self._init_weights)
         for name, p in self.named_parameters():  # GPT-2: scaled init of the residual projections
             if name.endswith("c_proj.weight"):
@@ -393,14 +399,9 @@ class GPT(nn.Module):
         c = self.cfg
         return 6.0 * self.num_params() + 12.0 * c.n_layer * c.n_embd * context
 
-    def embed(self, idx: torch.Tensor, full: torch.Tensor | None = None,
-              pos: dict[str, torch.Tensor] | None = None) -> torch.Tensor:
-        """Input embeddings (B, L, d) of ``idx``, the last L tokens of ``full`` (the whole
-        prefix, needed for layout positions when decoding with a cache); ``pos``: the layout
-        of those L positions when the caller has it (:func:`layout_positions`, sliced)."""
-        full = idx if full is None else full
-        if pos is None:
-            pos = {k: t[:, -idx.shape[1]:] for k, t in layout_positions(full, self.cfg).items()}
+    def embed(self, idx: torch.Tensor, pos: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Input embeddings (B, L, d) of the token ids ``idx`` (B, L); ``pos``: the layout of
+        those L positions (:func:`layout_positions` of the whole prefix, sliced to its last L)."""
         if int(pos["frame"].max()) >= self.cfg.max_frames:
             raise ContextTooLongError(f"window has {int(pos['frame'].max()) + 1} frames, model max_frames={self.cfg.max_frames}")
         x = self.wte(idx) + self.wfe(pos["frame"]) + self.wke(pos["kind"])
@@ -411,11 +412,14 @@ class GPT(nn.Module):
             x = x + h[:, :, 0] + self.hist(h.flatten(2))
         return self.drop(x)
 
-    def forward(self, idx: torch.Tensor, cache: KVCache | None = None) -> torch.Tensor:
+    def forward(self, idx: torch.Tensor, cache: KVCache | None = None,
+                prior_fold: torch.Tensor | None = None) -> torch.Tensor:
         """Token ids ``idx`` (B, L) int64 → next-token logits (B, L, vocab_size) float.
 
         With ``cache`` the L tokens continue the cached ones (positions ``len(cache)`` onwards)
-        and the cache is extended; ``len(cache) + L`` must not exceed ``block_size``."""
+        and the cache is extended; ``len(cache) + L`` must not exceed ``block_size``.
+        ``prior_fold`` (B,) int64, training only: the fold of each window's recording, whose
+        cross-fitted table (:meth:`set_traj_prior_folds`) replaces the trajectory prior."""
         past = len(cache) if cache is not None else 0
         total = past + idx.shape[1]
         if total > self.cfg.block_size:
@@ -424,14 +428,14 @@ class GPT(nn.Module):
             raise WorldModelError(f"token ids in [{int(idx.min())}, {int(idx.max())}] outside the model's vocabulary [0, {self.cfg.vocab_size})")
         full = idx if past == 0 else torch.cat([cache.tokens, idx], dim=1)
         pos = {k: t[:, -idx.shape[1]:] for k, t in layout_positions(full, self.cfg).items()}
-        x = self.embed(idx, full, pos)
+        x = self.embed(idx, pos)
         for i, block in enumerate(self.h):
             x = block(x, cache, i)
         if cache is not None:
             cache.tokens = full
         logits = self.lm_head(self.ln_f(x))
         if self.traj_prior_logp is not None and self.cfg.traj_slots:
-            self._add_traj_prior(logits, full, pos["block_start"])
+            self._add_traj_prior(logits, full, pos["block_start"], prior_fold)
         return logits
 
     def set_traj_prior(self, logp: torch.Tensor) -> None:
@@ -446,12 +450,30 @@ class GPT(nn.Module):
                                   f"{self.cfg.traj_vocab})")
         self.traj_prior_logp.copy_(logp.to(self.traj_prior_logp.device))
 
-    def _add_traj_prior(self, logits: torch.Tensor, full: torch.Tensor, last_bf: torch.Tensor) -> None:
+    def set_traj_prior_folds(self, logp: torch.Tensor | None) -> None:
+        """The cross-fitted trajectory priors used in training (``forward``'s ``prior_fold``):
+        (F, K, K) log-probabilities, table ``f`` fitted without the recordings of fold ``f``;
+        None removes them. Not saved in checkpoints: the trainer refits them from the data."""
+        if logp is None:
+            self.traj_prior_folds = None
+            return
+        if self.traj_prior_logp is None:
+            raise WorldModelError("this model has no trajectory prior (GPTConfig.traj_prior is False)")
+        logp = torch.as_tensor(logp, dtype=torch.float32)
+        k = self.cfg.traj_vocab
+        if logp.ndim != 3 or logp.shape[1:] != (k, k) or not bool(torch.isfinite(logp).all()):
+            raise WorldModelError(f"cross-fitted trajectory priors of shape {tuple(logp.shape)} (finite values "
+                                  f"needed); the model has K={k} templates, so (folds, {k}, {k})")
+        self.traj_prior_folds = logp.to(self.traj_prior_logp.device)
+
+    def _add_traj_prior(self, logits: torch.Tensor, full: torch.Tensor, last_bf: torch.Tensor,
+                        prior_fold: torch.Tensor | None = None) -> None:
         """In place: at every BOS_TRAJ among the last L positions of ``full`` (those ``logits``
         (B, L, V) belong to), add the prior row of the past-trajectory token of the frame block
-        before it to the trajectory ids' logits. ``last_bf`` (B, L): the layout's
-        ``block_start`` of those positions. In place is safe for autograd: the head's
-        backward does not read its own output."""
+        before it to the trajectory ids' logits; with ``prior_fold`` (B,) the row of that
+        window's cross-fitted table. ``last_bf`` (B, L): the layout's ``block_start`` of those
+        positions. In place is safe for autograd: the head's backward does not read its own
+        output."""
         v, n = self.cfg.vocab, logits.shape[1]
         at = full[:, -n:] == v.bos_traj
         if not bool(at.any()):
@@ -460,7 +482,14 @@ class GPT(nn.Module):
         ok = at & (last_bf >= 0) & (past >= 0) & (past < v.traj_vocab)
         b, i = ok.nonzero(as_tuple=True)
         lo = v.traj_offset
-        logits[b, i, lo:lo + v.traj_vocab] += self.traj_prior_logp[past[b, i]].to(logits.dtype)
+        if prior_fold is None:
+            rows = self.traj_prior_logp[past[b, i]]
+        else:
+            if self.traj_prior_folds is None:
+                raise WorldModelError("prior_fold was given but no cross-fitted priors are set "
+                                      "(GPT.set_traj_prior_folds)")
+            rows = self.traj_prior_folds[prior_fold.to(past.device)[b], past[b, i]]
+        logits[b, i, lo:lo + v.traj_vocab] += rows.to(logits.dtype)
 
     def configure_optimizer(self, weight_decay: float, lr: float, betas: tuple[float, float], device_type: str):
         """AdamW; weight decay on matrices only (not on norms, biases or embedding tables

@@ -261,7 +261,9 @@ class ShardWindows(torch.utils.data.IterableDataset):
 
     Iterating yields ``(tokens (L,), components (L,))`` in shard order (recordings in
     the order the shards hold them, windows by start frame). ``layout='full'`` pads to
-    ``block_size`` (default: the window's own length); ``'frames'`` never pads.
+    ``block_size`` (default: the window's own length); ``'frames'`` never pads. With
+    ``fold_of`` ({recording id: fold}, set by the trainer for a cross-fitted trajectory
+    prior) each item has a third element, the window's fold (int64 scalar).
     """
 
     def __init__(self, data_dir: str | Path, split: str, n_in: int, n_out: int, stride_s: float,
@@ -284,6 +286,7 @@ class ShardWindows(torch.utils.data.IterableDataset):
         for f in self.files:
             self._check_columns(f)
         self.runs = self._read_runs()
+        self.fold_of: dict[str, int] | None = None  # recording id -> cross-fitting fold (class doc)
         # only these recordings of the split (None = all): a data-scaling run's share of the drives
         self.recordings = None if recordings is None else set(recordings)
         if self.recordings is not None:
@@ -404,14 +407,20 @@ class ShardWindows(torch.utils.data.IterableDataset):
         """(past (W,), future (W,)) int64 template indices in [0, K) of every window a pass
         yields (``full`` layout), in order: the last input frame's past and future templates
         (what the future-trajectory token is predicted from and is)."""
-        past, fut = [], []
+        past, fut, _ = self.trajectory_pairs_by_recording()
+        return past, fut
+
+    def trajectory_pairs_by_recording(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`trajectory_pairs` and the recording id of each pair ((W,) object array)."""
+        past, fut, rids = [], [], []
         for rid, cols in self._recordings():
             for idx in self.window_rows(rid, cols["frame_index"]):
                 tokens = self._trajectory_tokens(rid, cols, idx)
                 if tokens is not None:
                     past.append(int(tokens[0][self.n_in - 1]))
                     fut.append(tokens[1])
-        return np.asarray(past, np.int64), np.asarray(fut, np.int64)
+                    rids.append(rid)
+        return np.asarray(past, np.int64), np.asarray(fut, np.int64), np.asarray(rids, dtype=object)
 
     def __iter__(self) -> Iterator[tuple[np.ndarray, np.ndarray]]:
         skipped = 0
@@ -421,7 +430,7 @@ class ShardWindows(torch.utils.data.IterableDataset):
                 if item is None:
                     skipped += 1
                     continue
-                yield item
+                yield item if self.fold_of is None else (*item, np.int64(self.fold_of[rid]))
         if skipped:
             log.debug("%s: skipped %d windows with invalid trajectory tokens", self.split, skipped)
 
@@ -520,25 +529,26 @@ class WindowSampler:
                                    f"{self.rank} of {self.world}")
             self.epoch, self.offset, self._it = self.epoch + 1, 0, None
 
-    def next_batch(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """(tokens (B, L) int64, components (B, L) int8)."""
+    def next_batch(self) -> tuple[torch.Tensor, ...]:
+        """(tokens (B, L) int64, components (B, L) int8), and the windows' folds (B,) int64
+        when the source yields them (:class:`ShardWindows` ``fold_of``)."""
         items = [self._next_item() for _ in range(self.batch_size)]
-        return (torch.from_numpy(np.stack([a for a, _ in items])),
-                torch.from_numpy(np.stack([c for _, c in items])))
+        return tuple(torch.from_numpy(np.stack(part)) for part in zip(*items, strict=True))
 
 
 def iterate_batches(source, batch_size: int, max_batches: int | None = None) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
-    """Every window of ``source`` once, in order, in batches (evaluation)."""
+    """Every window of ``source`` once, in order, in batches (evaluation): (tokens, components);
+    a cross-fitting fold an item may carry is not used here."""
     items: list = []
     count = 0
     it = (source[i] for i in range(len(source))) if is_map_style(source) else iter(source)
     for item in it:
         items.append(item)
         if len(items) == batch_size:
-            yield torch.from_numpy(np.stack([a for a, _ in items])), torch.from_numpy(np.stack([c for _, c in items]))
+            yield torch.from_numpy(np.stack([it[0] for it in items])), torch.from_numpy(np.stack([it[1] for it in items]))
             items, count = [], count + 1
             if max_batches is not None and count >= max_batches:
                 return
     if items:
-        yield torch.from_numpy(np.stack([a for a, _ in items])), torch.from_numpy(np.stack([c for _, c in items]))
+        yield torch.from_numpy(np.stack([it[0] for it in items])), torch.from_numpy(np.stack([it[1] for it in items]))
 

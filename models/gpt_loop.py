@@ -251,7 +251,8 @@ def lr_at(step: int, cfg: TrainConfig) -> float:
 def train(model_cfg: GPTConfig, cfg: TrainConfig, train_source, val_source, out_dir: str | Path,
           init_from: str | Path | None = None, resume: bool = True,
           callback: Callable[[int, GPT, dict], None] | None = None, data_id: str | None = None,
-          eval_reserve_s: float = 0.0, traj_templates=None, traj_prior=None) -> TrainResult:
+          eval_reserve_s: float = 0.0, traj_templates=None, traj_prior=None,
+          traj_prior_folds=None) -> TrainResult:
     """Train one phase; ``out_dir`` receives ``last.pt`` and ``best.pt``.
 
     ``train_source`` / ``val_source``: window sources of :mod:`models.gpt_data` whose
@@ -267,6 +268,10 @@ def train(model_cfg: GPTConfig, cfg: TrainConfig, train_source, val_source, out_
     ``traj_prior``: (K, K) log-probabilities, the trajectory prior of a model with
     ``traj_prior`` and trajectory slots (:func:`models.gpt_train.fit_trajectory_prior`); set
     when the phase starts (after ``init_from``), not on resume (the checkpoint holds it).
+    ``traj_prior_folds``: (F, K, K), the cross-fitted priors the training windows' folds
+    index (a ``train_source`` whose items carry a fold; :func:`models.gpt_train.crossfit_trajectory_prior`);
+    set on every start, resumes included (checkpoints do not hold them). Evaluation and
+    inference use ``traj_prior``.
 
     ``cfg.max_time_s`` ends the phase before the budget is spent: training stops once the
     time left is less than one held-out evaluation (``eval_reserve_s``, the planner's
@@ -353,6 +358,11 @@ def train(model_cfg: GPTConfig, cfg: TrainConfig, train_source, val_source, out_
             raise WorldModelError("the model has a trajectory prior (traj_prior=True) but none was given: fit it "
                                   "on the training windows (models.gpt_train.fit_trajectory_prior)")
         model.set_traj_prior(traj_prior)
+    if getattr(train_source, "fold_of", None) is not None:
+        if traj_prior_folds is None:
+            raise WorldModelError("the training windows carry cross-fitting folds but no cross-fitted priors were "
+                                  "given (traj_prior_folds)")
+        model.set_traj_prior_folds(traj_prior_folds)
 
     raw = model
     if ddp:
@@ -428,8 +438,9 @@ def train(model_cfg: GPTConfig, cfg: TrainConfig, train_source, val_source, out_
         torch.manual_seed(cfg.seed * 1_000_003 + step * 131 + rank)  # dropout as a function of (seed, step, rank)
         loss_acc = torch.zeros((), device=dev)
         for micro in range(cfg.grad_accum):
-            x, c = sampler.next_batch()
+            x, c, *fold = sampler.next_batch()
             x, c = x.to(dev, non_blocking=True), c.to(dev, non_blocking=True).long()
+            fold = fold[0].to(dev) if fold else None
             sync = (not ddp) or micro == cfg.grad_accum - 1
             ctx = contextlib.nullcontext() if sync else model.no_sync()
             with ctx:
@@ -437,7 +448,7 @@ def train(model_cfg: GPTConfig, cfg: TrainConfig, train_source, val_source, out_
                 if cfg.image_noise > 0:
                     inp = corrupt_image_inputs(inp, c[:, :-1], cfg.image_noise, model_cfg.image_vocab)
                 with autocast():
-                    logits = model(inp)
+                    logits = model(inp, prior_fold=fold)
                 loss, _ = weighted_loss(logits, x[:, 1:], c[:, 1:], weights.to(dev), soft, traj_offset)
                 scaler.scale(loss / cfg.grad_accum).backward()
             loss_acc += loss.detach() / cfg.grad_accum

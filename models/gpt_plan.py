@@ -235,7 +235,7 @@ def probe_phase(name: str, model_cfg: GPTConfig, cfg: TrainConfig, train_source,
 
     def one_step() -> None:
         for _ in range(cfg.grad_accum):
-            x, c = sampler.next_batch()
+            x, c, *_ = sampler.next_batch()
             x, c = x.to(dev), c.to(dev).long()
             with autocast():
                 logits = model(x[:, :-1])

@@ -79,6 +79,11 @@ class GPTTrainConfig:
     # GPTConfig.traj_prior: the future-trajectory logits start from the training windows' count table
     # "future template given the last input frame's past template" (fit_trajectory_prior)
     traj_prior: bool = False
+    # Cross-fitting of that prior in training (crossfit_trajectory_prior): with n >= 2 each training
+    # window's prior row comes from the table fitted without its recording's fold (recordings dealt
+    # into min(n, recordings) folds), as a test drive's comes from a table that never saw it; 0 = the
+    # table of all training windows, the window itself included
+    traj_prior_folds: int = 0
     train_split: str = "train"
     val_split: str = "validation"
     # train on only these recordings of the train split (None = all of them; a data-scaling run's share)
@@ -334,15 +339,23 @@ def train_gpt(data_dir: str | Path, out_dir: str | Path, cfg: GPTTrainConfig | N
             summary["cut_short"].append(f"finetune: only {left:.0f} s of the budget were left, it runs for its "
                                         f"minimum of {plan.phases[1].minimum_s:.0f} s (one step, one evaluation)")
     train_src, val = inputs.sources("finetune")
-    prior = None
-    if cfg.traj_prior and not (out_dir / "finetune" / "last.pt").is_file():  # a resumed phase has it in last.pt
+    prior = folds = None
+    resumed = (out_dir / "finetune" / "last.pt").is_file()  # a resumed phase has the prior in last.pt
+    if cfg.traj_prior and (not resumed or cfg.traj_prior_folds >= 2):
         prior, summary["traj_prior"] = fit_trajectory_prior(train_src, val, info.vocab.traj_vocab)
         log.info("trajectory prior: the count table of %d training windows, back-off %g (validation CE %s)",
                  summary["traj_prior"]["train_windows"], summary["traj_prior"]["alpha"],
                  summary["traj_prior"]["val_ce"])
+        if cfg.traj_prior_folds >= 2:
+            folds, fold_of = crossfit_trajectory_prior(train_src, info.vocab.traj_vocab, cfg.traj_prior_folds,
+                                                       summary["traj_prior"]["alpha"])
+            if folds is not None:
+                train_src.fold_of = fold_of
+            summary["traj_prior"]["folds"] = 0 if folds is None else int(folds.shape[0])
     r2 = train(inputs.model_config("finetune"), phase_cfg("finetune", budget2), train_src, val, out_dir / "finetune",
                init_from=init_from, data_id=data_id, eval_reserve_s=reserve(1),
-               traj_templates=inputs.templates() if cfg.finetune.traj_smoothing > 0 else None, traj_prior=prior)
+               traj_templates=inputs.templates() if cfg.finetune.traj_smoothing > 0 else None, traj_prior=prior,
+               traj_prior_folds=folds)
     summary["finetune"] = dataclasses.asdict(r2)
     summary["status"] = r2.status
     if r2.status == "time_budget":
@@ -369,6 +382,34 @@ def fit_trajectory_prior(train_src: ShardWindows, val_src: ShardWindows | None, 
     vp, vf = val_src.trajectory_pairs() if val_src is not None else (np.zeros(0, np.int64),) * 2
     logp, info = past_template_table(past, fut, vp, vf, k, alphas)
     return torch.from_numpy(logp.astype(np.float32)), info
+
+
+def crossfit_trajectory_prior(train_src: ShardWindows, k: int, n_folds: int,
+                              alpha: float) -> tuple[torch.Tensor | None, dict[str, int] | None]:
+    """Cross-fitted trajectory priors for training: (F, K, K) float32, table ``f`` the
+    :func:`past_template_table` (back-off ``alpha``, the full prior's) of the training windows
+    whose recordings are not in fold ``f``, and {recording id: fold} (sorted recordings dealt
+    round-robin into F = min(``n_folds``, recordings) folds).
+
+    Why: the full table has counted every training window, so on a training window it is
+    right more often than it can be on a new drive (consecutive windows of one drive share
+    their templates); a correction learnt on top of it learns to trust that in-sample table.
+    Fitted without the window's own drive, the prior a training window sees is as good as
+    the one a test window sees. (None, None) with fewer than two recordings (logged): no
+    fold could leave a drive out."""
+    past, fut, rids = train_src.trajectory_pairs_by_recording()
+    names = sorted(set(rids.tolist()))
+    if len(names) < 2:
+        log.warning("trajectory prior: %d training recording(s), so no recording can be left out of its own "
+                    "table; training uses the table of all windows (traj_prior_folds=%d ignored)", len(names), n_folds)
+        return None, None
+    f = min(n_folds, len(names))
+    fold_of = {r: i % f for i, r in enumerate(names)}
+    fold = np.asarray([fold_of[r] for r in rids], np.int64)
+    empty = np.zeros(0, np.int64)
+    tables = [past_template_table(past[fold != i], fut[fold != i], empty, empty, k, (alpha,))[0] for i in range(f)]
+    log.info("trajectory prior: cross-fitted over %d folds of %d training recordings", f, len(names))
+    return torch.from_numpy(np.stack(tables).astype(np.float32)), fold_of
 
 
 def past_template_table(past: np.ndarray, fut: np.ndarray, val_past: np.ndarray, val_fut: np.ndarray, k: int,
@@ -454,6 +495,9 @@ def cpu_recipe(quick: bool = False) -> GPTTrainConfig:
     read top-1 0.131 on the test drives where that table alone reads 0.145, and on the windows
     in which the ego stands still it predicted driving on (DTW 43 m against constant velocity's
     0.3 m), so the network now learns the correction to the table (``models.gpt`` module doc).
+    In training that table is cross-fitted over 10 folds of the training drives
+    (``traj_prior_folds``, :func:`crossfit_trajectory_prior`): a training window's prior never
+    counted its own drive, as a test window's never did.
     Pre-training's held-out evaluations read 8 batches (256 windows) of the validation split,
     fine-tuning's the whole split (it chooses the model that is evaluated). Fine-tuning keeps
     the ``best.pt`` whose future-trajectory token has the least validation CE (``select_by``
@@ -475,7 +519,7 @@ def cpu_recipe(quick: bool = False) -> GPTTrainConfig:
                                                    select_by="future_traj", **common))
     lr = SIZE_LR["cpu"]
     return GPTTrainConfig(size="cpu", n_in=3, n_out=3, stride_s=0.5, dropout=0.0, history_frames=3, max_time_s=1800,
-                          traj_prior=True, epochs=(2.5, 4.0), finetune_share=0.75,
+                          traj_prior=True, traj_prior_folds=10, epochs=(2.5, 4.0), finetune_share=0.75,
                           pretrain=TrainConfig(max_steps=150, lr=lr, warmup_steps=10, loss_weights=(0.3, 0.7, 0.0),
                                                eval_interval=50, checkpoint_interval=50, eval_batches=8, **common),
                           finetune=TrainConfig(max_steps=150, lr=lr / 2, warmup_steps=10, loss_weights=(0.1, 0.3, 0.6),

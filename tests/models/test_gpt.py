@@ -240,6 +240,37 @@ def test_traj_prior_adds_the_last_input_frames_row_to_the_future_slot_only():
     assert cfg.arch_diff(tiny_cfg()) == {"traj_prior": (True, False)}
 
 
+def test_cross_fitted_prior_rows_replace_the_table_where_a_fold_is_given():
+    """Training's cross-fitted priors: with ``prior_fold`` the future slot gets the row of
+    that window's fold table, without it the full table's (evaluation, inference); the
+    folds are not part of the saved state; a fold without tables and bad shapes refused."""
+    cfg = tiny_cfg(traj_prior=True)
+    v = cfg.vocab
+    x = torch.from_numpy(np.stack([full_window(np.random.default_rng(i), v, 3, 3) for i in range(2)]))
+    torch.manual_seed(0)
+    model = GPT(cfg).eval()
+    g = torch.Generator().manual_seed(2)
+    table, folds = torch.randn(K, K, generator=g), torch.randn(3, K, K, generator=g)
+    model.set_traj_prior(table)
+    bt, lo = 3 * cfg.frame_block, v.traj_offset
+    past = (x[:, 2 * cfg.frame_block + 1] - v.traj_offset).tolist()
+    fold = torch.tensor([2, 0])
+    with pytest.raises(WorldModelError, match="no cross-fitted priors"):
+        model(x, prior_fold=fold)
+    model.set_traj_prior_folds(folds)
+    with torch.no_grad():
+        full, crossed = model(x), model(x, prior_fold=fold)
+    diff = crossed - full
+    assert torch.allclose(diff[:, bt, lo:lo + K], folds[fold, past] - table[past], atol=1e-5)
+    diff[:, bt, lo:lo + K] = 0
+    assert diff.abs().max() < 1e-6
+    assert "traj_prior_folds" not in model.state_dict()
+    with pytest.raises(WorldModelError, match=r"shape \(3, 3, 3\).*\(folds, 4, 4\)"):
+        model.set_traj_prior_folds(torch.zeros(3, 3, 3))
+    with pytest.raises(WorldModelError, match="no trajectory prior"):
+        GPT(tiny_cfg()).set_traj_prior_folds(folds)
+
+
 def load_state_roundtrip(model: GPT) -> dict:
     import io
 
@@ -641,6 +672,53 @@ def test_trajectory_prior_is_the_training_windows_count_table(tmp_path):
     mcfg = GPTConfig.from_dict(ck["model_config"])
     with pytest.raises(WorldModelError, match="trajectory prior .* none was given"):
         train(mcfg, _dataset_cfg().finetune, tr, None, tmp_path / "fresh")
+
+
+def test_cross_fitted_prior_leaves_each_windows_recording_out(tmp_path, caplog):
+    """crossfit_trajectory_prior by hand: recordings dealt round-robin into min(n, recordings)
+    folds, table f = the count table (the full prior's back-off) of the other folds' windows;
+    the training windows then carry their fold, batches stack it, and train_gpt trains with
+    them while the checkpoint keeps the full table for inference. One recording: no folds."""
+    import dataclasses
+
+    from models.gpt_train import crossfit_trajectory_prior, past_template_table
+
+    write_dataset(tmp_path / "ds", {"a": ("train", 12), "b": ("train", 11), "c": ("train", 10),
+                                    "v": ("validation", 10)})
+    tr = ShardWindows(tmp_path / "ds", "train", 3, 3, 0.1)
+    past, fut, rids = tr.trajectory_pairs_by_recording()
+    assert sorted(set(rids.tolist())) == ["a", "b", "c"] and len(past) == 7 + 6 + 5
+    folds, fold_of = crossfit_trajectory_prior(tr, K, 2, alpha=3.0)
+    assert fold_of == {"a": 0, "b": 1, "c": 0} and tuple(folds.shape) == (2, K, K)
+    for f, others in ((0, ["b"]), (1, ["a", "c"])):
+        keep = np.isin(rids, others)
+        counts = np.zeros((K, K))
+        np.add.at(counts, (past[keep], fut[keep]), 1)
+        u = (np.bincount(fut[keep], minlength=K) + 1.0) / (keep.sum() + K)
+        assert np.allclose(folds[f].numpy(), np.log((counts + 3.0 * u) / (counts.sum(1, keepdims=True) + 3.0)), atol=1e-6)
+    empty = np.zeros(0, np.int64)
+    assert np.allclose(folds[1].numpy(), past_template_table(past[rids != "b"], fut[rids != "b"], empty,
+                                                             empty, K, (3.0,))[0], atol=1e-6)
+    assert crossfit_trajectory_prior(tr, K, 10, alpha=3.0)[0].shape[0] == 3  # never more folds than recordings
+    tr.fold_of = fold_of
+    items = list(tr)
+    assert [int(it[2]) for it in items] == [fold_of[r] for r in rids]
+    sampler = WindowSampler(tr, 4, seed=0)
+    xb, cb, fb = sampler.next_batch()
+    assert fb.dtype == torch.int64 and fb.shape == (4,) and xb.shape[0] == cb.shape[0] == 4
+
+    cfg = dataclasses.replace(_dataset_cfg(), traj_prior=True, traj_prior_folds=2)
+    out = train_gpt(tmp_path / "ds", tmp_path / "run", cfg)
+    assert out["status"] == "done" and out["traj_prior"]["folds"] == 2
+    full, _ = past_template_table(past, fut, *ShardWindows(tmp_path / "ds", "validation", 3, 3, 0.1).trajectory_pairs(),
+                                  K)
+    ck = load_checkpoint(tmp_path / "run" / "finetune" / "last.pt")
+    assert np.allclose(ck["model"]["traj_prior_logp"].numpy(), full, atol=1e-6)  # inference: the full table
+
+    write_dataset(tmp_path / "one", {"a": ("train", 12)})
+    with caplog.at_level("WARNING"):
+        assert crossfit_trajectory_prior(ShardWindows(tmp_path / "one", "train", 3, 3, 0.1), K, 2, 3.0) == (None, None)
+    assert "1 training recording(s)" in caplog.text
 
 
 def test_ddp_gloo_two_processes(tmp_path):
