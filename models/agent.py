@@ -316,7 +316,7 @@ class DrivingAgent:
         import torch
 
         from autolabel.frames import apply_crop
-        from models.gpt import sample_frames, sample_trajectory
+        from models.gpt_sample import sample_frames, sample_trajectory
         from models.vehicle import reference_from_waypoints
         from models.vqvae import to_frames, to_model
         from pipelines.contracts.schema import build_context

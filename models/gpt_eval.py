@@ -9,7 +9,7 @@ baselines measured in the same call:
   perplexity, teacher-forced (:func:`models.gpt_loop.evaluate`);
 - **trajectory token**: the future-trajectory template of the window's last input
   frame, predicted greedily after one KV-cached forward pass over the input frames
-  (:func:`models.gpt.sample_trajectory`). Macro precision / recall / F1 over templates
+  (:func:`models.gpt_sample.sample_trajectory`). Macro precision / recall / F1 over templates
   (:func:`models.traj_metrics.traj_prf`) against the row's ``traj_future_token``; the
   decoded template path against the row's ``traj_future`` (metres, ego frame at t): mean
   DTW (:func:`models.traj_metrics.dtw`), ADE and FDE (mean / final waypoint distance);
@@ -32,7 +32,7 @@ baselines measured in the same call:
 - **next frame** (Table 3 / Figure 4): the first output frame (``stride_s`` after the
   last input frame), generated after the input frames, ``BOS_TRAJ`` and the predicted
   trajectory token (its past-trajectory slot predicted too, as a deployed agent would:
-  :func:`models.gpt.sample_frames` with temperature ``frame_temperature``, 0 = greedy),
+  :func:`models.gpt_sample.sample_frames` with temperature ``frame_temperature``, 0 = greedy),
   decoded with the tokenizer's decoder and compared (PSNR in dB, RMSE of intensities in
   [0, 1]) with the decoded ground-truth tokens, so the figure measures the world model,
   not the tokenizer; baseline: copying the last input frame (decoded the same way). The
@@ -64,8 +64,9 @@ import numpy as np
 import torch
 
 from models.eval_windows import EvalWindows, batched, load_windows
-from models.gpt import GPT, WorldModelError, sample_frames, sample_trajectory
+from models.gpt import GPT, WorldModelError
 from models.gpt_data import DatasetError, check_vocab, dataset_quantizer
+from models.gpt_sample import sample_frames, sample_trajectory
 from models.next_frame import load_tokenizer, next_frame_metrics
 from models.traj_baselines import (
     constant_turn_rate_paths,
@@ -107,7 +108,7 @@ def _check_model(model, ckpt: Path, windows: EvalWindows) -> None:
 def predict_trajectories(model, win: EvalWindows, batch_size: int = 32) -> tuple[np.ndarray, float]:
     """Greedy future template (W,) of every window after one KV-cached pass over its input
     frames, and the seconds it took."""
-    from models.gpt import sample_trajectory
+    from models.gpt_sample import sample_trajectory
 
     ctx = win.context()
     t0 = time.perf_counter()
@@ -116,8 +117,8 @@ def predict_trajectories(model, win: EvalWindows, batch_size: int = 32) -> tuple
 
 
 def predict_template_probabilities(model, win: EvalWindows, batch_size: int = 32) -> np.ndarray:
-    """(W, K) template probabilities of every window (:func:`models.gpt.trajectory_probabilities`)."""
-    from models.gpt import trajectory_probabilities
+    """(W, K) template probabilities of every window (:func:`models.gpt_sample.trajectory_probabilities`)."""
+    from models.gpt_sample import trajectory_probabilities
 
     return batched(lambda x: trajectory_probabilities(model, x), win.context(), batch_size).cpu().numpy()
 

@@ -155,7 +155,7 @@ def next_frame_metrics(model, win: EvalWindows, pred: np.ndarray, tokenizer, fps
     (metrics, seconds of generation)."""
     import torch
 
-    from models.gpt import sample_frames
+    from models.gpt_sample import sample_frames
 
     n, n_in = len(win), win.n_in
     prefix = win.context(pred)

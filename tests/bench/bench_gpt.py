@@ -66,9 +66,10 @@ import numpy as np
 import torch
 
 from models.commavq import CommaVQRecipe, run_commavq
-from models.gpt import GPT, normalise_weights, sample_frames, weighted_loss
+from models.gpt import GPT, normalise_weights, weighted_loss
 from models.gpt_checkpoint import load_model
 from models.gpt_data import frames_sequence
+from models.gpt_sample import sample_frames
 from pipelines.contracts.schema import Vocab
 from tests.bench.harness import Figure, register
 from tests.conftest import SHARED_DATA
@@ -129,7 +130,7 @@ def generation_times(model: GPT, prefix: torch.Tensor, repeats: int = 1) -> tupl
 
 
 GPT_SOURCES = ["models/gpt.py", "models/gpt_train.py", "models/gpt_loop.py", "models/gpt_checkpoint.py",
-               "models/commavq.py", "models/gpt_data.py"]
+               "models/commavq.py", "models/gpt_data.py", "models/gpt_sample.py"]
 
 
 @register("gpt", figures=["gpt.commavq_heldout_ce", "gpt.commavq_bigram_baseline_ce", "gpt.kv_cache_speedup",

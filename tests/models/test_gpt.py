@@ -25,8 +25,6 @@ from models.gpt import (
     WorldModelError,
     layout_positions,
     normalise_weights,
-    sample_frames,
-    sample_trajectory,
     template_soft_targets,
     weighted_loss,
 )
@@ -47,6 +45,7 @@ from models.gpt_data import (
 )
 from models.gpt_eval import throughput
 from models.gpt_loop import TrainConfig, corrupt_image_inputs, evaluate, train
+from models.gpt_sample import sample_frames, sample_trajectory
 from models.gpt_train import GPTTrainConfig, main, train_gpt
 from models.next_frame import predicted_frame_psnr, psnr
 from models.traj_baselines import constant_velocity_paths, most_frequent_paths
